@@ -1,0 +1,1 @@
+"""BOP dataset files: writing, reading and (later) validating."""

@@ -1,0 +1,129 @@
+"""Poses, intrinsics, projection and the Blender <-> OpenCV/BOP camera conventions.
+
+Conventions (see DESIGN.md): BOP/OpenCV camera frame (x right, y down, z forward), millimetres,
+row-major rotations, integer pixel coordinates at pixel centres.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Blender cameras look down -Z with +Y up; OpenCV looks down +Z with +Y down: a 180 degree turn
+# about the camera x axis maps one to the other (it is its own inverse).
+BLENDER_TO_OPENCV_CAM = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        """The same camera at another resolution (pixel-centre convention kept)."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+                          width, height)
+
+    @staticmethod
+    def from_fov(hfov_deg: float, width: int, height: int) -> "Intrinsics":
+        f = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
+        return Intrinsics(f, f, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t).reshape(3)
+    return T
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return make_pose(R.T, -R.T @ t)
+
+
+def transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Project model points (N,3) in mm to pixel coordinates (N,2) with the pinhole model."""
+    pc = pts @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
+    uv = pc @ np.asarray(K).T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def blender_cam_world_to_opencv(T_world_cam_blender: np.ndarray) -> np.ndarray:
+    """World pose of an OpenCV camera from a Blender camera's matrix_world (same units)."""
+    T = np.array(T_world_cam_blender, dtype=float).copy()
+    T[:3, :3] = T[:3, :3] @ BLENDER_TO_OPENCV_CAM
+    return T
+
+
+def opencv_cam_world_to_blender(T_world_cam_cv: np.ndarray) -> np.ndarray:
+    return blender_cam_world_to_opencv(T_world_cam_cv)  # the flip is an involution
+
+
+def look_at_cv(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0), inplane_deg: float = 0.0) -> np.ndarray:
+    """World pose of an OpenCV camera at `eye` whose optical axis (+z) points at `target`.
+
+    The image's "up" (-y) is aligned with the world `up` before an in-plane rotation about z.
+    """
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    up = np.asarray(up, float)
+    x = np.cross(z, up)  # x = y cross z with y = -up
+    if np.linalg.norm(x) < 1e-9:  # looking straight along up: pick any x
+        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)
+    a = np.radians(inplane_deg)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return make_pose(R @ Rz, eye)
+
+
+@dataclass(frozen=True)
+class BlenderCameraParams:
+    """Blender camera data that reproduces an OpenCV K exactly (sensor fit horizontal)."""
+    lens_mm: float
+    sensor_width_mm: float
+    shift_x: float
+    shift_y: float
+    pixel_aspect_x: float
+    pixel_aspect_y: float
+
+
+def blender_camera_from_K(intr: Intrinsics, sensor_width_mm: float = 36.0) -> BlenderCameraParams:
+    """Blender lens, shift and pixel aspect for an OpenCV camera matrix.
+
+    Blender's image plane is continuous with the image centre at W/2; OpenCV pixel u's centre is
+    at continuous u + 0.5, so the principal point offset is cx - (W-1)/2. With the sensor fitted
+    horizontally, shifts are in units of the image width; a non-square pixel (fx != fy) is a
+    pixel aspect of fx/fy, which makes the vertical unit W * fy / fx pixels.
+    """
+    W, H = intr.width, intr.height
+    lens = intr.fx * sensor_width_mm / W
+    aspect = intr.fx / intr.fy  # pixel_aspect_y / pixel_aspect_x
+    if aspect >= 1.0:
+        pax, pay = 1.0, aspect
+    else:
+        pax, pay = 1.0 / aspect, 1.0
+    shift_x = -(intr.cx - (W - 1) / 2.0) / W
+    shift_y = (intr.cy - (H - 1) / 2.0) / (W * intr.fy / intr.fx)
+    return BlenderCameraParams(lens, sensor_width_mm, shift_x, shift_y, pax, pay)
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Geodesic angle between two rotations in degrees."""
+    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))

@@ -1,0 +1,294 @@
+"""Recipes: pydantic models of `blender_scenes/*.yaml`, validated with messages naming the field.
+
+Units: millimetres and degrees everywhere in a recipe (Blender's metres appear only inside
+`datagen.render`). Ranges are `[low, high]` and sampled uniformly.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Literal, Optional
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import DatagenError
+
+Range = tuple[float, float]
+IntRange = tuple[int, int]
+
+
+def _check_range(v, lo=None, hi=None):
+    a, b = v
+    if a > b:
+        raise ValueError(f"range low {a} is above high {b}")
+    if lo is not None and a < lo:
+        raise ValueError(f"must be >= {lo}")
+    if hi is not None and b > hi:
+        raise ValueError(f"must be <= {hi}")
+    return v
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TargetSpec(Strict):
+    object: str | int = Field(description="library name (teabox), obj_id, or obj_XXXXXX")
+    count: int = Field(1, ge=1, le=20)
+
+
+class DistractorSpec(Strict):
+    count: IntRange = (3, 6)
+    primitives: list[str] = ["box", "sphere", "cylinder", "cone", "torus", "capsule"]
+    library: list[str | int] = Field(default_factory=list, description="library objects used as distractors")
+    size_mm: Range = (30.0, 120.0)
+
+    @field_validator("count")
+    @classmethod
+    def _c(cls, v):
+        return _check_range(v, 0, 50)
+
+    @field_validator("size_mm")
+    @classmethod
+    def _s(cls, v):
+        return _check_range(v, 1.0)
+
+    @field_validator("primitives")
+    @classmethod
+    def _p(cls, v):
+        from .procedural import PRIMITIVES
+        bad = [p for p in v if p not in PRIMITIVES]
+        if bad:
+            raise ValueError(f"unknown primitive(s) {bad}; choose from {list(PRIMITIVES)}")
+        return v
+
+
+class ObjectsCfg(Strict):
+    models_dir: Optional[Path] = Field(None, description="BOP models folder; default: the shipped objects/models")
+    targets: list[TargetSpec]
+    distractors: DistractorSpec = DistractorSpec()
+
+    @field_validator("targets")
+    @classmethod
+    def _t(cls, v):
+        if not v:
+            raise ValueError("at least one target object is needed")
+        return v
+
+
+class RoomCfg(Strict):
+    size_mm: tuple[float, float, float] = (3000.0, 3000.0, 2500.0)
+    texture_dir: Optional[Path] = Field(None, description="folder of images used for floor and walls")
+    texture_prob: float = Field(0.5, ge=0, le=1, description="chance a surface uses an image when texture_dir is set")
+    pattern_scale: Range = (2.0, 30.0)
+    roughness: Range = (0.3, 1.0)
+
+    @field_validator("size_mm")
+    @classmethod
+    def _s(cls, v):
+        if min(v) <= 500:
+            raise ValueError("each room dimension must exceed 500 mm")
+        return v
+
+    @field_validator("roughness")
+    @classmethod
+    def _r(cls, v):
+        return _check_range(v, 0, 1)
+
+
+class LightsCfg(Strict):
+    ceiling_strength: Range = (1.0, 4.0)
+    ceiling_color: tuple[Range, Range, Range] = ((0.8, 1.0), (0.8, 1.0), (0.8, 1.0))
+    point_strength_w: Range = (50.0, 300.0)
+    point_color: tuple[Range, Range, Range] = ((0.7, 1.0), (0.7, 1.0), (0.7, 1.0))
+    point_height_mm: Range = (800.0, 2000.0)
+    point_radius_mm: Range = (0.0, 1200.0)
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        for name in ("ceiling_strength", "point_strength_w", "point_height_mm", "point_radius_mm"):
+            _check_range(getattr(self, name), 0)
+        return self
+
+
+class PhysicsCfg(Strict):
+    drop_region_mm: tuple[float, float] = (250.0, 250.0)
+    drop_height_mm: Range = (100.0, 600.0)
+    friction: Range = (0.5, 0.9)
+    linear_damping: Range = (0.05, 0.2)
+    angular_damping: Range = (0.05, 0.2)
+    fps: int = Field(60, ge=10, le=1000)
+    substeps: int = Field(10, ge=1, le=100)
+    max_time_s: float = Field(8.0, gt=0)
+    min_time_s: float = Field(0.5, ge=0)
+    settle_linear_mm_s: float = Field(2.0, gt=0, description="absolute speed below which an object is at rest")
+    settle_angular_deg_s: float = Field(2.0, gt=0)
+    settle_frames: int = Field(10, ge=1, description="consecutive frames at rest")
+    sleep_linear_mm_s: float = Field(20.0, ge=0, description="Bullet deactivation: slower than this for 2 s sleeps")
+    sleep_angular_deg_s: float = Field(20.0, ge=0)
+    settle_after_s: float = Field(1.5, gt=0, description="when strong damping starts (Bullet has no rolling friction)")
+    settle_damping: float = Field(0.99, ge=0, le=1, description="linear and angular damping from settle_after_s on")
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        _check_range(self.drop_height_mm, 0)
+        _check_range(self.friction, 0)
+        _check_range(self.linear_damping, 0, 1)
+        _check_range(self.angular_damping, 0, 1)
+        return self
+
+
+class CamerasCfg(Strict):
+    views_per_scene: int = Field(5, ge=1)
+    distance_mm: Range = (400.0, 900.0)
+    elevation_deg: Range = (15.0, 80.0)
+    inplane_deg: Range = (-20.0, 20.0)
+    lookat_jitter_mm: float = Field(40.0, ge=0)
+    min_visib_fract: float = Field(0.3, ge=0, le=1, description="the looked-at target must be at least this visible")
+    max_tries: int = Field(50, ge=1)
+
+    @field_validator("distance_mm")
+    @classmethod
+    def _d(cls, v):
+        return _check_range(v, 1.0)
+
+    @field_validator("elevation_deg")
+    @classmethod
+    def _e(cls, v):
+        return _check_range(v, -89.0, 89.9)
+
+
+class IntrinsicsCfg(Strict):
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+
+
+class RenderCfg(Strict):
+    resolution: tuple[int, int] = (640, 480)
+    intrinsics: Optional[IntrinsicsCfg] = None
+    hfov_deg: float = Field(60.0, gt=1, lt=179, description="used when intrinsics and camera_json are unset")
+    camera_json: Optional[Path] = Field(None, description="a BOP camera.json to take K and resolution from")
+    samples: int = Field(8, ge=1)
+    adaptive_threshold: float = Field(0.0, ge=0, description="Cycles noise threshold; 0 disables adaptive sampling")
+    denoiser: Literal["none", "oidn"] = "none"
+    max_bounces: int = Field(2, ge=0)
+    light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
+    threads: int = Field(0, ge=0, description="0: all cores")
+    seed: int = Field(0, ge=0)
+
+    @field_validator("resolution")
+    @classmethod
+    def _res(cls, v):
+        if min(v) < 8 or max(v) > 8192:
+            raise ValueError("width and height must be in 8..8192")
+        return v
+
+
+class MarkerMaterialCfg(Strict):
+    grey: Range = (0.55, 0.95)
+    roughness: Range = (0.15, 0.5)
+    specular: Range = (0.3, 0.8)
+
+
+class MarkersCfg(Strict):
+    fixed: bool = True
+    random_count: IntRange = (1, 5)
+    radius_mm: float = Field(6.0, description="sphere radius; the paper's scripts used 12 mm spheres")
+    min_gap_mm: float = Field(2.0, ge=0, description="clearance between random markers and anything else")
+    max_tries: int = Field(200, ge=1)
+    material: MarkerMaterialCfg = MarkerMaterialCfg()
+
+    @field_validator("radius_mm")
+    @classmethod
+    def _r(cls, v):
+        if not v > 0:
+            raise ValueError("marker radius must be positive")
+        return v
+
+    @field_validator("random_count")
+    @classmethod
+    def _n(cls, v):
+        return _check_range(v, 0, 50)
+
+
+class OutputCfg(Strict):
+    rgb_format: Literal["png", "jpg"] = "png"
+    jpg_quality: int = Field(95, ge=1, le=100)
+    depth_scale: float = Field(0.1, gt=0, description="depth PNG value x depth_scale = mm")
+
+
+class Recipe(Strict):
+    name: str = "dataset"
+    scenes: int = Field(4, ge=1)
+    objects: ObjectsCfg
+    room: RoomCfg = RoomCfg()
+    lights: LightsCfg = LightsCfg()
+    physics: PhysicsCfg = PhysicsCfg()
+    cameras: CamerasCfg = CamerasCfg()
+    render: RenderCfg = RenderCfg()
+    markers: MarkersCfg = MarkersCfg()
+    output: OutputCfg = OutputCfg()
+
+    @model_validator(mode="after")
+    def _feasible(self):
+        room = self.room.size_mm
+        far = self.cameras.distance_mm[1]
+        if far * 2 > min(room[0], room[1]) or far > room[2]:
+            raise ValueError(f"cameras.distance_mm high {far} does not fit in room.size_mm {list(room)}")
+        dr = self.physics.drop_region_mm
+        if 2 * max(dr) > min(room[0], room[1]):
+            raise ValueError(f"physics.drop_region_mm {list(dr)} is larger than the room")
+        return self
+
+    def hash(self) -> str:
+        return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:16]
+
+
+def _format_errors(path: str, e: ValidationError) -> str:
+    lines = [f"{path}: invalid recipe"]
+    for err in e.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field (check the spelling; see blender_scenes/default.yaml for the fields)"
+        val = err.get("input")
+        shown = "" if isinstance(val, dict) else f" (got {val!r})"
+        lines.append(f"  field '{loc}': {msg}{shown}")
+    return "\n".join(lines)
+
+
+def load_recipe(path: str | Path, overrides: dict | None = None) -> Recipe:
+    """Read and validate a recipe; `overrides` is a nested dict applied on top (CLI options)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatagenError(f"{path}: recipe file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise DatagenError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise DatagenError(f"{path}: a recipe must be a mapping of fields")
+    for key, val in (overrides or {}).items():
+        section, _, field = key.partition(".")
+        if field:
+            data.setdefault(section, {})
+            data[section][field] = val
+        else:
+            data[key] = val
+    base = path.parent
+    try:
+        recipe = Recipe.model_validate(data)
+    except ValidationError as e:
+        raise DatagenError(_format_errors(str(path), e)) from None
+    # relative paths in a recipe are relative to the recipe file
+    upd = {}
+    if recipe.objects.models_dir and not recipe.objects.models_dir.is_absolute():
+        upd["objects"] = recipe.objects.model_copy(update={"models_dir": (base / recipe.objects.models_dir).resolve()})
+    if recipe.room.texture_dir and not recipe.room.texture_dir.is_absolute():
+        upd["room"] = recipe.room.model_copy(update={"texture_dir": (base / recipe.room.texture_dir).resolve()})
+    if recipe.render.camera_json and not recipe.render.camera_json.is_absolute():
+        upd["render"] = recipe.render.model_copy(update={"camera_json": (base / recipe.render.camera_json).resolve()})
+    return recipe.model_copy(update=upd) if upd else recipe

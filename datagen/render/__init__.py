@@ -1,0 +1,1 @@
+"""The only package that imports bpy: it realises scene descriptions in Blender and renders them."""

@@ -1,0 +1,512 @@
+"""Blender realisation of a SceneDesc: build, simulate, place markers, render passes.
+
+Callers use the small API of `BlenderScene` and never touch bpy themselves. Blender works in
+metres; every value crossing this API is in millimetres (converted here, once).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+import OpenEXR
+from scipy.spatial.transform import Rotation
+
+from ..errors import DatagenError
+from ..fileio import read_image, write_image_atomic
+from ..geometry import Intrinsics, blender_camera_from_K, opencv_cam_world_to_blender
+from ..objects import ObjectLibrary
+from ..ply import MeshData
+from ..procedural import primitive_mesh
+from ..scene import Material, SceneDesc
+
+log = logging.getLogger("datagen.render")
+MM = 0.001
+
+# object pass indices: targets 1.., distractors and room well apart, markers from MARKER_BASE
+DISTRACTOR_BASE = 500
+ROOM_INDEX = 900
+MARKER_BASE = 1000
+
+
+def _to_m(T_mm) -> np.ndarray:
+    T = np.array(T_mm, float).copy()
+    T[:3, 3] *= MM
+    return T
+
+
+def _to_mm(T_m) -> np.ndarray:
+    T = np.array(T_m, float).copy()
+    T[:3, 3] /= MM
+    return T
+
+
+def _set_matrix(ob, T_m: np.ndarray) -> None:
+    from mathutils import Matrix
+    ob.matrix_world = Matrix(T_m.tolist())
+
+
+def mesh_from_data(name: str, md: MeshData) -> bpy.types.Mesh:
+    """A Blender mesh (metres) from model data (mm), with UVs or vertex colours carried over."""
+    me = bpy.data.meshes.new(name)
+    v = (np.asarray(md.vertices, float) * MM).astype(np.float32)
+    f = np.asarray(md.faces, np.int32)
+    me.vertices.add(len(v))
+    me.vertices.foreach_set("co", v.ravel())
+    me.loops.add(f.size)
+    me.loops.foreach_set("vertex_index", f.ravel())
+    me.polygons.add(len(f))
+    me.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
+    me.polygons.foreach_set("use_smooth", np.ones(len(f), dtype=bool))
+    if md.uv is not None:
+        uvl = me.uv_layers.new(name="UVMap")
+        uvl.uv.foreach_set("vector", np.asarray(md.uv, np.float32)[f.ravel()].ravel())
+    if md.colors is not None:
+        ca = me.color_attributes.new(name="Col", type="BYTE_COLOR", domain="POINT")
+        rgba = np.concatenate([np.asarray(md.colors, np.float32) / 255.0, np.ones((len(v), 1), np.float32)], 1)
+        ca.data.foreach_set("color_srgb", rgba.ravel())
+    me.update()
+    me.validate(clean_customdata=False)
+    return me
+
+
+class BlenderScene:
+    """One scene in Blender. Rebuilt from factory settings per scene so nothing leaks between scenes."""
+
+    def __init__(self, library: ObjectLibrary, intr: Intrinsics, threads: int = 0):
+        self.library = library
+        self.intr = intr
+        self.threads = threads
+        self.objects: dict[str, bpy.types.Object] = {}
+        self.markers: dict[str, list[bpy.types.Object]] = {}
+        self.pass_index: dict[str, int] = {}
+        self._tmp = Path(tempfile.mkdtemp(prefix="datagen_render_"))
+
+    # ------------------------------------------------------------------ build
+
+    def build(self, desc: SceneDesc) -> None:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        self.objects.clear()
+        self.markers.clear()
+        self.pass_index.clear()
+        sc = bpy.context.scene
+        self.sc = sc
+        sc.unit_settings.system = "METRIC"
+        sc.render.engine = "CYCLES"
+        sc.cycles.device = "CPU"
+        if self.threads:
+            sc.render.threads_mode = "FIXED"
+            sc.render.threads = self.threads
+        sc.render.resolution_x, sc.render.resolution_y = self.intr.width, self.intr.height
+        sc.render.resolution_percentage = 100
+        sc.render.dither_intensity = 0.0
+        for attr in dir(sc.render):  # no date/time/render-time stamps: same scene, same bytes
+            if attr.startswith("use_stamp"):
+                setattr(sc.render, attr, False)
+        sc.view_settings.view_transform = "Standard"
+        sc.view_settings.look = "None"
+        sc.cycles.use_animated_seed = False
+        world = bpy.data.worlds.new("world")
+        world.use_nodes = True
+        world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.02, 0.02, 0.02, 1)
+        sc.world = world
+        vl = sc.view_layers[0]
+        vl.use_pass_z = True
+        vl.use_pass_object_index = True
+        self._build_room(desc)
+        self._build_lights(desc)
+        for k, inst in enumerate(desc.objects):
+            md = inst.mesh(self.library)
+            ob = bpy.data.objects.new(inst.name, mesh_from_data(inst.name, md))
+            sc.collection.objects.link(ob)
+            ob.data.materials.append(self._material(inst.name, inst.material, md))
+            _set_matrix(ob, _to_m(inst.drop_pose))
+            idx = (1 + sum(1 for o in desc.objects[:k] if o.role == "target")) if inst.role == "target" \
+                else DISTRACTOR_BASE + k
+            ob.pass_index = idx
+            self.pass_index[inst.name] = idx
+            self.objects[inst.name] = ob
+        self._build_camera()
+
+    def _build_room(self, desc: SceneDesc) -> None:
+        sx, sy, sz = (s * MM for s in desc.room_size)
+        hx, hy = sx / 2, sy / 2
+        floor = [(-hx, -hy, 0), (hx, -hy, 0), (hx, hy, 0), (-hx, hy, 0)]
+        walls = [
+            [(-hx, -hy, 0), (-hx, hy, 0), (-hx, hy, sz), (-hx, -hy, sz)],
+            [(hx, hy, 0), (hx, -hy, 0), (hx, -hy, sz), (hx, hy, sz)],
+            [(hx, -hy, 0), (-hx, -hy, 0), (-hx, -hy, sz), (hx, -hy, sz)],
+            [(-hx, hy, 0), (hx, hy, 0), (hx, hy, sz), (-hx, hy, sz)],
+            [(-hx, hy, sz), (hx, hy, sz), (hx, -hy, sz), (-hx, -hy, sz)],  # ceiling, facing down
+        ]
+        for name, quads, mat in (("floor", [floor], desc.floor), ("walls", walls, desc.walls)):
+            verts = [p for q in quads for p in q]
+            faces = [tuple(range(4 * i, 4 * i + 4)) for i in range(len(quads))]
+            me = bpy.data.meshes.new(name)
+            me.from_pydata(verts, [], faces)
+            me.update()
+            ob = bpy.data.objects.new(name, me)
+            self.sc.collection.objects.link(ob)
+            ob.data.materials.append(self._material(name, mat, None))
+            ob.pass_index = ROOM_INDEX
+            self.objects[name] = ob
+        # the floor and walls also exist as thick passive boxes for physics (planes tunnel)
+        self._room_colliders = (hx, hy, sz)
+
+    def _build_lights(self, desc: SceneDesc) -> None:
+        sx, sy, sz = (s * MM for s in desc.room_size)
+        me = bpy.data.meshes.new("ceiling_light")
+        w = 0.25
+        me.from_pydata([(-w * sx, -w * sy, 0), (-w * sx, w * sy, 0), (w * sx, w * sy, 0), (w * sx, -w * sy, 0)],
+                       [], [(0, 1, 2, 3)])
+        ob = bpy.data.objects.new("ceiling_light", me)
+        ob.location = (0, 0, sz - 0.01)
+        self.sc.collection.objects.link(ob)
+        mat = bpy.data.materials.new("ceiling_light")
+        mat.use_nodes = True
+        nt = mat.node_tree
+        nt.nodes.clear()
+        em = nt.nodes.new("ShaderNodeEmission")
+        em.inputs["Color"].default_value = (*desc.ceiling_color, 1)
+        em.inputs["Strength"].default_value = desc.ceiling_strength
+        out = nt.nodes.new("ShaderNodeOutputMaterial")
+        nt.links.new(em.outputs["Emission"], out.inputs["Surface"])
+        me.materials.append(mat)
+        ob.pass_index = ROOM_INDEX
+        light = bpy.data.lights.new("point", "POINT")
+        light.energy = desc.point_strength
+        light.color = desc.point_color
+        light.shadow_soft_size = desc.point_radius * MM
+        lo = bpy.data.objects.new("point", light)
+        lo.location = tuple(np.asarray(desc.point_location) * MM)
+        self.sc.collection.objects.link(lo)
+
+    def _material(self, name: str, m: Material, md: MeshData | None) -> bpy.types.Material:
+        mat = bpy.data.materials.new(name)
+        mat.use_nodes = True
+        nt = mat.node_tree
+        bsdf = nt.nodes["Principled BSDF"]
+        bsdf.inputs["Roughness"].default_value = m.roughness
+        bsdf.inputs["Specular IOR Level"].default_value = m.specular
+        base = bsdf.inputs["Base Color"]
+        if m.kind == "texture" and md is not None and md.uv is not None and md.texture is not None:
+            tex = nt.nodes.new("ShaderNodeTexImage")
+            tex.image = bpy.data.images.load(str(md.texture), check_existing=True)
+            tex.interpolation = "Linear"
+            nt.links.new(tex.outputs["Color"], base)
+        elif m.kind == "texture" and md is not None and md.colors is not None:
+            attr = nt.nodes.new("ShaderNodeVertexColor")
+            attr.layer_name = "Col"
+            nt.links.new(attr.outputs["Color"], base)
+        elif m.kind in ("pattern", "image"):
+            coord = nt.nodes.new("ShaderNodeTexCoord")
+            mapping = nt.nodes.new("ShaderNodeMapping")
+            nt.links.new(coord.outputs["Object"], mapping.inputs["Vector"])
+            mapping.inputs["Scale"].default_value = (m.scale,) * 3
+            if m.kind == "image" and m.image:
+                tex = nt.nodes.new("ShaderNodeTexImage")
+                tex.image = bpy.data.images.load(m.image, check_existing=True)
+                tex.projection = "BOX"
+                tex.projection_blend = 0.2
+                mapping.inputs["Scale"].default_value = (m.scale / 10.0,) * 3
+                nt.links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+                nt.links.new(tex.outputs["Color"], base)
+            else:
+                node_type = {"noise": "ShaderNodeTexNoise", "voronoi": "ShaderNodeTexVoronoi",
+                             "wave": "ShaderNodeTexWave", "checker": "ShaderNodeTexChecker",
+                             "brick": "ShaderNodeTexBrick", "magic": "ShaderNodeTexMagic"}[m.pattern]
+                tex = nt.nodes.new(node_type)
+                if "Scale" in tex.inputs:  # the node's own scale multiplies ours; keep ours the only one
+                    tex.inputs["Scale"].default_value = 1.0
+                nt.links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+                fac = tex.outputs["Distance"] if m.pattern == "voronoi" else tex.outputs["Fac"]
+                ramp = nt.nodes.new("ShaderNodeValToRGB")
+                ramp.color_ramp.elements[0].color = (*m.color_a, 1)
+                ramp.color_ramp.elements[1].color = (*m.color_b, 1)
+                nt.links.new(fac, ramp.inputs["Fac"])
+                nt.links.new(ramp.outputs["Color"], base)
+        else:
+            base.default_value = (*m.color_a, 1)
+        return mat
+
+    def _build_camera(self) -> None:
+        cam = bpy.data.cameras.new("camera")
+        p = blender_camera_from_K(self.intr)
+        cam.sensor_fit = "HORIZONTAL"
+        cam.sensor_width = p.sensor_width_mm
+        cam.lens = p.lens_mm
+        cam.shift_x, cam.shift_y = p.shift_x, p.shift_y
+        cam.clip_start, cam.clip_end = 0.005, 100.0
+        self.sc.render.pixel_aspect_x, self.sc.render.pixel_aspect_y = p.pixel_aspect_x, p.pixel_aspect_y
+        ob = bpy.data.objects.new("camera", cam)
+        self.sc.collection.objects.link(ob)
+        self.sc.camera = ob
+        self.camera = ob
+
+    # ------------------------------------------------------------------ physics
+
+    def simulate(self, desc: SceneDesc, cfg) -> dict:
+        """Drop every object and simulate until all are at rest (absolute motion) or time runs out.
+
+        Returns physics info; settled world poses are written into `desc.objects[*].pose` (mm).
+        """
+        sc = self.sc
+        hx, hy, sz = self._room_colliders
+        colliders = []
+        for name, (size, loc) in {
+            "col_floor": ((2 * hx, 2 * hy, 1.0), (0, 0, -0.5)),
+            "col_wx0": ((1.0, 2 * hy, sz), (-hx - 0.5, 0, sz / 2)), "col_wx1": ((1.0, 2 * hy, sz), (hx + 0.5, 0, sz / 2)),
+            "col_wy0": ((2 * hx, 1.0, sz), (0, -hy - 0.5, sz / 2)), "col_wy1": ((2 * hx, 1.0, sz), (0, hy + 0.5, sz / 2)),
+        }.items():
+            me = bpy.data.meshes.new(name)
+            sx, sy, szz = (s / 2 for s in size)
+            me.from_pydata([(x * sx, y * sy, z * szz) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], [],
+                           [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)])
+            ob = bpy.data.objects.new(name, me)
+            ob.location = loc
+            ob.hide_render = True
+            sc.collection.objects.link(ob)
+            colliders.append(ob)
+        bpy.ops.rigidbody.world_add()
+        world = sc.rigidbody_world
+        world.substeps_per_frame = cfg.substeps
+        world.solver_iterations = 20
+        n_frames = int(np.ceil(cfg.max_time_s * cfg.fps)) + 1
+        world.point_cache.frame_start = 1
+        world.point_cache.frame_end = n_frames + 1
+        sc.frame_start, sc.frame_end = 1, n_frames + 1
+        sc.render.fps = cfg.fps
+        sc.render.fps_base = 1.0
+
+        def add_body(ob, kind, shape, friction=0.5, lin=0.1, ang=0.1, mass=1.0):
+            for o in bpy.context.view_layer.objects:
+                o.select_set(False)
+            bpy.context.view_layer.objects.active = ob
+            ob.select_set(True)
+            bpy.ops.rigidbody.object_add(type=kind)
+            rb = ob.rigid_body
+            rb.collision_shape = shape
+            rb.use_margin = True
+            rb.collision_margin = 0.0005
+            rb.friction = friction
+            rb.restitution = 0.1
+            if kind == "ACTIVE":
+                rb.mass = mass
+                # Bullet puts a body to sleep once it stays this slow for 2 s: ends residual jitter
+                rb.use_deactivation = True
+                rb.use_start_deactivated = False
+                rb.deactivate_linear_velocity = cfg.sleep_linear_mm_s * MM
+                rb.deactivate_angular_velocity = np.radians(cfg.sleep_angular_deg_s)
+
+        for ob in colliders:
+            add_body(ob, "PASSIVE", "BOX", friction=0.8)
+        active = []
+        for inst in desc.objects:
+            ob = self.objects[inst.name]
+            tm = inst.mesh(self.library).trimesh()
+            vol = abs(tm.convex_hull.volume) * 1e-9  # m^3
+            add_body(ob, "ACTIVE", "CONVEX_HULL", inst.friction, inst.linear_damping, inst.angular_damping,
+                     mass=max(0.02, 600.0 * vol))
+            active.append((inst, ob))
+
+        prev = None
+        at_rest_run = 0
+        lin_thr = cfg.settle_linear_mm_s / cfg.fps * MM
+        ang_thr = np.radians(cfg.settle_angular_deg_s / cfg.fps)
+        settled, frame = False, 1
+        max_lin = max_ang = float("nan")
+        # Bullet has no rolling friction: cans and spheres would roll for ever. Once every object
+        # has had time to land, strong damping stops the rolling. It is set here, between steps,
+        # not keyframed: animated rigid-body settings race the simulation in the depsgraph.
+        f_damp = max(2, int(round(cfg.settle_after_s * cfg.fps)))
+        for frame in range(1, n_frames + 1):
+            if frame == f_damp:
+                for _, ob in active:
+                    ob.rigid_body.linear_damping = ob.rigid_body.angular_damping = cfg.settle_damping
+            sc.frame_set(frame)
+            M = np.array([np.array(ob.matrix_world) for _, ob in active], dtype=np.float64)
+            if prev is not None:
+                dpos = np.linalg.norm(M[:, :3, 3] - prev[:, :3, 3], axis=1)
+                # the angle from the rotation vector: arccos of the trace is too coarse in float32
+                rel = np.einsum("nji,njk->nik", prev[:, :3, :3], M[:, :3, :3])
+                dang = Rotation.from_matrix(rel).magnitude()
+                self.last_motion = {inst.name: (float(a), float(b)) for (inst, _), a, b in zip(active, dpos, dang)}
+                max_lin, max_ang = float(dpos.max()), float(dang.max())
+                at_rest_run = at_rest_run + 1 if (max_lin < lin_thr and max_ang < ang_thr) else 0
+                if at_rest_run >= cfg.settle_frames and frame / cfg.fps >= cfg.min_time_s:
+                    settled = True
+                    break
+            prev = M
+        poses = {inst.name: np.array(ob.matrix_world) for inst, ob in active}
+        bpy.ops.rigidbody.world_remove()
+        for ob in colliders:
+            bpy.data.objects.remove(ob, do_unlink=True)
+        hx_mm, hy_mm = hx / MM, hy / MM
+        for inst, ob in active:
+            T = poses[inst.name]
+            _set_matrix(ob, T)
+            inst.pose = _to_mm(T).tolist()
+            x, y, z = inst.pose[0][3], inst.pose[1][3], inst.pose[2][3]
+            if abs(x) > hx_mm or abs(y) > hy_mm or z < -10.0:
+                inst.in_room = False
+                ob.hide_render = True
+                log.info("scene %d: %s left the room (at %.0f, %.0f, %.0f mm); dropped from the labels",
+                         desc.scene_id, inst.name, x, y, z)
+        return {"settled": settled, "frames": frame, "time_s": frame / cfg.fps,
+                "final_linear_speed_mm_s": max_lin / MM * cfg.fps,
+                "final_angular_speed_deg_s": float(np.degrees(max_ang) * cfg.fps)}
+
+    # ------------------------------------------------------------------ markers
+
+    def set_markers(self, variant: str, markers: list[dict], material) -> None:
+        """Create the marker spheres of a variant (hidden until shown). Each dict: host, center_model, radius."""
+        for ob in self.markers.pop(variant, []):
+            bpy.data.objects.remove(ob, do_unlink=True)
+        obs = []
+        for i, m in enumerate(markers):
+            host = self.objects[m["host"]]
+            me = self._sphere_mesh(m["radius"])
+            ob = bpy.data.objects.new(f"marker_{variant}_{i}", me)
+            self.sc.collection.objects.link(ob)
+            ob.data.materials.append(self._marker_material(material[i]))
+            c = np.array(host.matrix_world) @ np.append(np.asarray(m["center_model"]) * MM, 1.0)
+            ob.location = tuple(c[:3])
+            ob.pass_index = MARKER_BASE + i
+            ob.hide_render = True
+            obs.append(ob)
+        self.markers[variant] = obs
+
+    def _sphere_mesh(self, radius_mm: float):
+        key = f"marker_sphere_{radius_mm:.4f}"
+        if key in bpy.data.meshes:
+            return bpy.data.meshes[key]
+        import trimesh
+        tm = trimesh.creation.icosphere(subdivisions=4, radius=radius_mm)
+        return mesh_from_data(key, MeshData(np.asarray(tm.vertices), np.asarray(tm.faces)))
+
+    def _marker_material(self, p: dict):
+        key = f"marker_{p['grey']:.4f}_{p['roughness']:.4f}_{p['specular']:.4f}"
+        if key in bpy.data.materials:
+            return bpy.data.materials[key]
+        mat = bpy.data.materials.new(key)
+        mat.use_nodes = True
+        bsdf = mat.node_tree.nodes["Principled BSDF"]
+        g = p["grey"]
+        bsdf.inputs["Base Color"].default_value = (g, g, g, 1)
+        bsdf.inputs["Roughness"].default_value = p["roughness"]
+        bsdf.inputs["Specular IOR Level"].default_value = p["specular"]
+        bsdf.inputs["Coat Weight"].default_value = 0.3
+        return mat
+
+    def show_markers(self, variant: str | None) -> None:
+        for v, obs in self.markers.items():
+            for ob in obs:
+                ob.hide_render = v != variant
+
+    # ------------------------------------------------------------------ rendering
+
+    def set_camera(self, T_world_cam_cv_mm: np.ndarray) -> None:
+        _set_matrix(self.camera, _to_m(opencv_cam_world_to_blender(np.asarray(T_world_cam_cv_mm, float))))
+
+    def render_beauty(self, path: Path, cfg, seed: int, jpg_quality: int = 95) -> float:
+        """Path-traced RGB written to `path` (PNG or JPEG by its suffix). Returns the render seconds."""
+        sc = self.sc
+        c = sc.cycles
+        c.samples = cfg.samples
+        c.use_adaptive_sampling = cfg.adaptive_threshold > 0
+        if cfg.adaptive_threshold > 0:
+            c.adaptive_threshold = cfg.adaptive_threshold
+        c.use_denoising = cfg.denoiser != "none"
+        if c.use_denoising:
+            c.denoiser = "OPENIMAGEDENOISE"
+        c.max_bounces = cfg.max_bounces
+        c.diffuse_bounces = c.glossy_bounces = min(cfg.max_bounces, 3)
+        c.transmission_bounces = c.transparent_max_bounces = cfg.max_bounces
+        c.volume_bounces = 0
+        c.caustics_reflective = c.caustics_refractive = False
+        c.use_light_tree = cfg.light_tree
+        c.filter_width = 1.5
+        c.seed = seed
+        s = sc.render.image_settings
+        s.media_type = "IMAGE"
+        s.file_format, s.color_depth, s.compression = "PNG", "8", 0
+        s.color_mode = "RGB"
+        raw = self._tmp / f"beauty_{os.getpid()}.png"
+        sc.render.filepath = str(raw)
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        dt = time.perf_counter() - t0
+        # re-encode: drops Cycles' timing metadata (same scene, same bytes) and writes atomically
+        write_image_atomic(path, read_image(raw), jpg_quality)
+        return dt
+
+    def render_labels(self, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
+        """Exact per-pixel Z depth (mm, 0 = none) and object pass index at pixel centres.
+
+        One sample with a tiny pixel filter puts the sample at the pixel centre, so masks and
+        depth are those of the ray through the centre (not anti-aliased, not jittered).
+        """
+        sc = self.sc
+        c = sc.cycles
+        c.samples = 1
+        c.use_adaptive_sampling = False
+        c.use_denoising = False
+        c.max_bounces = 0
+        c.filter_width = 0.01
+        c.seed = seed
+        s = sc.render.image_settings
+        s.media_type = "MULTI_LAYER_IMAGE"
+        s.file_format = "OPEN_EXR_MULTILAYER"
+        s.color_depth = "32"
+        s.exr_codec = "ZIP"
+        path = self._tmp / f"labels_{os.getpid()}.exr"
+        sc.render.filepath = str(path)
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        dt = time.perf_counter() - t0
+        depth = index = None
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            for part in f.parts:
+                for name, ch in part.channels.items():
+                    if name.endswith("Depth.Z"):
+                        depth = np.array(ch.pixels, np.float64)
+                    elif name.endswith("Object Index.X"):
+                        index = np.rint(ch.pixels).astype(np.int32)
+        if depth is None or index is None:
+            raise DatagenError(f"{path}: Blender wrote no Depth/Object Index pass")
+        depth = depth / MM
+        depth[~np.isfinite(depth) | (depth > 1e8)] = 0.0
+        return depth, index, dt
+
+    def render_silhouettes(self, names: list[str], seed: int = 0) -> tuple[dict[str, np.ndarray], float]:
+        """Full silhouettes ignoring occlusion: each listed object rendered with everything else hidden."""
+        saved = {ob.name: ob.visible_camera for ob in self.sc.objects}
+        out, total = {}, 0.0
+        try:
+            for ob in self.sc.objects:
+                ob.visible_camera = False
+            for group in names:
+                group = group if isinstance(group, (list, tuple)) else [group]
+                for n in group:
+                    self.objects[n].visible_camera = True
+                _, index, dt = self.render_labels(seed)
+                total += dt
+                for n in group:
+                    out[n] = index == self.pass_index[n]
+                    self.objects[n].visible_camera = False
+        finally:
+            for ob in self.sc.objects:
+                ob.visible_camera = saved[ob.name]
+        return out, total
+
+    def close(self) -> None:
+        for p in self._tmp.glob("*"):
+            p.unlink(missing_ok=True)
+        try:
+            self._tmp.rmdir()
+        except OSError:
+            pass

@@ -1,0 +1,361 @@
+"""Rendering a dataset: scenes in order, each written to a temporary folder and renamed when whole.
+
+A scene folder that exists is complete; re-running the same command skips it. Seeds come from
+(recipe seed, split, scene id) only, so an interrupted and resumed run equals an uninterrupted one.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..bop.writer import camera_json, write_models
+from ..contact import contact_sheet
+from ..errors import DatagenError
+from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atomic, write_image_atomic, \
+    write_json_atomic
+from ..geometry import Intrinsics, invert_pose
+from ..labels import bbox_projected, depth_to_png, group_non_overlapping, gt_info
+from ..markers import Obstacle, sample_markers_on_host
+from ..objects import ObjectLibrary
+from ..recipe import Recipe, load_recipe
+from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
+
+log = logging.getLogger("datagen.render")
+VARIANTS = ("marker", "markeraug")
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence Blender's per-frame chatter on fd 1 (it bypasses sys.stdout)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def resolve_intrinsics(recipe: Recipe, resolution: tuple[int, int] | None = None) -> Intrinsics:
+    r = recipe.render
+    if r.camera_json is not None:
+        cam = read_json(r.camera_json)
+        try:
+            intr = Intrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
+                              int(cam["width"]), int(cam["height"]))
+        except KeyError as e:
+            raise DatagenError(f"{r.camera_json}: field {e} missing; a BOP camera.json has fx, fy, cx, cy, "
+                               f"width, height") from None
+    elif r.intrinsics is not None:
+        i = r.intrinsics
+        intr = Intrinsics(i.fx, i.fy, i.cx, i.cy, *r.resolution)
+    else:
+        intr = Intrinsics.from_fov(r.hfov_deg, *r.resolution)
+    if resolution is not None and tuple(resolution) != (intr.width, intr.height):
+        intr = intr.scaled(*resolution)
+    return intr
+
+
+def _recipe_file(out: Path, split: str) -> Path:
+    return out / ("recipe.yaml" if split == "train_pbr" else f"recipe_{split}.yaml")
+
+
+def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, library: ObjectLibrary,
+                  target_ids: list[int]) -> None:
+    """Write (or check) the dataset-level files; refuse to mix recipes in one folder."""
+    check_writable_dir(out)
+    rfile = _recipe_file(out, split)
+    body = recipe.model_dump(mode="json")
+    body_cmp = {k: v for k, v in body.items() if k != "scenes"}  # more scenes may be added later
+    if rfile.is_file():
+        old = yaml.safe_load(rfile.read_text()) or {}
+        old.pop("scenes", None)
+        if old != body_cmp:
+            diff = sorted(k for k in set(old) | set(body_cmp) if old.get(k) != body_cmp.get(k))
+            raise DatagenError(f"{rfile}: {out} was rendered from a different recipe (sections differing: "
+                               f"{', '.join(diff)}); use a new --out, or the same recipe and options to resume")
+    write_bytes_atomic(rfile, yaml.safe_dump(body, sort_keys=False).encode())
+    cam = camera_json(intr, recipe.output.depth_scale)
+    cfile = out / "camera.json"
+    if cfile.is_file() and read_json(cfile) != json_roundtrip(cam):
+        raise DatagenError(f"{cfile}: the folder holds another camera ({read_json(cfile)}); use a new --out")
+    write_json_atomic(cfile, cam)
+    write_models(library, target_ids, out / "models")
+
+
+def json_roundtrip(obj):
+    import json
+    return json.loads(dumps_json(obj))
+
+
+class SceneRenderer:
+    """Renders one scene's views (three twins each) into a folder."""
+
+    def __init__(self, recipe: Recipe, library: ObjectLibrary, intr: Intrinsics, threads: int = 0):
+        from .blender import BlenderScene  # bpy only when rendering
+        self.recipe, self.library, self.intr = recipe, library, intr
+        self.bs = BlenderScene(library, intr, threads or recipe.render.threads)
+
+    def render(self, scene_id: int, split: str, seed: int, folder: Path) -> dict:
+        from .blender import MARKER_BASE
+        R = self.recipe
+        t = {"build": 0.0, "physics": 0.0, "camera_sampling": 0.0, "labels": 0.0, "markers": 0.0,
+             "render_rgb": 0.0, "render_rgb_marker": 0.0, "render_rgb_markeraug": 0.0, "write": 0.0}
+        t0 = time.perf_counter()
+        desc = sample_scene(R, self.library, scene_id, split, seed)
+        rngs = scene_rngs(seed, split, scene_id)
+        with quiet_stdout():
+            self.bs.build(desc)
+        t["build"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with quiet_stdout():
+            physics = self.bs.simulate(desc, R.physics)
+        t["physics"] = time.perf_counter() - t0
+        if not physics["settled"]:
+            log.warning("scene %d: objects still moving after physics.max_time_s=%.1f s (speed %.1f mm/s); "
+                        "labels use the final state", scene_id, R.physics.max_time_s,
+                        physics["final_linear_speed_mm_s"])
+        targets = desc.targets
+        if not targets:
+            raise DatagenError(f"scene {scene_id}: every target left the room during physics; "
+                               f"check physics.drop_region_mm and room.size_mm")
+        K = self.intr.K
+        W, H = self.intr.width, self.intr.height
+        models = {o.name: self.library.get(o.obj_id) for o in targets}
+        T_world = {o.name: np.array(o.pose) for o in desc.objects if o.in_room}
+        meshes = {o.name: o.mesh(self.library).trimesh() for o in desc.objects if o.in_room}
+        obstacles_all = {n: Obstacle.from_mesh(meshes[n], T_world[n]) for n in meshes}
+
+        mrng, crng = rngs["markers"], rngs["cameras"]
+        Mcfg = R.markers
+
+        def marker_materials(n):
+            return [{"grey": uniform(mrng, Mcfg.material.grey), "roughness": uniform(mrng, Mcfg.material.roughness),
+                     "specular": uniform(mrng, Mcfg.material.specular)} for _ in range(n)]
+
+        fixed = []
+        if Mcfg.fixed:
+            for o in targets:
+                m = models[o.name]
+                fixed += [{"host": o.name, "center_model": c.tolist(), "radius": m.marker_radius}
+                          for c in m.marker_centers]
+        self.bs.set_markers("marker", fixed, marker_materials(len(fixed)))
+
+        dirs = ["rgb", "rgb_marker", "rgb_markeraug", "depth", "depth_marker", "depth_markeraug", "mask",
+                "mask_visib", "mask_marker", "mask_markeraug", "mask_marker_id", "mask_markeraug_id"]
+        for d in dirs:
+            (folder / d).mkdir(parents=True, exist_ok=True)
+        scene_gt, scene_camera, scene_info, scene_markers, cams = {}, {}, {}, {}, []
+        ext = R.output.rgb_format
+        C = R.cameras
+        for im_id in range(C.views_per_scene):
+            view_seed = desc.cycles_seed + im_id
+            # ---- camera: sample until the looked-at target is visible enough
+            t0 = time.perf_counter()
+            lab_time = 0.0
+            accepted = None
+            for attempt in range(C.max_tries):
+                look = targets[int(crng.integers(len(targets)))]
+                Twc = sample_camera(crng, C, T_world[look.name][:3, 3])
+                Tcw = invert_pose(Twc)
+                pc = Tcw[:3, :3] @ T_world[look.name][:3, 3] + Tcw[:3, 3]
+                if pc[2] <= 0:
+                    continue
+                u, v = (K @ pc)[:2] / pc[2]
+                if not (0 <= u < W and 0 <= v < H):
+                    continue
+                self.bs.set_camera(Twc)
+                self.bs.show_markers(None)
+                with quiet_stdout():
+                    depth, index, dt = self.bs.render_labels(view_seed)
+                lab_time += dt
+                poses_c = {o.name: Tcw @ T_world[o.name] for o in targets}
+                boxes = {}
+                for o in targets:
+                    Tc = poses_c[o.name]
+                    vc = meshes[o.name].vertices @ Tc[:3, :3].T + Tc[:3, 3]
+                    if (vc[:, 2] <= 1.0).all():
+                        continue
+                    boxes[o.name] = [0, 0, W, H] if (vc[:, 2] <= 1.0).any() else \
+                        bbox_projected(K, Tc[:3, :3], Tc[:3, 3], meshes[o.name].vertices)
+                with quiet_stdout():
+                    sil, dt = self.bs.render_silhouettes(group_non_overlapping(boxes), view_seed)
+                lab_time += dt
+                full = sil.get(look.name)
+                visib = index == self.bs.pass_index[look.name]
+                frac = visib.sum() / full.sum() if full is not None and full.sum() > 0 else 0.0
+                if frac >= C.min_visib_fract and visib.sum() > 0:
+                    accepted = (Twc, Tcw, depth, index, sil, poses_c)
+                    break
+            t["labels"] += lab_time
+            t["camera_sampling"] += time.perf_counter() - t0 - lab_time
+            if accepted is None:
+                raise DatagenError(
+                    f"scene {scene_id} view {im_id}: no camera met the constraints in cameras.max_tries="
+                    f"{C.max_tries} tries (cameras.min_visib_fract={C.min_visib_fract}, cameras.distance_mm="
+                    f"{list(C.distance_mm)}, cameras.elevation_deg={list(C.elevation_deg)}); relax them")
+            Twc, Tcw, depth, index, sil, poses_c = accepted
+
+            # ---- random markers for this view
+            t0 = time.perf_counter()
+            aug, placed = [], []
+            for o in targets:
+                want = int(mrng.integers(Mcfg.random_count[0], Mcfg.random_count[1] + 1))
+                others = [ob for n, ob in obstacles_all.items() if n != o.name]
+                cs = sample_markers_on_host(meshes[o.name], T_world[o.name], want, Mcfg.radius_mm, Mcfg.min_gap_mm,
+                                            others, placed, mrng, Mcfg.max_tries)
+                if len(cs) < want:
+                    log.warning("scene %d view %d: placed %d of %d random markers on %s (markers.max_tries=%d)",
+                                scene_id, im_id, len(cs), want, o.name, Mcfg.max_tries)
+                aug += [{"host": o.name, "center_model": c.tolist(), "radius": Mcfg.radius_mm} for c in cs]
+            self.bs.set_markers("markeraug", aug, marker_materials(len(aug)))
+            t["markers"] += time.perf_counter() - t0
+
+            # ---- the three twins: same scene, camera, lights and Cycles seed
+            name = f"{im_id:06d}.{ext}"
+            rc = R.render
+            self.bs.show_markers(None)
+            with quiet_stdout():
+                t["render_rgb"] += self.bs.render_beauty(folder / "rgb" / name, rc, view_seed, R.output.jpg_quality)
+            variant_passes = {}
+            for variant, spec in (("marker", fixed), ("markeraug", aug)):
+                self.bs.show_markers(variant)
+                with quiet_stdout():
+                    t[f"render_rgb_{variant}"] += self.bs.render_beauty(folder / f"rgb_{variant}" / name, rc,
+                                                                        view_seed, R.output.jpg_quality)
+                    d_v, i_v, dt = self.bs.render_labels(view_seed)
+                t["labels"] += dt
+                variant_passes[variant] = (d_v, i_v, spec)
+            self.bs.show_markers(None)
+
+            # ---- labels
+            t0 = time.perf_counter()
+            gts, infos = [], []
+            gt_index = {o.name: k for k, o in enumerate(targets)}
+            for gt_id, o in enumerate(targets):
+                Tc = poses_c[o.name]
+                gts.append({"cam_R_m2c": Tc[:3, :3].ravel().tolist(), "cam_t_m2c": Tc[:3, 3].tolist(),
+                            "obj_id": int(o.obj_id)})
+                full = sil.get(o.name, np.zeros((H, W), bool))
+                vis = index == self.bs.pass_index[o.name]
+                bb = bbox_projected(K, Tc[:3, :3], Tc[:3, 3], meshes[o.name].vertices)
+                infos.append(gt_info(full, vis, depth, bb))
+                write_image_atomic(folder / "mask" / f"{im_id:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255)
+                write_image_atomic(folder / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png",
+                                   vis.astype(np.uint8) * 255)
+            ds = R.output.depth_scale
+            write_image_atomic(folder / "depth" / f"{im_id:06d}.png", depth_to_png(depth, ds))
+            markers_json = {}
+            for variant, (d_v, i_v, spec) in variant_passes.items():
+                write_image_atomic(folder / f"depth_{variant}" / f"{im_id:06d}.png", depth_to_png(d_v, ds))
+                write_image_atomic(folder / f"mask_{variant}" / f"{im_id:06d}.png",
+                                   (i_v >= MARKER_BASE).astype(np.uint8) * 255)
+                # which marker each pixel shows: 0 none, marker_id + 1 (uint16)
+                ids = np.where(i_v >= MARKER_BASE, i_v - MARKER_BASE + 1, 0).astype(np.uint16)
+                write_image_atomic(folder / f"mask_{variant}_id" / f"{im_id:06d}.png", ids)
+                lst = []
+                for mid, m in enumerate(spec):
+                    cm = np.asarray(m["center_model"], float)
+                    Tc = poses_c[m["host"]]
+                    px = int((i_v == MARKER_BASE + mid).sum())
+                    lst.append({"marker_id": mid, "gt_id": gt_index[m["host"]],
+                                "obj_id": int(models[m["host"]].obj_id), "center_model": cm.tolist(),
+                                "center_cam": (Tc[:3, :3] @ cm + Tc[:3, 3]).tolist(), "radius": float(m["radius"]),
+                                "visible": px > 0, "px_count": px})
+                markers_json[variant] = lst
+            scene_gt[str(im_id)] = gts
+            scene_info[str(im_id)] = infos
+            scene_markers[str(im_id)] = markers_json
+            scene_camera[str(im_id)] = {"cam_K": K.ravel().tolist(), "depth_scale": ds,
+                                        "cam_R_w2c": Tcw[:3, :3].ravel().tolist(), "cam_t_w2c": Tcw[:3, 3].tolist()}
+            cams.append(Twc.tolist())
+            t["write"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        write_json_atomic(folder / "scene_gt.json", scene_gt)
+        write_json_atomic(folder / "scene_gt_info.json", scene_info)
+        write_json_atomic(folder / "scene_camera.json", scene_camera)
+        write_json_atomic(folder / "scene_markers.json", scene_markers)
+        world = desc.to_json()
+        world["physics"] = physics
+        world["cameras_world"] = cams
+        write_json_atomic(folder / "scene_world.json", world)
+        t["write"] += time.perf_counter() - t0
+        t["views"] = C.views_per_scene
+        write_json_atomic(folder / "scene_timings.json", t)
+        return t
+
+
+def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "train_pbr", scenes: int | None = None,
+                   views: int | None = None, seed: int | None = None, resolution: tuple[int, int] | None = None,
+                   samples: int | None = None, threads: int = 0, progress: bool = True,
+                   sheet: bool = True) -> dict:
+    """Render (or resume) a dataset; returns a summary with per-stage seconds per view."""
+    if split not in SPLITS:
+        raise DatagenError(f"unknown split '{split}'; choose from {list(SPLITS)}")
+    overrides = {}
+    if scenes is not None:
+        overrides["scenes"] = scenes
+    if views is not None:
+        overrides["cameras.views_per_scene"] = views
+    if seed is not None:
+        overrides["render.seed"] = seed
+    if samples is not None:
+        overrides["render.samples"] = samples
+    recipe = load_recipe(recipe_path, overrides)
+    intr = resolve_intrinsics(recipe, resolution)
+    if resolution is not None:
+        recipe = recipe.model_copy(update={"render": recipe.render.model_copy(update={"resolution": tuple(resolution)})})
+    library = ObjectLibrary(recipe.objects.models_dir)
+    target_ids = [library.resolve(t.object) for t in recipe.objects.targets]
+    for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
+        library.get(oid).mesh  # fail early on a missing or broken model file
+    out = Path(out)
+    _prepare_root(out, recipe, split, intr, library, target_ids)
+    split_dir = out / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    for stale in split_dir.glob(".tmp_*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    todo = [s for s in range(recipe.scenes) if not (split_dir / f"{s:06d}").is_dir()]
+    renderer = SceneRenderer(recipe, library, intr, threads) if todo else None
+    from tqdm import tqdm
+    bar = tqdm(total=recipe.scenes, initial=recipe.scenes - len(todo), desc=f"render {split}", unit="scene",
+               disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    timings = []
+    try:
+        for s in todo:
+            tmp = split_dir / f".tmp_{s:06d}_{os.getpid()}"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            try:
+                timings.append(renderer.render(s, split, recipe.render.seed, tmp))
+                os.rename(tmp, split_dir / f"{s:06d}")
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            bar.update(1)
+    finally:
+        bar.close()
+        if renderer is not None:
+            renderer.bs.close()
+    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo)}
+    if timings:
+        n_views = sum(t["views"] for t in timings)
+        keys = [k for k in timings[0] if k != "views"]
+        summary["seconds_per_view"] = {k: sum(t[k] for t in timings) / n_views for k in keys}
+        summary["seconds_per_view"]["total"] = sum(summary["seconds_per_view"].values())
+    if sheet:
+        p = contact_sheet(split_dir, out / f"contact_sheet_{split}.png")
+        summary["contact_sheet"] = str(p) if p else None
+    return summary

@@ -1,0 +1,188 @@
+"""Scene descriptions: plain records sampled with numpy from a recipe, realised by datagen.render.
+
+Keeping the description apart from Blender means every random choice is made here, seeded and
+testable without bpy, and a scene can be written out (scene_world.json) and rebuilt exactly.
+Units: millimetres, world frame z up with the floor at z = 0.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .geometry import look_at_cv, make_pose
+from .objects import ObjectLibrary
+from .procedural import primitive_mesh
+from .recipe import Recipe
+
+SPLITS = {"train_pbr": 0, "test": 1, "val": 2}
+PATTERNS = ("noise", "voronoi", "wave", "checker", "brick", "magic")
+SUBSYSTEMS = ("objects", "physics", "materials", "lights", "cameras", "markers", "cycles")
+
+
+def scene_rngs(seed: int, split: str, scene_id: int) -> dict[str, np.random.Generator]:
+    """Independent generators per subsystem, from (recipe seed, split, scene id) alone.
+
+    Any worker count or order therefore renders the same scene from the same recipe.
+    """
+    root = np.random.SeedSequence(entropy=seed, spawn_key=(SPLITS[split], scene_id))
+    return {name: np.random.default_rng(s) for name, s in zip(SUBSYSTEMS, root.spawn(len(SUBSYSTEMS)))}
+
+
+def uniform(rng: np.random.Generator, r) -> float:
+    return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
+
+
+@dataclass
+class Material:
+    kind: str                       # "pattern", "image", "flat", "texture", "vertex_color"
+    color_a: tuple = (0.5, 0.5, 0.5)
+    color_b: tuple = (0.5, 0.5, 0.5)
+    pattern: str = "noise"
+    scale: float = 5.0
+    roughness: float = 0.5
+    specular: float = 0.5
+    image: str | None = None
+
+
+@dataclass
+class ObjectInstance:
+    name: str
+    role: str                       # "target" | "distractor"
+    obj_id: int | None              # library object, or None for a primitive
+    primitive: dict | None          # {"kind": ..., "dims": [x, y, z]} for primitives
+    material: Material
+    drop_pose: list                 # 4x4 world pose (mm) before physics
+    friction: float
+    linear_damping: float
+    angular_damping: float
+    pose: list | None = None        # 4x4 world pose (mm) after physics
+    in_room: bool = True
+
+    def mesh(self, library: ObjectLibrary):
+        if self.obj_id is not None:
+            return library.get(self.obj_id).mesh
+        return primitive_mesh(self.primitive["kind"], self.primitive["dims"])
+
+
+@dataclass
+class SceneDesc:
+    scene_id: int
+    split: str
+    room_size: tuple
+    floor: Material
+    walls: Material
+    ceiling_strength: float
+    ceiling_color: tuple
+    point_strength: float
+    point_color: tuple
+    point_location: tuple
+    point_radius: float
+    objects: list[ObjectInstance] = field(default_factory=list)
+    cycles_seed: int = 0
+
+    @property
+    def targets(self) -> list[ObjectInstance]:
+        return [o for o in self.objects if o.role == "target" and o.in_room]
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _surface_material(rng, cfg) -> Material:
+    images = []
+    if cfg.texture_dir is not None:
+        images = sorted(p for p in Path(cfg.texture_dir).iterdir()
+                        if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff"))
+    use_image = bool(images) and rng.random() < cfg.texture_prob
+    m = Material(kind="image" if use_image else "pattern",
+                 color_a=tuple(rng.uniform(0.05, 0.9, 3).round(4)),
+                 color_b=tuple(rng.uniform(0.05, 0.9, 3).round(4)),
+                 pattern=str(rng.choice(PATTERNS)),
+                 scale=uniform(rng, cfg.pattern_scale),
+                 roughness=uniform(rng, cfg.roughness))
+    if use_image:
+        m.image = str(images[int(rng.integers(len(images)))])
+    return m
+
+
+def _random_rotation(rng) -> np.ndarray:
+    return Rotation.random(random_state=rng).as_matrix()
+
+
+def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: str = "train_pbr",
+                 seed: int | None = None) -> SceneDesc:
+    """Everything random about a scene except camera views and random markers."""
+    rngs = scene_rngs(recipe.render.seed if seed is None else seed, split, scene_id)
+    ro, rm, rl, rp = rngs["objects"], rngs["materials"], rngs["lights"], rngs["physics"]
+    L = recipe.lights
+    desc = SceneDesc(
+        scene_id=scene_id, split=split, room_size=tuple(recipe.room.size_mm),
+        floor=_surface_material(rm, recipe.room), walls=_surface_material(rm, recipe.room),
+        ceiling_strength=uniform(rl, L.ceiling_strength),
+        ceiling_color=tuple(uniform(rl, r) for r in L.ceiling_color),
+        point_strength=uniform(rl, L.point_strength_w),
+        point_color=tuple(uniform(rl, r) for r in L.point_color),
+        point_location=(0.0, 0.0, 0.0), point_radius=float(rl.uniform(5, 100)),
+        cycles_seed=int(rngs["cycles"].integers(0, 2**31 - 1)),
+    )
+    ang, rad = rl.uniform(0, 2 * np.pi), uniform(rl, L.point_radius_mm)
+    desc.point_location = (float(rad * np.cos(ang)), float(rad * np.sin(ang)), uniform(rl, L.point_height_mm))
+
+    entries: list[tuple[str, int | None, dict | None, Material]] = []
+    for spec in recipe.objects.targets:
+        oid = library.resolve(spec.object)
+        for _ in range(spec.count):
+            entries.append(("target", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))))
+    D = recipe.objects.distractors
+    n_dis = int(ro.integers(D.count[0], D.count[1] + 1))
+    lib_ids = [library.resolve(x) for x in D.library]
+    for _ in range(n_dis):
+        if lib_ids and (not D.primitives or ro.random() < 0.5):
+            oid = lib_ids[int(ro.integers(len(lib_ids)))]
+            entries.append(("distractor", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))))
+        elif D.primitives:
+            kind = str(ro.choice(D.primitives))
+            dims = [uniform(ro, D.size_mm) for _ in range(3)]
+            mat = Material(kind="pattern" if rm.random() < 0.5 else "flat",
+                           color_a=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
+                           color_b=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
+                           pattern=str(rm.choice(PATTERNS)), scale=float(rm.uniform(5, 40)),
+                           roughness=float(rm.uniform(0.1, 0.9)))
+            entries.append(("distractor", None, {"kind": kind, "dims": [round(d, 3) for d in dims]}, mat))
+
+    # drop poses: random orientation, bounding spheres kept apart so nothing starts interpenetrating
+    P = recipe.physics
+    placed: list[tuple[np.ndarray, float]] = []
+    counts = {"target": 0, "distractor": 0}
+    for role, oid, prim, mat in entries:
+        mesh = library.get(oid).mesh if oid is not None else primitive_mesh(prim["kind"], prim["dims"])
+        radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
+        z_lo, z_hi = P.drop_height_mm
+        for attempt in range(1000):
+            lift = 50.0 * (attempt // 50)  # stack higher when the column is crowded
+            c = np.array([ro.uniform(-0.5, 0.5) * P.drop_region_mm[0], ro.uniform(-0.5, 0.5) * P.drop_region_mm[1],
+                          uniform(ro, (z_lo + radius, z_hi + radius + lift))])
+            if all(np.linalg.norm(c - c2) > radius + r2 + 5.0 for c2, r2 in placed):
+                break
+        placed.append((c, radius))
+        name = f"{role}_{counts[role]:02d}"
+        counts[role] += 1
+        desc.objects.append(ObjectInstance(
+            name=name, role=role, obj_id=oid, primitive=prim, material=mat,
+            drop_pose=make_pose(_random_rotation(ro), c).tolist(),
+            friction=uniform(rp, P.friction), linear_damping=uniform(rp, P.linear_damping),
+            angular_damping=uniform(rp, P.angular_damping)))
+    return desc
+
+
+def sample_camera(rng: np.random.Generator, cfg, look_at: np.ndarray) -> np.ndarray:
+    """World pose (OpenCV convention, mm) of a camera on a sphere around `look_at`."""
+    target = np.asarray(look_at, float) + rng.normal(0.0, cfg.lookat_jitter_mm / np.sqrt(3), 3)
+    dist = uniform(rng, cfg.distance_mm)
+    elev = np.radians(uniform(rng, cfg.elevation_deg))
+    azim = rng.uniform(0, 2 * np.pi)
+    eye = target + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    return look_at_cv(eye, target, inplane_deg=uniform(rng, cfg.inplane_deg))

@@ -1,0 +1,37 @@
+"""Shared fixtures: tiny datasets rendered once per session with the real Blender renderer."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ROOT / "blender_scenes" / "tiny.yaml"
+# 160x120 keeps instances above 500 px so the alignment tests mean something, and stays fast.
+TINY_ARGS = ["--resolution", "160x120", "--no-progress"]
+
+
+def datagen(*args, check=True, **kw) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.run([sys.executable, "-m", "datagen.cli", *map(str, args)], capture_output=True, text=True,
+                       env=env, cwd=ROOT, **kw)
+    if check and p.returncode != 0:
+        raise AssertionError(f"datagen {' '.join(map(str, args))} failed ({p.returncode}):\n{p.stderr[-4000:]}")
+    return p
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tiny") / "ds"
+    datagen("render", TINY, "--out", out, *TINY_ARGS)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset_again(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tiny_again") / "ds"
+    datagen("render", TINY, "--out", out, *TINY_ARGS)
+    return out

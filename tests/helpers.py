@@ -1,0 +1,51 @@
+"""Independent checks used by the tests: a pixel-centre rasteriser and BOP readers."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+LABEL_FILES = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_markers.json")
+
+
+def rasterize(K, R, t, vertices, faces, shape) -> np.ndarray:
+    """Silhouette of a posed mesh: pixels whose centre (integer coordinates) falls in a triangle."""
+    H, W = shape
+    pc = vertices @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
+    uv = (pc @ np.asarray(K).T)
+    uv = uv[:, :2] / uv[:, 2:3]
+    mask = np.zeros((H, W), bool)
+    for tri in uv[faces]:
+        x0, y0 = np.floor(tri.min(0)).astype(int)
+        x1, y1 = np.ceil(tri.max(0)).astype(int)
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
+        if x0 > x1 or y0 > y1:
+            continue
+        xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
+        p = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+        a, b, c = tri
+        d = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        if abs(d) < 1e-12:
+            continue
+        w1 = ((b[0] - p[:, 0]) * (c[1] - p[:, 1]) - (b[1] - p[:, 1]) * (c[0] - p[:, 0])) / d
+        w2 = ((c[0] - p[:, 0]) * (a[1] - p[:, 1]) - (c[1] - p[:, 1]) * (a[0] - p[:, 0])) / d
+        w3 = 1 - w1 - w2
+        inside = (w1 >= 0) & (w2 >= 0) & (w3 >= 0)
+        mask[p[inside, 1].astype(int), p[inside, 0].astype(int)] = True
+    return mask
+
+
+def read_mask(path: Path) -> np.ndarray:
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert m is not None, path
+    return m > 0
+
+
+def scenes(ds: Path, split: str = "train_pbr") -> list[Path]:
+    return sorted(p for p in (ds / split).iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def labels(ds: Path, split: str = "train_pbr") -> dict:
+    return {f"{sd.name}/{f}": json.loads((sd / f).read_text()) for sd in scenes(ds, split) for f in LABEL_FILES}

@@ -1,0 +1,83 @@
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from datagen.objects import DEFAULT_LIBRARY, ObjectLibrary, build_shipped_library, models_info_entry
+from datagen.ply import MeshData, read_ply, write_ply
+from datagen.procedural import uv_box
+
+from conftest import ROOT, datagen
+
+
+def _digest(folder: Path) -> dict:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def test_datagen_objects_rebuilds_the_shipped_files_bit_identically(tmp_path):
+    datagen("objects", "--out", tmp_path)
+    assert _digest(tmp_path / "models") == _digest(DEFAULT_LIBRARY)
+
+
+def test_models_info_matches_meshes_and_symmetries():
+    lib = ObjectLibrary()
+    names = {n: lib.get(n) for n in ("teabox", "can", "sugarbox", "puddingbox", "mug", "woodblock")}
+    for m in names.values():
+        v = m.mesh.vertices
+        lo, hi = v.min(0), v.max(0)
+        assert np.allclose((lo + hi) / 2, 0, atol=1e-6), "origin at the bounding-box centre"
+        assert m.info["size_x"] == pytest.approx(hi[0] - lo[0])
+        assert m.info["min_z"] == pytest.approx(lo[2])
+        d = np.linalg.norm(v[:, None] - v[None], axis=-1).max()
+        assert m.info["diameter"] == pytest.approx(d, rel=1e-6)
+    assert names["teabox"].info["size_x"] == pytest.approx(142)
+    assert not names["teabox"].symmetric and not names["mug"].symmetric
+    assert names["can"].info["symmetries_continuous"][0]["axis"] == [0, 0, 1]
+    assert len(names["woodblock"].info["symmetries_discrete"]) == 7  # square prism: D4 minus identity
+    for s in names["woodblock"].info["symmetries_discrete"]:
+        T = np.array(s).reshape(4, 4)
+        assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
+
+
+def test_fixed_marker_layouts_are_rigid_body_like():
+    lib = ObjectLibrary()
+    for name in ("teabox", "can", "sugarbox", "puddingbox", "mug", "woodblock"):
+        m = lib.get(name)
+        c = m.marker_centers
+        assert 3 <= len(c) <= 5
+        _, d, _ = trimesh.proximity.closest_point(m.trimesh, c)
+        assert np.allclose(d, m.marker_radius, atol=1e-3), "on the surface, touching it"
+        pair = [np.linalg.norm(a - b) for i, a in enumerate(c) for b in c[i + 1:]]
+        assert min(pair) >= 2 * m.marker_radius + 10
+        pair = sorted(pair)
+        assert min(np.diff(pair)) >= 4.0, "pairwise distances distinct: the layout is asymmetric"
+
+
+def test_ply_header_uses_bop_type_names_and_round_trips(tmp_path):
+    mesh = uv_box((10, 20, 30))
+    write_ply(tmp_path / "obj_000001.ply", mesh, "obj_000001.png")
+    header = (tmp_path / "obj_000001.ply").read_bytes().split(b"end_header")[0].decode()
+    assert "float32" not in header and "property float x" in header and "property float texture_u" in header
+    assert "property list uchar int vertex_indices" in header
+    (tmp_path / "obj_000001.png").write_bytes((DEFAULT_LIBRARY / "obj_000001.png").read_bytes())
+    back = read_ply(tmp_path / "obj_000001.ply")
+    assert np.allclose(back.vertices, mesh.vertices) and np.array_equal(back.faces, mesh.faces)
+    assert np.allclose(back.uv, mesh.uv) and back.texture.name == "obj_000001.png"
+
+
+def test_user_bop_models_folder_loads_with_texture_and_generated_markers(tmp_path):
+    """A YCB-V-style folder: textured PLY, models_info.json, no names.json or markers.json."""
+    mesh = uv_box((60, 40, 30))
+    write_ply(tmp_path / "obj_000007.ply", mesh, "obj_000007.png")
+    (tmp_path / "obj_000007.png").write_bytes((DEFAULT_LIBRARY / "obj_000004.png").read_bytes())
+    (tmp_path / "models_info.json").write_text(json.dumps({"7": models_info_entry(mesh, None)}))
+    lib = ObjectLibrary(tmp_path)
+    m = lib.get("obj_000007")
+    assert m.obj_id == 7 and lib.resolve(7) == 7
+    assert m.mesh.texture == tmp_path / "obj_000007.png"
+    assert len(m.marker_centers) == 4
+    with pytest.raises(Exception, match="unknown object 'teabox'"):
+        lib.resolve("teabox")

@@ -1,0 +1,117 @@
+"""Resuming, seeding and bad input for `datagen render` (real Blender runs)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import ROOT, TINY, TINY_ARGS, datagen
+from helpers import labels, scenes
+
+pytestmark = pytest.mark.slow
+
+
+def test_different_seed_gives_different_labels(tiny_dataset, tmp_path):
+    out = tmp_path / "seed8"
+    datagen("render", TINY, "--out", out, *TINY_ARGS, "--seed", "8", "--scenes", "1")
+    a = labels(tiny_dataset)["000000/scene_gt.json"]
+    b = labels(out)["000000/scene_gt.json"]
+    assert a != b
+
+
+def test_sigkill_mid_scene_then_resume_equals_uninterrupted(tiny_dataset, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "datagen.cli", "render", str(TINY), "--out", str(out), *TINY_ARGS]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 300
+    killed_mid_scene = False
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            tmp = list((out / "train_pbr").glob(".tmp_000001_*/rgb/000000.png")) if (out / "train_pbr").exists() else []
+            if tmp:
+                os.killpg(proc.pid, signal.SIGKILL)
+                killed_mid_scene = True
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert killed_mid_scene, "the run finished before it could be killed mid-scene"
+    # the half scene does not look done
+    assert not (out / "train_pbr" / "000001").exists()
+    assert (out / "train_pbr" / "000000").is_dir()
+    datagen("render", TINY, "--out", out, *TINY_ARGS)
+    assert not list((out / "train_pbr").glob(".tmp_*"))
+    assert labels(out) == labels(tiny_dataset)
+
+
+def _recipe_variant(tmp_path: Path, edit) -> Path:
+    data = yaml.safe_load(TINY.read_text())
+    edit(data)
+    p = tmp_path / "recipe.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def _assert_fails(p: subprocess.CompletedProcess, *needles, out: Path | None = None):
+    assert p.returncode != 0
+    for n in needles:
+        assert n in p.stderr, f"{n!r} not in: {p.stderr}"
+    assert "Traceback" not in p.stderr
+    if out is not None and (out / "train_pbr").exists():
+        assert not [d for d in (out / "train_pbr").iterdir() if d.name.isdigit()], "a scene was marked complete"
+
+
+def test_unknown_recipe_field(tmp_path):
+    r = _recipe_variant(tmp_path, lambda d: d["cameras"].update({"distnce_mm": [1, 2]}))
+    _assert_fails(datagen("render", r, "--out", tmp_path / "o", check=False), str(r), "cameras.distnce_mm",
+                  "unknown field", out=tmp_path / "o")
+
+
+def test_negative_marker_radius(tmp_path):
+    r = _recipe_variant(tmp_path, lambda d: d.setdefault("markers", {}).update({"radius_mm": -3}))
+    _assert_fails(datagen("render", r, "--out", tmp_path / "o", check=False), str(r), "markers.radius_mm", "-3",
+                  out=tmp_path / "o")
+
+
+def test_missing_object_file(tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    src = ROOT / "objects" / "models"
+    for f in ("models_info.json", "names.json", "markers.json", "obj_000002.ply"):
+        (models / f).write_bytes((src / f).read_bytes())
+    r = _recipe_variant(tmp_path, lambda d: d["objects"].update({"models_dir": str(models)}))
+    _assert_fails(datagen("render", r, "--out", tmp_path / "o", check=False), "obj_000001.ply", "not found",
+                  out=tmp_path / "o")
+
+
+def test_camera_constraints_never_met(tmp_path):
+    def edit(d):
+        d["cameras"].update({"elevation_deg": [-80, -70], "max_tries": 3})  # always under the floor
+        d["scenes"] = 1
+    r = _recipe_variant(tmp_path, edit)
+    out = tmp_path / "o"
+    p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
+    _assert_fails(p, "cameras.max_tries=3", "cameras.elevation_deg=[-80.0, -70.0]", out=out)
+    assert not list((out / "train_pbr").glob(".tmp_*"))
+
+
+def test_unwritable_output_directory(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    _assert_fails(datagen("render", TINY, "--out", blocker / "ds", check=False), str(blocker / "ds"),
+                  "not writable")
+
+
+def test_rendering_into_a_folder_of_another_recipe_is_refused(tiny_dataset, tmp_path):
+    r = _recipe_variant(tmp_path, lambda d: d["render"].update({"samples": 5}))
+    p = datagen("render", r, "--out", tiny_dataset, *TINY_ARGS, check=False)
+    _assert_fails(p, "recipe.yaml", "different recipe", "render")
