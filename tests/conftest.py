@@ -35,3 +35,12 @@ def tiny_dataset_again(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny_again") / "ds"
     datagen("render", TINY, "--out", out, *TINY_ARGS)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset_320(tmp_path_factory) -> Path:
+    """320x240: markers cover 20-50 px, enough to measure masks marker by marker."""
+    out = tmp_path_factory.mktemp("tiny320") / "ds"
+    datagen("render", TINY, "--out", out, "--resolution", "320x240", "--no-progress")
+    datagen("masks", out, "--no-progress")
+    return out

@@ -1,0 +1,60 @@
+"""Reading BOP datasets (ours or a user's) with errors that name the file and the fix."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import DatagenError
+from ..fileio import read_json
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
+
+
+def list_scenes(split_dir: Path) -> list[Path]:
+    split_dir = Path(split_dir)
+    if not split_dir.is_dir():
+        raise DatagenError(f"{split_dir}: split folder not found")
+    return sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def find_image(scene_dir: Path, folder: str, im_id: int) -> Path | None:
+    for ext in IMAGE_EXTS:
+        p = scene_dir / folder / f"{im_id:06d}{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+def read_depth_mm(path: Path, depth_scale: float) -> np.ndarray:
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        raise DatagenError(f"{path}: missing or unreadable depth image")
+    if d.ndim != 2 or d.dtype not in (np.uint16, np.uint8, np.float32):
+        raise DatagenError(f"{path}: depth must be a single-channel uint16 PNG (got {d.dtype}, shape {d.shape})")
+    return d.astype(np.float64) * depth_scale
+
+
+def camera_K(scene_camera: dict, im_key: str, file: Path) -> tuple[np.ndarray, float]:
+    try:
+        cam = scene_camera[im_key]
+        K = np.array(cam["cam_K"], float).reshape(3, 3)
+    except KeyError as e:
+        raise DatagenError(f"{file}: image {im_key}: field {e} missing (cam_K is required)") from None
+    dist = cam.get("cam_dist") or cam.get("dist")
+    if dist is not None and np.any(np.abs(np.asarray(dist, float)) > 0):
+        raise DatagenError(f"{file}: image {im_key} has lens distortion {list(dist)}; datagen assumes undistorted "
+                           f"pinhole images: undistort images and depth first (cv2.undistort with the same "
+                           f"coefficients, or pycolmap) and remove the distortion field")
+    return K, float(cam.get("depth_scale", 1.0))
+
+
+def check_dataset_camera(root: Path) -> None:
+    cfile = Path(root) / "camera.json"
+    if cfile.is_file():
+        cam = read_json(cfile)
+        dist = cam.get("dist") or cam.get("cam_dist")
+        if dist is not None and np.any(np.abs(np.asarray(dist, float)) > 0):
+            raise DatagenError(f"{cfile}: lens distortion {list(dist)} is not supported; undistort images and depth "
+                               f"first (cv2.undistort or pycolmap) and remove the distortion field")

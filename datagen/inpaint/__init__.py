@@ -1,0 +1,1 @@
+"""Marker removal: pluggable inpainting backends and the two-pass driver."""

@@ -1,0 +1,130 @@
+"""Inpainting backends behind one interface: `backend(image_rgb_uint8, hole_bool) -> image`.
+
+Diffusion backends (Telea, Navier-Stokes, biharmonic) and the patch-based FSR work on crops
+around each hole (with context), which is where nearly all their cost would otherwise go. LaMa
+runs a user-supplied TorchScript file (big-lama exported with the usual interface: RGB in [0, 1],
+a binary mask, input padded to a multiple of 8, output RGB in [0, 1]); no weights are shipped or
+downloaded.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from ..errors import DatagenError
+
+Backend = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _crops(hole: np.ndarray, margin: int):
+    """Boxes (y0, y1, x0, x1) around connected parts of the hole, merged when they overlap."""
+    n, _, st, _ = cv2.connectedComponentsWithStats(hole.astype(np.uint8), connectivity=8)
+    H, W = hole.shape
+    boxes = []
+    for i in range(1, n):
+        x, y, w, h = st[i, :4]
+        boxes.append([max(0, y - margin), min(H, y + h + margin), max(0, x - margin), min(W, x + w + margin)])
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                if a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]:
+                    boxes[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
+                    boxes.pop(j)
+                    merged = True
+                    break
+            if merged:
+                break
+    return boxes
+
+
+def per_crop(fn: Callable[[np.ndarray, np.ndarray], np.ndarray], margin: int = 24) -> Backend:
+    def run(img: np.ndarray, hole: np.ndarray) -> np.ndarray:
+        out = img.copy()
+        for y0, y1, x0, x1 in _crops(hole, margin):
+            h = hole[y0:y1, x0:x1]
+            res = fn(img[y0:y1, x0:x1], h)
+            out[y0:y1, x0:x1][h] = res[h]
+        return out
+    return run
+
+
+def _opencv(flag):
+    def fn(img, hole):
+        return cv2.inpaint(np.ascontiguousarray(img), hole.astype(np.uint8), 3, flag)
+    return fn
+
+
+def _biharmonic(img, hole):
+    from skimage.restoration import inpaint_biharmonic
+    res = inpaint_biharmonic(img.astype(np.float64) / 255.0, hole, channel_axis=-1)
+    return np.clip(np.rint(res * 255.0), 0, 255).astype(np.uint8)
+
+
+def _fsr(quality):
+    def fn(img, hole):
+        if not hasattr(cv2, "xphoto"):
+            raise DatagenError("the 'fsr' backend needs opencv-contrib-python-headless (cv2.xphoto)")
+        dst = np.zeros_like(img)
+        valid = (~hole).astype(np.uint8) * 255  # xphoto: non-zero = known pixels
+        bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+        cv2.xphoto.inpaint(bgr, valid, dst, quality)
+        return cv2.cvtColor(dst, cv2.COLOR_BGR2RGB)
+    return fn
+
+
+class LamaBackend:
+    """big-lama as TorchScript: model(image [1,3,H,W] in [0,1], mask [1,1,H,W] in {0,1}) -> [1,3,H,W]."""
+
+    def __init__(self, weights: str | Path | None, device: str = "auto", context: int = 128):
+        if not weights:
+            raise DatagenError("the 'lama' backend needs --lama-weights PATH (a TorchScript big-lama file; "
+                               "weights are never downloaded)")
+        weights = Path(weights)
+        if not weights.is_file():
+            raise DatagenError(f"{weights}: LaMa weights file not found")
+        import torch
+        self.torch = torch
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = device
+        try:
+            self.model = torch.jit.load(str(weights), map_location=device).eval()
+        except Exception as e:  # torch raises RuntimeError or ValueError for bad archives
+            raise DatagenError(f"{weights}: not a TorchScript model ({type(e).__name__}: {e})") from None
+        self.context = context
+
+    def _run(self, img: np.ndarray, hole: np.ndarray) -> np.ndarray:
+        torch = self.torch
+        H, W = hole.shape
+        ph, pw = (-H) % 8, (-W) % 8
+        x = np.pad(img.astype(np.float32) / 255.0, ((0, ph), (0, pw), (0, 0)), mode="symmetric")
+        m = np.pad(hole.astype(np.float32), ((0, ph), (0, pw)), mode="symmetric")
+        with torch.inference_mode():
+            xt = torch.from_numpy(x).permute(2, 0, 1)[None].to(self.device)
+            mt = torch.from_numpy(m)[None, None].to(self.device)
+            y = self.model(xt, mt)[0].permute(1, 2, 0).float().cpu().numpy()
+        return np.clip(np.rint(y[:H, :W] * 255.0), 0, 255).astype(np.uint8)
+
+    def __call__(self, img: np.ndarray, hole: np.ndarray) -> np.ndarray:
+        return per_crop(self._run, margin=self.context)(img, hole)
+
+
+BACKENDS = {
+    "telea": lambda **kw: per_crop(_opencv(cv2.INPAINT_TELEA)),
+    "ns": lambda **kw: per_crop(_opencv(cv2.INPAINT_NS)),
+    "biharmonic": lambda **kw: per_crop(_biharmonic, margin=12),
+    "fsr": lambda **kw: per_crop(_fsr(cv2.xphoto.INPAINT_FSR_FAST if hasattr(cv2, "xphoto") else 0), margin=32),
+    "lama": lambda **kw: LamaBackend(kw.get("lama_weights"), kw.get("device", "auto")),
+}
+
+
+def get_backend(name: str, **kw) -> Backend:
+    if name not in BACKENDS:
+        raise DatagenError(f"unknown inpainting backend '{name}'; choose from {sorted(BACKENDS)}")
+    return BACKENDS[name](**kw)

@@ -1,0 +1,202 @@
+"""`datagen masks`: M0 / M4 / M8 marker masks for every image of a BOP split.
+
+Everything is checked before anything is written (sizes, depth, marker positions); each scene's
+mask folders are written to temporary folders and renamed into place, and `masks.json` at the
+dataset root records the settings last.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .bop.reader import camera_K, check_dataset_camera, find_image, list_scenes, read_depth_mm
+from .errors import DatagenError
+from .fileio import read_json, write_image_atomic, write_json_atomic
+from .markerfile import load_marker_file
+from .masking import ELEMENTS, dilate, project_markers
+
+
+@dataclass
+class ImageJob:
+    scene_dir: Path
+    im_id: int
+    K: np.ndarray
+    depth_scale: float
+    depth_path: Path
+    image_path: Path
+    centers: np.ndarray   # (M, 3) camera frame, mm
+    radii: np.ndarray     # (M,)
+
+
+def mask_folders(variant: str, dilations: list[int]) -> list[str]:
+    return [f"mask_{variant}_proj"] + [f"mask_{variant}_d{n}" for n in dilations]
+
+
+def image_folder(scene_dir: Path, variant: str) -> str:
+    """The images that carry the markers: our twin folder, or plain rgb/ for a user's capture."""
+    return f"rgb_{variant}" if (scene_dir / f"rgb_{variant}").is_dir() else "rgb"
+
+
+def depth_folder(scene_dir: Path, variant: str) -> str:
+    return f"depth_{variant}" if (scene_dir / f"depth_{variant}").is_dir() else "depth"
+
+
+def plan_masks(dataset: Path, split: str, variant: str, markers_file: Path | None) -> list[ImageJob]:
+    """Read and check every input; raise a DatagenError naming the file before anything is written."""
+    dataset = Path(dataset)
+    check_dataset_camera(dataset)
+    mf = load_marker_file(markers_file) if markers_file else None
+    scenes = list_scenes(dataset / split)
+    if not scenes:
+        raise DatagenError(f"{dataset / split}: no scene folders")
+    jobs: list[ImageJob] = []
+    seen_images, seen_objects, seen_scenes = set(), set(), set()
+    for sd in scenes:
+        gt_file, cam_file = sd / "scene_gt.json", sd / "scene_camera.json"
+        gt, cams = read_json(gt_file), read_json(cam_file)
+        smarkers = None
+        if mf is None:
+            mfile = sd / "scene_markers.json"
+            if not mfile.is_file():
+                raise DatagenError(f"{mfile}: not found; datasets not rendered by datagen need --markers FILE "
+                                   f"(see README, 'Marker masks')")
+            smarkers = read_json(mfile)
+        for im_key in sorted(gt, key=int):
+            im_id = int(im_key)
+            K, depth_scale = camera_K(cams, im_key, cam_file)
+            img = find_image(sd, image_folder(sd, variant), im_id)
+            if img is None:
+                raise DatagenError(f"{sd / image_folder(sd, variant)}: image {im_id:06d} missing")
+            dpath = find_image(sd, depth_folder(sd, variant), im_id)
+            if dpath is None:
+                raise DatagenError(f"{sd / depth_folder(sd, variant)}: depth {im_id:06d} missing; the depth "
+                                   f"image is needed to test marker visibility")
+            if mf is None:
+                try:
+                    lst = smarkers[im_key][variant]
+                except KeyError:
+                    raise DatagenError(f"{sd / 'scene_markers.json'}: image {im_key} has no '{variant}' markers")
+                centers = np.array([m["center_cam"] for m in lst], float).reshape(-1, 3)
+                radii = np.array([m["radius"] for m in lst], float)
+            else:
+                centers, radii = _file_markers(mf, markers_file, sd, im_key, gt[im_key], cams[im_key], cam_file,
+                                               seen_objects, seen_scenes, seen_images)
+            if not np.all(np.isfinite(centers)):
+                raise DatagenError(f"{sd}: image {im_key}: marker positions are not finite")
+            jobs.append(ImageJob(sd, im_id, K, depth_scale, dpath, img, centers, radii))
+    if mf is not None:
+        scene_names = {str(int(sd.name)) for sd in scenes}
+        all_images = {f"{int(j.scene_dir.name)}/{j.im_id}" for j in jobs}
+        for key in mf.images:
+            s, _, i = key.partition("/")
+            if not (s.isdigit() and i.isdigit()) or f"{int(s)}/{int(i)}" not in all_images:
+                raise DatagenError(f"{markers_file}: images entry '{key}' names no image of {dataset / split} "
+                                   f"(keys are '<scene_id>/<im_id>')")
+        for key in mf.scenes:
+            if not key.isdigit() or str(int(key)) not in scene_names:
+                raise DatagenError(f"{markers_file}: scenes entry '{key}' names no scene of {dataset / split}")
+        for key in mf.objects:
+            if key not in seen_objects:
+                raise DatagenError(f"{markers_file}: objects entry '{key}' is no obj_id in any scene_gt.json of "
+                                   f"{dataset / split}")
+    return jobs
+
+
+def _file_markers(mf, mfile, sd, im_key, gts, cam, cam_file, seen_objects, seen_scenes, seen_images):
+    scene_key = str(int(sd.name))
+    if mf.frame == "object":
+        centers = []
+        for g in gts:
+            oid = str(g["obj_id"])
+            seen_objects.add(oid)
+            pts = mf.objects.get(oid)
+            if pts:
+                R = np.array(g["cam_R_m2c"], float).reshape(3, 3)
+                t = np.array(g["cam_t_m2c"], float)
+                centers += list(np.asarray(pts, float) @ R.T + t)
+        centers = np.array(centers, float).reshape(-1, 3)
+    else:
+        pts = mf.images.get(f"{scene_key}/{int(im_key)}", mf.scenes.get(scene_key, []))
+        try:
+            R = np.array(cam["cam_R_w2c"], float).reshape(3, 3)
+            t = np.array(cam["cam_t_w2c"], float)
+        except KeyError as e:
+            raise DatagenError(f"{cam_file}: image {im_key}: {e} missing; world-frame markers need cam_R_w2c and "
+                               f"cam_t_w2c") from None
+        centers = np.asarray(pts, float).reshape(-1, 3) @ R.T + t
+    return centers, np.full(len(centers), mf.radius)
+
+
+def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
+               element: str = "cross", markers_file: Path | None = None, depth_tol_rel: float = 0.5,
+               progress: bool = True) -> dict:
+    if element not in ELEMENTS:
+        raise DatagenError(f"--element must be one of {list(ELEMENTS)}, got '{element}'")
+    dilations = sorted({int(d) for d in dilations})
+    if any(d < 0 for d in dilations):
+        raise DatagenError(f"--dilations must be non-negative, got {dilations}")
+    dataset = Path(dataset)
+    jobs = plan_masks(dataset, split, variant, markers_file)
+    # sizes: image, depth must agree (checked before writing anything)
+    shapes = {}
+    for j in jobs:
+        img = cv2.imread(str(j.image_path), cv2.IMREAD_UNCHANGED)
+        dep = cv2.imread(str(j.depth_path), cv2.IMREAD_UNCHANGED)
+        if img is None or dep is None:
+            raise DatagenError(f"{j.image_path if img is None else j.depth_path}: unreadable image")
+        if img.shape[:2] != dep.shape[:2]:
+            raise DatagenError(f"{j.depth_path}: depth is {dep.shape[1]}x{dep.shape[0]} but the image "
+                               f"{j.image_path} is {img.shape[1]}x{img.shape[0]}")
+        shapes[(j.scene_dir, j.im_id)] = img.shape[:2]
+    from tqdm import tqdm
+    folders = mask_folders(variant, dilations)
+    by_scene: dict[Path, list[ImageJob]] = {}
+    for j in jobs:
+        by_scene.setdefault(j.scene_dir, []).append(j)
+    stats = {"images": 0, "markers": 0, "mask_px": {f: 0 for f in folders}}
+    for sd, sjobs in tqdm(by_scene.items(), desc=f"masks {variant}", unit="scene", disable=not progress,
+                          file=sys.stderr):
+        tmp = {f: sd / f".{f}.tmp_{os.getpid()}" for f in folders}
+        for p in tmp.values():
+            shutil.rmtree(p, ignore_errors=True)
+            p.mkdir()
+        try:
+            for j in sjobs:
+                depth = read_depth_mm(j.depth_path, j.depth_scale)
+                m0, _ = project_markers(j.K, j.centers, j.radii, depth, j.depth_scale, depth_tol_rel)
+                masks = [m0] + [dilate(m0, n, element) for n in dilations]
+                for f, m in zip(folders, masks):
+                    write_image_atomic(tmp[f] / f"{j.im_id:06d}.png", m.astype(np.uint8) * 255)
+                    stats["mask_px"][f] += int(m.sum())
+                stats["images"] += 1
+                stats["markers"] += len(j.centers)
+            for f in folders:
+                shutil.rmtree(sd / f, ignore_errors=True)
+                os.rename(tmp[f], sd / f)
+        finally:
+            for p in tmp.values():
+                shutil.rmtree(p, ignore_errors=True)
+    record = {"variant": variant, "split": split, "dilations": dilations, "element": element,
+              "folders": folders, "depth_tolerance": f"{depth_tol_rel} * radius + depth_scale",
+              "depth_tol_rel": depth_tol_rel,
+              "markers_source": str(markers_file) if markers_file else "scene_markers.json", **stats}
+    path = dataset / "masks.json"
+    existing = read_json(path) if path.is_file() else {}
+    existing[f"{split}/{variant}"] = record
+    write_json_atomic(path, existing)
+    return record
+
+
+def load_masks_record(dataset: Path, split: str, variant: str) -> dict:
+    path = Path(dataset) / "masks.json"
+    rec = read_json(path).get(f"{split}/{variant}") if path.is_file() else None
+    if rec is None:
+        raise DatagenError(f"{path}: no masks for {split}/{variant}; run `datagen masks {dataset} --variant "
+                           f"{variant}` first")
+    return rec
