@@ -19,6 +19,10 @@ render: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+bench: $(STAMP)
+	test -d $(OUT)/train_pbr || $(BIN)/datagen render $(RECIPE) --out $(OUT)
+	$(BIN)/datagen bench $(OUT) --out output/bench
+
 objects: $(STAMP)
 	$(BIN)/datagen objects --out objects
 

@@ -80,6 +80,13 @@ def cmd_fidelity(a) -> int:
     return 0
 
 
+def cmd_bench(a) -> int:
+    from .bench import run_bench
+    run_bench(Path(a.dataset), Path(a.out))
+    print((Path(a.out) / "bench.md").read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -111,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=cmd_masks)
 
     from .inpaint.backends import BACKENDS
-    from .inpaint.driver import DEFAULT_BACKEND
+    from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     from .inpaint.passes import MODES
     i = sub.add_parser("inpaint", help="remove markers: pass 1 with M4, pass 2 with M8")
     i.add_argument("dataset")
@@ -119,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--variant", default="marker")
     i.add_argument("--backend", default=DEFAULT_BACKEND, help=f"one of {sorted(BACKENDS)}")
     i.add_argument("--name", default="rgb_inpaint", help="output image folder per scene")
-    i.add_argument("--mode", default="paper", choices=MODES, help="paper (M4 then M8), ring, 4x or 8x only")
+    i.add_argument("--mode", default=DEFAULT_MODE, choices=MODES,
+                   help="paper (M4 then M8), ring, feather (default), 4x or 8x only")
     i.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
     i.add_argument("--device", default="auto", help="torch device for lama: auto, cpu, cuda")
     i.add_argument("--report", help="also write the fidelity report to this folder")
@@ -138,6 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--lama-weights")
     f.add_argument("--device", default="auto")
     f.set_defaults(func=cmd_fidelity)
+
+    b = sub.add_parser("bench", help="per-stage speed on a rendered dataset (JSON + markdown)")
+    b.add_argument("dataset", nargs="?", default="output/default")
+    b.add_argument("--out", default="output/bench")
+    b.set_defaults(func=cmd_bench)
 
     o = sub.add_parser("objects", help="rebuild the shipped procedural objects (bit-identical)")
     o.add_argument("--out", default="objects", help="folder holding models/ (default: objects)")

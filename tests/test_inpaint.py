@@ -217,3 +217,18 @@ def test_distorted_camera_is_rejected(tiny_dataset_320, tmp_path):
     mfile = tmp_path / "mocap.json"
     mfile.write_text(json.dumps({"frame": "world", "scenes": world}))
     _assert_error(datagen("masks", real, "--markers", mfile, check=False), "lens distortion", "undistort")
+
+
+def test_default_backend_beats_raw_and_telea_8x_at_default_resolution(tmp_path):
+    """At 640x480 (the default recipe's resolution), where markers are 5-10 px in radius."""
+    from conftest import TINY
+    from datagen.inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
+    out = tmp_path / "vga"
+    datagen("render", TINY, "--out", out, "--resolution", "640x480", "--scenes", "1", "--no-progress")
+    datagen("masks", out, "--no-progress")
+    rep = fidelity_report(out, tmp_path / "fid", backends=tuple({"telea", DEFAULT_BACKEND}))
+    s = rep["summary"]
+    best = s[f"{DEFAULT_BACKEND}/{DEFAULT_MODE}"]
+    for region in ("m8", "influence"):
+        assert best[region]["psnr"] > s["raw"][region]["psnr"], region
+        assert best[region]["psnr"] > s["telea/8x"][region]["psnr"], region

@@ -115,3 +115,41 @@ def test_rendering_into_a_folder_of_another_recipe_is_refused(tiny_dataset, tmp_
     r = _recipe_variant(tmp_path, lambda d: d["render"].update({"samples": 5}))
     p = datagen("render", r, "--out", tiny_dataset, *TINY_ARGS, check=False)
     _assert_fails(p, "recipe.yaml", "different recipe", "render")
+
+
+def test_user_models_folder_and_texture_folder_render(tmp_path):
+    """A YCB-V-style models folder (textured PLY, own ids, no markers.json) and a folder of room images."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    models = tmp_path / "models"
+    models.mkdir()
+    src = ROOT / "objects" / "models"
+    ply = (src / "obj_000001.ply").read_bytes().replace(b"TextureFile obj_000001.png", b"TextureFile obj_000012.png")
+    (models / "obj_000012.ply").write_bytes(ply)
+    (models / "obj_000012.png").write_bytes((src / "obj_000001.png").read_bytes())
+    info = json.loads((src / "models_info.json").read_text())["1"]
+    (models / "models_info.json").write_text(json.dumps({"12": info}))
+    textures = tmp_path / "textures"
+    textures.mkdir()
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(textures / "wood.png"), rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
+
+    def edit(d):
+        d["objects"] = {"models_dir": str(models), "targets": [{"object": 12, "count": 1}],
+                        "distractors": {"count": [0, 0]}}
+        d["room"] = {"texture_dir": str(textures), "texture_prob": 1.0}
+        d["scenes"] = 1
+        d["cameras"]["views_per_scene"] = 1
+    r = _recipe_variant(tmp_path, edit)
+    out = tmp_path / "o"
+    datagen("render", r, "--out", out, "--no-progress")
+    sd = out / "train_pbr" / "000000"
+    gt = json.loads((sd / "scene_gt.json").read_text())
+    assert gt["0"][0]["obj_id"] == 12
+    world = json.loads((sd / "scene_world.json").read_text())
+    assert world["floor"]["kind"] == "image" and world["floor"]["image"].endswith("wood.png")
+    assert (out / "models" / "obj_000012.png").is_file()
+    assert len(json.loads((sd / "scene_markers.json").read_text())["0"]["marker"]) == 4  # generated layout

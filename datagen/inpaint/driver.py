@@ -20,7 +20,10 @@ from ..mask_stage import image_folder, load_masks_record
 from .backends import get_backend
 from .passes import MODES, run_passes
 
+# Chosen by the fidelity report on the default dataset (README, "Marker removal"): FSR continues
+# texture and beats the diffusion backends; the feathered second pass beats the paper's second pass.
 DEFAULT_BACKEND = "fsr"
+DEFAULT_MODE = "feather"
 
 
 def mask_pair(record: dict) -> tuple[str, str]:
@@ -51,7 +54,7 @@ def plan_inpaint(dataset: Path, split: str, variant: str):
 
 
 def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
-                    backend: str = DEFAULT_BACKEND, name: str = "rgb_inpaint", mode: str = "paper",
+                    backend: str = DEFAULT_BACKEND, name: str = "rgb_inpaint", mode: str = DEFAULT_MODE,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True) -> dict:
     dataset = Path(dataset)
     if mode not in MODES:

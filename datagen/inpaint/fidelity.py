@@ -24,7 +24,7 @@ from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atom
 from ..mask_stage import depth_folder, load_masks_record
 from ..masking import project_markers
 from .backends import get_backend
-from .driver import mask_pair
+from .driver import DEFAULT_BACKEND, DEFAULT_MODE, mask_pair
 from .passes import feather
 
 INFLUENCE_THRESHOLD = 12
@@ -134,9 +134,10 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                 results[b] = r
             per_image.append(row)
             if len(sheet_rows) < sheet_images and exact.sum() > 0:
-                best = backends[0]
-                sheet_rows.append(_sheet_row(marked, m0_overlay(marked, ids0 > 0, m4, m8), results[best]["4x"],
-                                             results[best]["paper"], plain, m8, row["image"], best))
+                shown = DEFAULT_BACKEND if DEFAULT_BACKEND in results else backends[0]
+                sheet_rows.append(_sheet_row(marked, m0_overlay(marked, ids0 > 0, m4, m8), results[shown]["4x"],
+                                             results[shown][DEFAULT_MODE], plain, m8, row["image"],
+                                             f"{shown}/{DEFAULT_MODE}"))
     if not per_image:
         raise DatagenError(f"{dataset / split}: no images to measure")
     methods = list(per_image[0]["methods"])
@@ -182,7 +183,7 @@ def _sheet_row(marked, overlay, p1, p2, plain, m8, label, backend, size=200):
     heat = cv2.cvtColor(cv2.applyColorMap(np.clip(err * 4, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO),
                         cv2.COLOR_BGR2RGB)
     tiles = []
-    for name, t in (("marker", marked), ("M0/M4/M8", overlay), (f"{backend} pass1", p1), (f"{backend} pass2", p2),
+    for name, t in (("marker", marked), ("M0/M4/M8", overlay), ("pass 1 (M4)", p1), (backend, p2),
                     ("twin", plain), ("|err| x4", heat)):
         c = t[y0:y0 + h, x0:x0 + h]
         c = cv2.resize(c, (size, size), interpolation=cv2.INTER_NEAREST)
