@@ -86,7 +86,7 @@ class TinyLama(torch.nn.Module):
 def test_lama_backend_runs_through_the_same_driver(tiny_dataset_320, tmp_path):
     weights = tmp_path / "tiny_lama.pt"
     torch.jit.script(TinyLama()).save(str(weights))
-    datagen("inpaint", tiny_dataset_320, "--backend", "lama", "--lama-weights", weights, "--name", "rgb_lama",
+    datagen("inpaint", tiny_dataset_320, "--backend", "lama", "--lama-weights", weights, "--name", "rgb_lama", "--mode", "paper",
             "--device", "cpu", "--no-progress")
     sd = scenes(tiny_dataset_320)[0]
     out = cv2.imread(str(sd / "rgb_lama" / "000000.png"))
