@@ -87,6 +87,56 @@ def cmd_bench(a) -> int:
     return 0
 
 
+def _float_list(s: str) -> list[float]:
+    try:
+        return [float(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers like 0,2.5,5, got '{s}'") from None
+
+
+def cmd_validate(a) -> int:
+    from .bop.validate import validate
+    rep = validate(a.dataset, a.split)
+    for p in rep.problems[: a.max_problems]:
+        print(p)
+    if len(rep.problems) > a.max_problems:
+        print(f"... and {len(rep.problems) - a.max_problems} more")
+    c = rep.checked
+    print(f"{'OK' if rep.ok else 'INVALID'}: {a.dataset}: {len(rep.problems)} problem(s) in {c['splits']} split(s), "
+          f"{c['scenes']} scene(s), {c['images']} image(s), {c['instances']} instance(s), {c['models']} model(s)")
+    return 0 if rep.ok else 1
+
+
+def cmd_variants(a) -> int:
+    from .variants import build_variants
+    from .variants import VARIANTS
+    s = build_variants(a.render_dir, a.out, a.mix, a.inpaint_backend, a.inpaint_mode, a.seed,
+                       a.variants or VARIANTS, progress=not a.no_progress)
+    for v, m in s["variants"].items():
+        print(f"{v:>3}: {m['description']}: {m['counts']['images']} images -> {Path(a.out) / v}")
+    d = s["disk"]
+    print(f"disk: {d['all_variants_new_bytes'] / 1e6:.1f} MB new for all variants (as copies they would take "
+          f"{d['all_variants_as_copies'] / 1e6:.1f} MB; one variant {d['one_variant_copy'] / 1e6:.1f} MB)")
+    return 0
+
+
+def cmd_perturb(a) -> int:
+    from .perturb import PAPER_GRID, perturb_dataset, perturb_grid
+    if a.grid or len(a.sigma_r) > 1 or len(a.sigma_t) > 1:
+        sr = PAPER_GRID["sigma_r"] if a.grid and a.sigma_r == [None] else a.sigma_r
+        st = PAPER_GRID["sigma_t"] if a.grid and a.sigma_t == [None] else a.sigma_t
+        recs = perturb_grid(a.dataset, a.out, sr, st, a.seed, a.model)
+    else:
+        if a.sigma_r == [None] or a.sigma_t == [None]:
+            raise DatagenError("give --sigma-r and --sigma-t (or --grid for the paper's grid)")
+        recs = [perturb_dataset(a.dataset, a.out, a.sigma_r[0], a.sigma_t[0], a.seed, a.model)]
+    for r in recs:
+        print(f"sigma_R {r['sigma_r_deg']:g} deg, sigma_t {r['sigma_t_mm']:g} mm ({r['model']}): {r['instances']} "
+              f"instances, mean angle {r['measured']['mean_angle_deg']:.2f} deg, dt std "
+              f"{[round(x, 2) for x in r['measured']['dt_std_mm']]} mm")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -151,6 +201,33 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("dataset", nargs="?", default="output/default")
     b.add_argument("--out", default="output/bench")
     b.set_defaults(func=cmd_bench)
+
+    va = sub.add_parser("validate", help="check any BOP dataset; exit 1 with a report of every problem")
+    va.add_argument("dataset")
+    va.add_argument("--split", action="append", help="split(s) to check (default: all)")
+    va.add_argument("--max-problems", type=int, default=200)
+    va.set_defaults(func=cmd_validate)
+
+    vr = sub.add_parser("variants", help="training variants I-V as BOP datasets")
+    vr.add_argument("render_dir")
+    vr.add_argument("--out", required=True)
+    vr.add_argument("--mix", type=float, default=0.5, help="fraction of V's scenes taken from II (rest from IV)")
+    vr.add_argument("--inpaint-backend", help="backend for III (default: the inpaint default)")
+    vr.add_argument("--inpaint-mode", help="second-pass mode for III (default: the inpaint default)")
+    vr.add_argument("--seed", type=int, default=0, help="seed of V's scene choice")
+    vr.add_argument("--variants", type=lambda s: s.split(","), help="subset, e.g. I,II,III")
+    vr.add_argument("--no-progress", action="store_true")
+    vr.set_defaults(func=cmd_variants)
+
+    pe = sub.add_parser("perturb", help="Gaussian label noise (one dataset, or a sigma_R x sigma_t grid)")
+    pe.add_argument("dataset")
+    pe.add_argument("--out", required=True)
+    pe.add_argument("--sigma-r", type=_float_list, default=[None], help="deg; a list makes a grid")
+    pe.add_argument("--sigma-t", type=_float_list, default=[None], help="mm; a list makes a grid")
+    pe.add_argument("--grid", action="store_true", help="the paper's grid: sigma_R 0,2.5,5 x sigma_t 0,2,4,8")
+    pe.add_argument("--seed", type=int, default=0)
+    pe.add_argument("--model", default="axis", help="axis (default), euler or annotation")
+    pe.set_defaults(func=cmd_perturb)
 
     o = sub.add_parser("objects", help="rebuild the shipped procedural objects (bit-identical)")
     o.add_argument("--out", default="objects", help="folder holding models/ (default: objects)")

@@ -5,6 +5,7 @@ import shutil
 from pathlib import Path
 
 from ..fileio import read_json, write_json_atomic
+from .reader import list_scenes
 from ..geometry import Intrinsics
 from ..objects import ObjectLibrary
 
@@ -30,9 +31,21 @@ def write_models(library: ObjectLibrary, obj_ids: list[int], out_dir: Path) -> N
     write_json_atomic(out_dir / "models_info.json", info)
 
 
-def write_scene_json(scene_dir: Path, name: str, data: dict) -> None:
-    write_json_atomic(scene_dir / name, data)
+def test_targets(split_dir: Path, min_visib: float = 0.1) -> list[dict]:
+    """BOP19 targets: per image and object, the instances with visib_fract >= 0.1."""
+    out = []
+    for sd in list_scenes(split_dir):
+        gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
+        for k in sorted(gt, key=int):
+            counts: dict[int, int] = {}
+            for inst, inf in zip(gt[k], info[k]):
+                if inf["visib_fract"] >= min_visib:
+                    counts[inst["obj_id"]] = counts.get(inst["obj_id"], 0) + 1
+            out += [{"im_id": int(k), "inst_count": c, "obj_id": o, "scene_id": int(sd.name)}
+                    for o, c in sorted(counts.items())]
+    return out
 
 
-def load_scene_json(scene_dir: Path, name: str) -> dict:
-    return read_json(scene_dir / name)
+def targets_file(root: Path, split: str) -> Path:
+    """BOP19 targets file of a test split: test_targets_bop19.json, or {split}_targets_bop19.json."""
+    return Path(root) / ("test_targets_bop19.json" if split == "test" else f"{split}_targets_bop19.json")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..bop.writer import camera_json, write_models
+from ..bop.writer import camera_json, targets_file, test_targets, write_models
 from ..contact import contact_sheet
 from ..errors import DatagenError
 from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atomic, write_image_atomic, \
@@ -349,6 +349,8 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         bar.close()
         if renderer is not None:
             renderer.bs.close()
+    if split.startswith("test"):
+        write_json_atomic(targets_file(out, split), test_targets(split_dir), indent=None)
     summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo)}
     if timings:
         n_views = sum(t["views"] for t in timings)

@@ -1,0 +1,264 @@
+"""`datagen validate`: checks any BOP dataset (ours or downloaded) and names every problem.
+
+Each problem is reported as `file: id: what is wrong`; the exit status is 1 when there is any.
+"""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+
+from ..labels import bbox_xywh
+from .writer import targets_file
+
+PLY_TYPES = {"char", "uchar", "short", "ushort", "int", "uint", "float", "double"}
+MASK_NAME = re.compile(r"^(\d{6})_(\d{6})\.png$")
+
+
+class Report:
+    def __init__(self):
+        self.problems: list[str] = []
+        self.checked = {"splits": 0, "scenes": 0, "images": 0, "instances": 0, "models": 0}
+
+    def add(self, where, msg):
+        self.problems.append(f"{where}: {msg}")
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _load_json(path: Path, rep: Report):
+    if not path.is_file():
+        rep.add(path, "missing")
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        rep.add(path, f"invalid JSON (line {e.lineno}: {e.msg})")
+        return None
+
+
+def _floats(v, n) -> bool:
+    return isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) and np.isfinite(x) for x in v)
+
+
+def ply_header(path: Path) -> tuple[list[str], int]:
+    head = path.read_bytes()[:8192].split(b"end_header")[0].decode("latin-1")
+    types = []
+    for line in head.splitlines():
+        p = line.split()
+        if p[:1] == ["property"]:
+            types += p[2:4] if p[1] == "list" else [p[1]]
+    return types, head.count("element vertex")
+
+
+def check_models(root: Path, rep: Report) -> dict:
+    mdir = root / "models"
+    info = _load_json(mdir / "models_info.json", rep)
+    if not isinstance(info, dict):
+        return {}
+    models = {}
+    for key, entry in info.items():
+        where = f"{mdir / 'models_info.json'}: obj {key}"
+        if not key.isdigit() or key != str(int(key)):
+            rep.add(where, "keys must be unpadded integer strings")
+            continue
+        ply = mdir / f"obj_{int(key):06d}.ply"
+        if not ply.is_file():
+            rep.add(ply, "missing (listed in models_info.json)")
+            continue
+        rep.checked["models"] += 1
+        types, _ = ply_header(ply)
+        bad = sorted(set(types) - PLY_TYPES)
+        if bad:
+            rep.add(ply, f"PLY type names {bad}; the BOP toolkit accepts {sorted(PLY_TYPES)} (write 'float', not 'float32')")
+            continue
+        try:
+            tm = trimesh.load(ply, process=False, force="mesh")
+        except Exception as e:
+            rep.add(ply, f"unreadable PLY ({e})")
+            continue
+        v = np.asarray(tm.vertices, float)
+        lo, hi = v.min(0), v.max(0)
+        hull = np.asarray(tm.convex_hull.vertices) if len(v) > 4 else v
+        diam = float(np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max())
+        for name in ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"):
+            if not isinstance(entry.get(name), (int, float)):
+                rep.add(where, f"field '{name}' missing or not a number")
+        if isinstance(entry.get("diameter"), (int, float)) and abs(entry["diameter"] - diam) > max(0.5, 0.01 * diam):
+            rep.add(where, f"diameter {entry['diameter']:.2f} but the PLY gives {diam:.2f} mm")
+        for ax, i in (("x", 0), ("y", 1), ("z", 2)):
+            mn, sz = entry.get(f"min_{ax}"), entry.get(f"size_{ax}")
+            if isinstance(mn, (int, float)) and abs(mn - lo[i]) > 0.5:
+                rep.add(where, f"min_{ax} {mn:.2f} but the PLY gives {lo[i]:.2f} mm")
+            if isinstance(sz, (int, float)) and abs(sz - (hi[i] - lo[i])) > 0.5:
+                rep.add(where, f"size_{ax} {sz:.2f} but the PLY gives {hi[i] - lo[i]:.2f} mm")
+        models[int(key)] = (v, float(entry.get("diameter", diam)))
+    return models
+
+
+def _find(sd: Path, folder: str, im: int) -> Path | None:
+    for ext in (".png", ".jpg", ".jpeg", ".tif"):
+        p = sd / folder / f"{im:06d}{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb") -> None:
+    W, H = cam.get("width"), cam.get("height")
+    gt = _load_json(sd / "scene_gt.json", rep)
+    cams = _load_json(sd / "scene_camera.json", rep)
+    info = _load_json(sd / "scene_gt_info.json", rep)
+    if not isinstance(gt, dict) or not isinstance(cams, dict):
+        return
+    for f, d in (("scene_gt.json", gt), ("scene_camera.json", cams), ("scene_gt_info.json", info or {})):
+        for k in d:
+            if not k.isdigit() or k != str(int(k)):
+                rep.add(sd / f, f"image key '{k}' must be an unpadded integer string")
+    for k in sorted(set(cams) - set(gt), key=lambda x: int(x) if x.isdigit() else -1):
+        rep.add(sd / "scene_gt.json", f"image {k}: missing (it is in scene_camera.json)")
+    for k in sorted(set(gt) - set(cams), key=lambda x: int(x) if x.isdigit() else -1):
+        rep.add(sd / "scene_camera.json", f"image {k}: missing (it is in scene_gt.json)")
+    if info is not None:
+        for k in sorted(set(gt) ^ set(info)):
+            rep.add(sd / "scene_gt_info.json", f"image {k}: present in only one of scene_gt / scene_gt_info")
+    expected_masks = {"mask": set(), "mask_visib": set()}
+    for k in sorted((set(gt) & set(cams)), key=lambda x: int(x) if x.isdigit() else -1):
+        if not k.isdigit():
+            continue
+        im = int(k)
+        rep.checked["images"] += 1
+        c = cams[k]
+        where_c = f"{sd / 'scene_camera.json'}: image {k}"
+        if not _floats(c.get("cam_K"), 9):
+            rep.add(where_c, "cam_K must be 9 numbers")
+            continue
+        K = np.array(c["cam_K"]).reshape(3, 3)
+        ds = c.get("depth_scale", cam.get("depth_scale"))
+        if not isinstance(ds, (int, float)) or ds <= 0:
+            rep.add(where_c, f"depth_scale {ds!r} must be a positive number")
+            ds = None
+        img = _find(sd, rgb, im)
+        if img is None:
+            rep.add(sd / rgb, f"image {im:06d} missing")
+        else:
+            a = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
+            if a is None or a.shape[:2] != (H, W):
+                rep.add(img, f"size {None if a is None else a.shape[1::-1]} but camera.json says {W}x{H}")
+        depth = None
+        dpath = _find(sd, "depth", im)
+        if dpath is not None:
+            depth = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+            if depth is None or depth.dtype != np.uint16 or depth.ndim != 2 or depth.shape != (H, W):
+                rep.add(dpath, f"depth must be a {W}x{H} uint16 PNG (got "
+                               f"{None if depth is None else (depth.dtype, depth.shape)})")
+                depth = None
+        insts = gt[k]
+        if not isinstance(insts, list):
+            rep.add(f"{sd / 'scene_gt.json'}: image {k}", "must be a list of instances")
+            continue
+        infos = info.get(k) if isinstance(info, dict) else None
+        if infos is not None and len(infos) != len(insts):
+            rep.add(f"{sd / 'scene_gt_info.json'}: image {k}", f"{len(infos)} entries for {len(insts)} instances")
+            infos = None
+        for g, inst in enumerate(insts):
+            rep.checked["instances"] += 1
+            where = f"{sd / 'scene_gt.json'}: image {k} instance {g}"
+            if not (_floats(inst.get("cam_R_m2c"), 9) and _floats(inst.get("cam_t_m2c"), 3)
+                    and isinstance(inst.get("obj_id"), int)):
+                rep.add(where, "needs cam_R_m2c (9 numbers), cam_t_m2c (3 numbers, mm) and obj_id (int)")
+                continue
+            R = np.array(inst["cam_R_m2c"]).reshape(3, 3)
+            t = np.array(inst["cam_t_m2c"], float)
+            if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
+                rep.add(where, f"cam_R_m2c is not a rotation (|R R^T - I| = {np.abs(R @ R.T - np.eye(3)).max():.2e}, "
+                               f"det {np.linalg.det(R):.4f})")
+            oid = inst["obj_id"]
+            if models and oid not in models:
+                rep.add(where, f"obj_id {oid} is not in models/models_info.json")
+            diam = models[oid][1] if oid in models else 100.0
+            if 0 < t[2] < 10.0 or (np.linalg.norm(t) < 0.2 * diam and np.linalg.norm(t) > 0):
+                rep.add(where, f"cam_t_m2c {t.round(4).tolist()} is implausibly close for an object of diameter "
+                               f"{diam:.0f} mm: translations look like metres (BOP uses mm)")
+            for folder in ("mask", "mask_visib"):
+                expected_masks[folder].add(f"{im:06d}_{g:06d}.png")
+            mpath, vpath = sd / "mask" / f"{im:06d}_{g:06d}.png", sd / "mask_visib" / f"{im:06d}_{g:06d}.png"
+            masks = {}
+            for name, p in (("mask", mpath), ("mask_visib", vpath)):
+                if not p.is_file():
+                    rep.add(p, "missing")
+                    continue
+                m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                if m is None or m.ndim != 2 or m.dtype != np.uint8 or m.shape != (H, W):
+                    rep.add(p, f"mask must be a {W}x{H} single-channel uint8 PNG")
+                    continue
+                if not np.isin(m, (0, 255)).all():
+                    rep.add(p, "mask values must be 0 or 255")
+                masks[name] = m > 0
+            if len(masks) == 2 and (masks["mask_visib"] & ~masks["mask"]).any():
+                rep.add(vpath, f"{int((masks['mask_visib'] & ~masks['mask']).sum())} px lie outside mask/")
+            if infos is not None and "mask_visib" in masks:
+                inf = infos[g]
+                wi = f"{sd / 'scene_gt_info.json'}: image {k} instance {g}"
+                if inf.get("px_count_visib") != int(masks["mask_visib"].sum()):
+                    rep.add(wi, f"px_count_visib {inf.get('px_count_visib')} but mask_visib has "
+                                f"{int(masks['mask_visib'].sum())} px")
+                if "mask" in masks and inf.get("px_count_all") != int(masks["mask"].sum()):
+                    rep.add(wi, f"px_count_all {inf.get('px_count_all')} but mask has {int(masks['mask'].sum())} px")
+                if inf.get("bbox_visib") != bbox_xywh(masks["mask_visib"]):
+                    rep.add(wi, f"bbox_visib {inf.get('bbox_visib')} but mask_visib gives {bbox_xywh(masks['mask_visib'])}")
+            # depth must agree with the pose: the visible surface lies within a diameter of the centre
+            if depth is not None and ds and "mask_visib" in masks and masks["mask_visib"].sum() >= 20 and t[2] > 0:
+                z = depth[masks["mask_visib"]].astype(float) * ds
+                z = z[z > 0]
+                if len(z) >= 20 and abs(np.median(z) - t[2]) > diam:
+                    rep.add(dpath, f"instance {g}: depth inside mask_visib is {np.median(z):.0f} mm but the object "
+                                   f"is at z = {t[2]:.0f} mm (diameter {diam:.0f} mm): wrong depth_scale ({ds})?")
+    for folder, names in expected_masks.items():
+        d = sd / folder
+        if d.is_dir():
+            for p in sorted(d.iterdir()):
+                if p.name not in names:
+                    why = "not named {im_id:06d}_{gt_id:06d}.png" if not MASK_NAME.match(p.name) else \
+                        "names no instance of scene_gt.json"
+                    rep.add(p, f"unexpected mask file ({why})")
+
+
+def validate(root: str | Path, splits: list[str] | None = None) -> Report:
+    root = Path(root)
+    rep = Report()
+    cam = _load_json(root / "camera.json", rep) or {}
+    for key in ("fx", "fy", "cx", "cy", "width", "height", "depth_scale"):
+        if not isinstance(cam.get(key), (int, float)):
+            rep.add(root / "camera.json", f"field '{key}' missing or not a number")
+    models = check_models(root, rep)
+    if splits is None:
+        splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models"
+                        and any(c.is_dir() and c.name.isdigit() for c in p.iterdir()))
+    if not splits:
+        rep.add(root, "no split folder with scene folders (e.g. train_pbr/000000/)")
+    for split in splits:
+        sdir = root / split
+        if not sdir.is_dir():
+            rep.add(sdir, "split folder missing")
+            continue
+        rep.checked["splits"] += 1
+        for sd in sorted(p for p in sdir.iterdir() if p.is_dir() and p.name.isdigit()):
+            rep.checked["scenes"] += 1
+            check_scene(sd, cam, models, rep)
+        if split.startswith("test"):
+            tfile = targets_file(root, split)
+            targets = _load_json(tfile, rep)
+            if isinstance(targets, list):
+                for i, t in enumerate(targets):
+                    if not all(isinstance(t.get(k), int) for k in ("scene_id", "im_id", "obj_id", "inst_count")):
+                        rep.add(tfile, f"entry {i}: needs integer scene_id, im_id, obj_id, inst_count")
+                    elif not (sdir / f"{t['scene_id']:06d}").is_dir():
+                        rep.add(tfile, f"entry {i}: scene {t['scene_id']} not in {split}/")
+    return rep

@@ -1,0 +1,140 @@
+"""Gaussian label noise: pose labels perturbed, images shared, inputs never touched.
+
+Noise models (sigma_R in degrees, sigma_t in mm):
+- `axis` (default): R' = R exp([w]x), w ~ N(0, sigma_R^2 I) in the object frame; t' = t + N(0,
+  sigma_t^2 I) in the camera frame. The rotation error angle |w| is Maxwell distributed with mean
+  2 sigma_R sqrt(2/pi).
+- `euler`: R' = R Rxyz(a, b, c) with a, b, c ~ N(0, sigma_R) (as in the paper's scripts); same t.
+- `annotation`: fitted to the paper's Table 1: t + N(0.1, 2.2^2) per camera axis (the paper's
+  dt ~ N(0.1, 2.2), read as per-axis mean and standard deviation), and the `axis` rotation with
+  sigma_R = 1.5 deg, whose mean error angle 2.4 deg matches the table's histogram mean (76 of 112
+  under 2 deg, 10 above 6 deg); the paper could not fit the rotation, so this is our assumption.
+
+Masks and scene_gt_info.json are kept as they are: they come from the images, as in the paper's
+study, where only the labels were wrong. scene_gt_noise.json records the noise of every instance.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .bop.reader import list_scenes
+from .errors import DatagenError
+from .fileio import read_json, write_json_atomic
+from .links import disk_usage, is_inside, link_or_copy, link_tree
+
+MODELS = ("axis", "euler", "annotation")
+PAPER_GRID = {"sigma_r": (0.0, 2.5, 5.0), "sigma_t": (0.0, 2.0, 4.0, 8.0)}
+LABEL_FILES = {"scene_gt.json"}
+
+
+def sample_noise(rng: np.random.Generator, n: int, sigma_r: float, sigma_t: float, model: str = "axis"):
+    """(R_noise (n,3,3), dt (n,3) mm, rotvec_deg (n,3)) for n instances."""
+    if model == "annotation":
+        sigma_r, t_mean, t_std = 1.5, 0.1, 2.2
+    else:
+        t_mean, t_std = 0.0, sigma_t
+    if model in ("axis", "annotation"):
+        w = rng.normal(0.0, np.radians(sigma_r), (n, 3)) if sigma_r > 0 else np.zeros((n, 3))
+        R = Rotation.from_rotvec(w).as_matrix()
+        rv = np.degrees(w)
+    elif model == "euler":
+        e = rng.normal(0.0, sigma_r, (n, 3)) if sigma_r > 0 else np.zeros((n, 3))
+        rot = Rotation.from_euler("xyz", e, degrees=True)
+        R, rv = rot.as_matrix(), np.degrees(rot.as_rotvec())
+    else:
+        raise DatagenError(f"unknown noise model '{model}'; choose from {list(MODELS)}")
+    dt = t_mean + (rng.normal(0.0, t_std, (n, 3)) if t_std > 0 else np.zeros((n, 3)))
+    if sigma_r == 0:
+        R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    return R, dt, rv
+
+
+def noise_name(sigma_r: float, sigma_t: float) -> str:
+    """Folder/dataset name without '_' or '-' (the BOP toolkit splits result names on them)."""
+    def f(x):
+        return f"{x:g}"
+    return f"noiseR{f(sigma_r)}t{f(sigma_t)}"
+
+
+def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_t: float, seed: int = 0,
+                    model: str = "axis", split: str = "train_pbr") -> dict:
+    dataset, out = Path(dataset), Path(out)
+    if sigma_r < 0 or sigma_t < 0:
+        raise DatagenError(f"--sigma-r and --sigma-t must be >= 0 (got {sigma_r}, {sigma_t})")
+    if model not in MODELS:
+        raise DatagenError(f"unknown noise model '{model}'; choose from {list(MODELS)}")
+    if is_inside(out, dataset):
+        raise DatagenError(f"--out {out} is inside the input {dataset}; choose a folder outside it")
+    if not (dataset / "camera.json").is_file():
+        raise DatagenError(f"{dataset}: camera.json not found; not a BOP dataset root")
+    scenes = list_scenes(dataset / split)
+    if out.exists():
+        if (out / "perturb.json").is_file():
+            return read_json(out / "perturb.json")  # complete: resumable no-op
+        raise DatagenError(f"{out}: exists but holds no finished perturbation; remove it or choose another --out")
+    tmp = out.with_name(f".{out.name}.tmp_{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        for p in sorted(dataset.iterdir()):
+            if p.is_file() and p.suffix in (".json", ".yaml"):
+                link_or_copy(p, tmp / p.name)
+            elif p.is_dir() and p.name != split and not p.name.startswith("."):
+                link_tree(p, tmp / p.name)  # models/, test splits: unchanged
+        angles, dts = [], []
+        for sd in scenes:
+            dst = tmp / split / sd.name
+            for p in sorted(sd.iterdir()):
+                if p.is_dir():
+                    link_tree(p, dst / p.name)
+                elif p.name not in LABEL_FILES and p.name != "scene_gt_noise.json":
+                    link_or_copy(p, dst / p.name)
+            gt = read_json(sd / "scene_gt.json")
+            rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(int(sd.name),)))
+            keys = sorted(gt, key=int)
+            n = sum(len(gt[k]) for k in keys)
+            Rn, dt, rv = sample_noise(rng, n, sigma_r, sigma_t, model)
+            new_gt, noise, i = {}, {}, 0
+            for k in keys:
+                new_gt[k], noise[k] = [], []
+                for inst in gt[k]:
+                    R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
+                    t = np.array(inst["cam_t_m2c"], float)
+                    R2 = R @ Rn[i] if sigma_r > 0 or model == "annotation" else R
+                    t2 = t + dt[i] if sigma_t > 0 or model == "annotation" else t
+                    new_gt[k].append({**inst, "cam_R_m2c": R2.ravel().tolist(), "cam_t_m2c": t2.tolist()})
+                    ang = float(np.linalg.norm(rv[i]))
+                    noise[k].append({"rotvec_deg": rv[i].tolist(), "angle_deg": ang, "dt_mm": dt[i].tolist()})
+                    angles.append(ang)
+                    dts.append(dt[i])
+                    i += 1
+            write_json_atomic(dst / "scene_gt.json", new_gt)
+            write_json_atomic(dst / "scene_gt_noise.json", noise)
+        dts = np.array(dts).reshape(-1, 3)
+        record = {"source": str(dataset), "split": split, "model": model, "sigma_r_deg": sigma_r,
+                  "sigma_t_mm": sigma_t, "seed": seed, "instances": len(angles),
+                  "measured": {"mean_angle_deg": float(np.mean(angles)) if angles else 0.0,
+                               "dt_std_mm": dts.std(0).tolist() if len(dts) else [0, 0, 0]},
+                  "masks": "kept (image-derived)", "gt_info": "kept (image-derived)"}
+        write_json_atomic(tmp / "perturb.json", record)
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    record["disk"] = disk_usage(out, besides=dataset)
+    return record
+
+
+def perturb_grid(dataset, out, sigmas_r, sigmas_t, seed=0, model="axis", split="train_pbr") -> list[dict]:
+    out = Path(out)
+    if is_inside(out, dataset):
+        raise DatagenError(f"--out {out} is inside the input {dataset}; choose a folder outside it")
+    if any(s < 0 for s in list(sigmas_r) + list(sigmas_t)):
+        raise DatagenError(f"sigmas must be >= 0 (got sigma_R {list(sigmas_r)}, sigma_t {list(sigmas_t)})")
+    return [perturb_dataset(dataset, out / noise_name(r, t), r, t, seed, model, split)
+            for r in sigmas_r for t in sigmas_t]

@@ -1,0 +1,142 @@
+"""`datagen variants`: the training datasets of the marker study, each a complete BOP dataset.
+
+    I    no markers            rgb/ <- rgb/,            depth/ <- depth/
+    II   fixed markers         rgb/ <- rgb_marker/,     depth/ <- depth_marker/
+    III  II inpainted          rgb/ <- rgb_inpaint/,    depth/ <- depth_marker/ (as captured)
+    IV   random markers        rgb/ <- rgb_markeraug/,  depth/ <- depth_markeraug/
+    V    mix: a fraction `mix` of the scenes from II, the rest from IV (seeded choice)
+
+Folder names are the roman numerals (BOP result names may not contain '_' or '-'). Labels, masks
+and gt_info are shared by all variants (the twins have identical labels). A markerless `test/`
+split (rendered with `datagen render --split test`) is shared by every variant, with
+`test_targets_bop19.json`; `test_marker/` holds the same test views with fixed markers (the paper's
+Table 3 check). Files are hardlinked where the filesystem allows, copied otherwise.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from .bop.reader import list_scenes
+from .bop.writer import targets_file, test_targets
+from .errors import DatagenError
+from .fileio import read_json, write_json_atomic
+from .links import disk_usage, is_inside, link_or_copy, link_tree
+
+SOURCES = {"I": ("rgb", "depth"), "II": ("rgb_marker", "depth_marker"), "III": ("rgb_inpaint", "depth_marker"),
+           "IV": ("rgb_markeraug", "depth_markeraug")}
+DESCRIPTIONS = {"I": "no markers", "II": "fixed markers", "III": "fixed markers removed by inpainting",
+                "IV": "random markers (augmentation)", "V": "mix of fixed and random markers"}
+SHARED = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_markers.json")
+SHARED_DIRS = ("mask", "mask_visib")
+VARIANTS = ("I", "II", "III", "IV", "V")
+
+
+def _link_scene(src: Path, dst: Path, rgb: str, depth: str) -> None:
+    if not (src / rgb).is_dir():
+        raise DatagenError(f"{src / rgb}: missing")
+    link_tree(src / rgb, dst / "rgb")
+    if (src / depth).is_dir():
+        link_tree(src / depth, dst / "depth")
+    for d in SHARED_DIRS:
+        link_tree(src / d, dst / d)
+    for f in SHARED:
+        if (src / f).is_file():
+            link_or_copy(src / f, dst / f)
+
+
+def mix_choice(scene_ids: list[int], mix: float, seed: int) -> set[int]:
+    """The scenes V takes from II (the others come from IV): a seeded, order-independent choice."""
+    rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(5,)))
+    order = rng.permutation(len(scene_ids))
+    k = int(round(mix * len(scene_ids)))
+    return {scene_ids[i] for i in order[:k]}
+
+
+def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, inpaint_backend: str | None = None,
+                   inpaint_mode: str | None = None, seed: int = 0, variants=VARIANTS, progress: bool = True) -> dict:
+    from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE, inpaint_dataset
+    from .mask_stage import make_masks
+    render_dir, out = Path(render_dir), Path(out)
+    backend, mode = inpaint_backend or DEFAULT_BACKEND, inpaint_mode or DEFAULT_MODE
+    if not 0.0 <= mix <= 1.0:
+        raise DatagenError(f"--mix must be in [0, 1], got {mix}")
+    if is_inside(out, render_dir):
+        raise DatagenError(f"--out {out} is inside the render folder {render_dir}; choose a folder outside it")
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise DatagenError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+    train = list_scenes(render_dir / "train_pbr")
+    if not train:
+        raise DatagenError(f"{render_dir / 'train_pbr'}: no scenes; render with `datagen render` first")
+    for sd in train:
+        for d in ("rgb", "rgb_marker", "rgb_markeraug"):
+            if not (sd / d).is_dir():
+                raise DatagenError(f"{sd / d}: missing; variants need a datagen render with marker twins "
+                                   f"(rgb/, rgb_marker/, rgb_markeraug/)")
+    recipe = render_dir / "recipe.yaml"
+    import hashlib
+    recipe_hash = hashlib.sha256(recipe.read_bytes()).hexdigest()[:16] if recipe.is_file() else None
+    inpaint_rec = None
+    if "III" in variants:
+        rec_path = render_dir / "inpaint.json"
+        inpaint_rec = (read_json(rec_path).get("train_pbr/rgb_inpaint") if rec_path.is_file() else None)
+        if not inpaint_rec or inpaint_rec["backend"] != backend or inpaint_rec["mode"] != mode:
+            make_masks(render_dir, "train_pbr", "marker", progress=progress)
+            inpaint_rec = inpaint_dataset(render_dir, "train_pbr", "marker", backend, "rgb_inpaint", mode,
+                                          progress=progress)
+    out.mkdir(parents=True, exist_ok=True)
+    test_dir = render_dir / "test"
+    tests = list_scenes(test_dir) if test_dir.is_dir() else []
+    targets = test_targets(test_dir) if tests else None
+    ids = [int(sd.name) for sd in train]
+    from_ii = mix_choice(ids, mix, seed)
+    summary = {"variants": {}}
+    for v in variants:
+        dst = out / v
+        if (dst / "manifest.json").is_file():
+            summary["variants"][v] = read_json(dst / "manifest.json")
+            continue
+        tmp = out / f".{v}.tmp_{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        try:
+            for f in ("camera.json",):
+                link_or_copy(render_dir / f, tmp / f)
+            link_tree(render_dir / "models", tmp / "models")
+            images = instances = 0
+            for sd in train:
+                rgb, depth = SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
+                _link_scene(sd, tmp / "train_pbr" / sd.name, rgb, depth)
+                gt = read_json(sd / "scene_gt.json")
+                images += len(gt)
+                instances += sum(len(x) for x in gt.values())
+            for sd in tests:
+                _link_scene(sd, tmp / "test" / sd.name, "rgb", "depth")
+                _link_scene(sd, tmp / "test_marker" / sd.name, "rgb_marker", "depth_marker")
+            if targets is not None:
+                for split in ("test", "test_marker"):
+                    write_json_atomic(targets_file(tmp, split), targets, indent=None)
+            manifest = {"variant": v, "description": DESCRIPTIONS[v], "source": str(render_dir.resolve()),
+                        "recipe_hash": recipe_hash, "seed": seed,
+                        "counts": {"scenes": len(train), "images": images, "instances": instances,
+                                   "test_scenes": len(tests)}}
+            if v == "V":
+                manifest["mix"] = {"fraction_from_II": mix, "scenes_from_II": sorted(from_ii),
+                                   "scenes_from_IV": sorted(set(ids) - from_ii)}
+            if v == "III":
+                manifest["inpaint"] = inpaint_rec
+            write_json_atomic(tmp / "manifest.json", manifest)
+            os.rename(tmp, dst)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        summary["variants"][v] = manifest
+    usage = disk_usage(*[out / v for v in variants], besides=render_dir)
+    one = disk_usage(out / variants[0])["apparent"] if variants else 0
+    summary["disk"] = {"all_variants_as_copies": usage["apparent"], "one_variant_copy": one,
+                       "all_variants_new_bytes": usage["actual"]}
+    return summary
