@@ -137,6 +137,36 @@ def cmd_perturb(a) -> int:
     return 0
 
 
+def cmd_train(a) -> int:
+    from .pose.train import train
+    rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress)
+    print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
+          f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
+    return 0
+
+
+def cmd_predict(a) -> int:
+    from .pose.train import predict
+    n = predict(a.run, a.dataset, a.out, a.split, a.device, a.baseline)
+    print(f"{n} poses -> {a.out}")
+    return 0
+
+
+def cmd_evaluate(a) -> int:
+    from .evaluate import evaluate_files, markdown
+    res = evaluate_files(a.dataset, a.split, a.results, Path(a.out) if a.out else None, a.symmetric)
+    print(markdown(res, f"Evaluation of {a.results}"))
+    return 0
+
+
+def cmd_study(a) -> int:
+    from .study import run_study
+    run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress)
+    print((Path(a.out) / "report.md").read_text())
+    print(f"report: {Path(a.out) / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -228,6 +258,44 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--seed", type=int, default=0)
     pe.add_argument("--model", default="axis", help="axis (default), euler or annotation")
     pe.set_defaults(func=cmd_perturb)
+
+    tr = sub.add_parser("train", help="train the compact RGB pose estimator on a BOP dataset")
+    tr.add_argument("dataset")
+    tr.add_argument("--out", required=True, help="run folder (checkpoints, model.pt, run.json)")
+    tr.add_argument("--epochs", type=int, default=30)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
+    tr.add_argument("--batch", type=int, default=32)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
+    tr.add_argument("--no-progress", action="store_true")
+    tr.set_defaults(func=cmd_train)
+
+    pr = sub.add_parser("predict", help="poses for a split's targets as a BOP results CSV")
+    pr.add_argument("run")
+    pr.add_argument("--dataset", required=True)
+    pr.add_argument("--split", default="test")
+    pr.add_argument("--out", required=True, help="results CSV")
+    pr.add_argument("--device", default="auto")
+    pr.add_argument("--baseline", choices=["mean"], help="mean: the training set's mean pose (a floor)")
+    pr.set_defaults(func=cmd_predict)
+
+    ev = sub.add_parser("evaluate", help="ADD / ADD-S / ADD-(S) / AUC of a BOP results CSV")
+    ev.add_argument("--dataset", required=True)
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--results", required=True, help="BOP results CSV (ours, GDR-Net's, ZebraPose's)")
+    ev.add_argument("--out", help="write OUT.json and OUT.md")
+    ev.add_argument("--symmetric", type=int, action="append", help="treat this obj_id as symmetric (override)")
+    ev.set_defaults(func=cmd_evaluate)
+
+    st = sub.add_parser("study", help="the whole marker study: render, variants, noise, train, evaluate, report")
+    st.add_argument("recipe")
+    st.add_argument("--out", required=True)
+    st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), paper (GPU)")
+    st.add_argument("--seeds", type=int, default=1)
+    st.add_argument("--device", default="auto")
+    st.add_argument("--no-progress", action="store_true")
+    st.set_defaults(func=cmd_study)
 
     o = sub.add_parser("objects", help="rebuild the shipped procedural objects (bit-identical)")
     o.add_argument("--out", default="objects", help="folder holding models/ (default: objects)")

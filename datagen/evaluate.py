@@ -1,0 +1,167 @@
+"""`datagen evaluate`: BOP results CSV against ground truth, per object and pooled.
+
+Targets are the instances listed in `{split}_targets_bop19.json` (visib_fract >= 0.1), or, without
+that file, every GT instance with visib_fract >= 0.1. Per image and object, estimates (best score
+first) are matched to GT instances greedily by smallest ADD-(S); a target without an estimate
+counts as a failure (infinite error).
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from .bop.reader import list_scenes
+from .bop.writer import targets_file
+from .errors import DatagenError
+from .fileio import read_json, write_bytes_atomic, write_json_atomic
+from .metrics import (add, add_or_adds, adds, auc, is_symmetric, model_points, recall, rotation_error_deg,
+                      translation_error_mm)
+from .ply import read_ply
+
+CSV_FIELDS = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+
+
+def write_results_csv(path: Path, rows: list[dict]) -> None:
+    lines = [",".join(CSV_FIELDS)]
+    for r in rows:
+        R = " ".join(f"{x:.8f}" for x in np.asarray(r["R"]).ravel())
+        t = " ".join(f"{x:.6f}" for x in np.asarray(r["t"]).ravel())
+        lines.append(f"{r['scene_id']},{r['im_id']},{r['obj_id']},{r['score']:.6f},{R},{t},{r.get('time', -1):.6f}")
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
+
+
+def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) -> list[dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise DatagenError(f"{path}: results file not found")
+    rows = []
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None or [h.strip() for h in header] != CSV_FIELDS:
+            raise DatagenError(f"{path}: line 1: the header must be '{','.join(CSV_FIELDS)}' (BOP results format)")
+        for ln, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            try:
+                if len(row) != 7:
+                    raise ValueError(f"{len(row)} fields instead of 7")
+                R = np.array([float(x) for x in row[4].split()])
+                t = np.array([float(x) for x in row[5].split()])
+                if R.size != 9 or t.size != 3:
+                    raise ValueError(f"R needs 9 numbers and t 3 (got {R.size} and {t.size})")
+                if not (np.isfinite(R).all() and np.isfinite(t).all()):
+                    raise ValueError("non-finite R or t")
+                rec = {"scene_id": int(row[0]), "im_id": int(row[1]), "obj_id": int(row[2]),
+                       "score": float(row[3]), "R": R.reshape(3, 3), "t": t, "time": float(row[6])}
+            except ValueError as e:
+                raise DatagenError(f"{path}: line {ln}: malformed row ({e}): {','.join(row)[:120]}") from None
+            if known_obj_ids is not None and rec["obj_id"] not in known_obj_ids:
+                raise DatagenError(f"{path}: line {ln}: obj_id {rec['obj_id']} is not in the dataset's models_info.json "
+                                   f"(known: {sorted(known_obj_ids)})")
+            rows.append(rec)
+    return rows
+
+
+class GroundTruth:
+    """Targets of a split with everything the metrics need (model points, diameters, symmetries)."""
+
+    def __init__(self, dataset: str | Path, split: str = "test", n_points: int = 1000, symmetric_override=None):
+        self.dataset, self.split = Path(dataset), split
+        info_path = self.dataset / "models" / "models_info.json"
+        self.models_info = {int(k): v for k, v in read_json(info_path).items()}
+        self.symmetric = {o: is_symmetric(i) for o, i in self.models_info.items()}
+        for o in symmetric_override or []:
+            self.symmetric[int(o)] = True
+        self.points = {o: model_points(read_ply(self.dataset / "models" / f"obj_{o:06d}.ply").trimesh(), n_points,
+                                       seed=o) for o in self.models_info}
+        tfile = targets_file(self.dataset, split)
+        wanted = None
+        if tfile.is_file():
+            wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in read_json(tfile)}
+        self.instances = []  # (scene, im, obj, R, t)
+        for sd in list_scenes(self.dataset / split):
+            gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
+            for k in sorted(gt, key=int):
+                for inst, inf in zip(gt[k], info[k]):
+                    key = (int(sd.name), int(k), inst["obj_id"])
+                    if (wanted is not None and key not in wanted) or inf["visib_fract"] < 0.1:
+                        continue
+                    self.instances.append((*key, np.array(inst["cam_R_m2c"]).reshape(3, 3),
+                                           np.array(inst["cam_t_m2c"], float)))
+
+
+def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
+    by_key: dict[tuple, list[dict]] = {}
+    for r in results:
+        by_key.setdefault((r["scene_id"], r["im_id"], r["obj_id"]), []).append(r)
+    groups: dict[tuple, list] = {}
+    for inst in gt.instances:
+        groups.setdefault(inst[:3], []).append(inst)
+    per = []  # one record per target instance
+    for key, insts in groups.items():
+        ests = sorted(by_key.get(key, []), key=lambda r: -r["score"])
+        obj = key[2]
+        pts, sym = gt.points[obj], gt.symmetric[obj]
+        free = list(range(len(insts)))
+        matched = {}
+        for e in ests:
+            if not free:
+                break
+            errs = [add_or_adds(e["R"], e["t"], insts[i][3], insts[i][4], pts, sym) for i in free]
+            j = free.pop(int(np.argmin(errs)))
+            matched[j] = e
+        for i, g in enumerate(insts):
+            e = matched.get(i)
+            if e is None:
+                per.append({"obj_id": obj, "add": np.inf, "adds": np.inf, "add_s": np.inf, "re": np.inf, "te": np.inf})
+                continue
+            a = add(e["R"], e["t"], g[3], g[4], pts)
+            s = adds(e["R"], e["t"], g[3], g[4], pts)
+            per.append({"obj_id": obj, "add": a, "adds": s, "add_s": s if sym else a,
+                        "re": rotation_error_deg(e["R"], g[3]), "te": translation_error_mm(e["t"], g[4])})
+
+    def table(rows):
+        if not rows:
+            return None
+        diam = [gt.models_info[r["obj_id"]]["diameter"] for r in rows]
+        found = [r for r in rows if np.isfinite(r["add"])]
+        return {"instances": len(rows), "missing": len(rows) - len(found),
+                "auc_adds": 100 * auc([r["adds"] for r in rows]), "auc_add_s": 100 * auc([r["add_s"] for r in rows]),
+                "add_s": 100 * recall([r["add_s"] for r in rows], diam),
+                "adds_recall": 100 * recall([r["adds"] for r in rows], diam),
+                "add_recall": 100 * recall([r["add"] for r in rows], diam),
+                "rot_err_deg": float(np.mean([r["re"] for r in found])) if found else None,
+                "trans_err_mm": float(np.mean([r["te"] for r in found])) if found else None}
+    objs = sorted({r["obj_id"] for r in per})
+    return {"dataset": str(gt.dataset), "split": gt.split, "overall": table(per),
+            "per_object": {str(o): table([r for r in per if r["obj_id"] == o]) for o in objs}}
+
+
+def _f(x, nd=1):
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def markdown(res: dict, title: str = "Evaluation") -> str:
+    lines = [f"# {title}", "", f"{res['dataset']} ({res['split']})", "",
+             "| object | instances | AUC ADD-S | AUC ADD-(S) | ADD-(S) | rot err (deg) | trans err (mm) |",
+             "|---|---|---|---|---|---|---|"]
+    rows = list(res["per_object"].items()) + [("all", res["overall"])]
+    for name, t in rows:
+        if t:
+            lines.append(f"| {name} | {t['instances']} | {_f(t['auc_adds'])} | {_f(t['auc_add_s'])} | {_f(t['add_s'])} | "
+                         f"{_f(t['rot_err_deg'], 2)} | {_f(t['trans_err_mm'], 2)} |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_files(dataset, split, results_csv, out: Path | None = None, symmetric_override=None) -> dict:
+    gt = GroundTruth(dataset, split, symmetric_override=symmetric_override)
+    res = evaluate(gt, read_results_csv(results_csv, set(gt.models_info)))
+    res["results"] = str(results_csv)
+    if out is not None:
+        out = Path(out)
+        write_json_atomic(out.parent / f"{out.name}.json", res)  # names like noiseR2.5t4 hold dots
+        write_bytes_atomic(out.parent / f"{out.name}.md", markdown(res).encode())
+    return res

@@ -1,0 +1,108 @@
+"""Training and test crops: a square zoom-in around the object's box from scene_gt_info.json.
+
+The box is `bbox_visib` (what a detector of the visible object gives, as zoom-in methods such as
+GDR-Net use given detections); during training it is jittered (shift and scale) so the network
+does not rely on perfect boxes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..bop.reader import find_image, list_scenes
+from ..bop.writer import targets_file
+from ..errors import DatagenError
+from ..fileio import read_json
+from .geometry import encode, matrix_to_rot6d
+
+PAD = 1.5  # crop side = PAD x the box's longer side
+
+
+@dataclass
+class Item:
+    image: Path
+    scene_id: int
+    im_id: int
+    obj_id: int
+    K: np.ndarray
+    box: np.ndarray           # x, y, w, h
+    R: np.ndarray | None
+    t: np.ndarray | None
+
+
+def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool = True,
+               targets_only: bool = False) -> list[Item]:
+    dataset = Path(dataset)
+    wanted = None
+    if targets_only and targets_file(dataset, split).is_file():
+        wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in read_json(targets_file(dataset, split))}
+    items = []
+    for sd in list_scenes(dataset / split):
+        gt, info, cams = (read_json(sd / f) for f in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"))
+        for k in sorted(gt, key=int):
+            img = find_image(sd, "rgb", int(k))
+            if img is None:
+                raise DatagenError(f"{sd / 'rgb'}: image {int(k):06d} missing; a training dataset needs its images")
+            K = np.array(cams[k]["cam_K"], float).reshape(3, 3)
+            for inst, inf in zip(gt[k], info[k]):
+                if inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 0:
+                    continue
+                if wanted is not None and (int(sd.name), int(k), inst["obj_id"]) not in wanted:
+                    continue
+                items.append(Item(img, int(sd.name), int(k), inst["obj_id"], K, np.array(inf["bbox_visib"], float),
+                                  np.array(inst["cam_R_m2c"], float).reshape(3, 3),
+                                  np.array(inst["cam_t_m2c"], float)))
+    if not items and need_gt:
+        raise DatagenError(f"{dataset / split}: no instance with visib_fract >= {min_visib} to train on")
+    return items
+
+
+def crop_box(box: np.ndarray, rng: np.random.Generator | None = None, shift: float = 0.1, scale: float = 0.15):
+    x, y, w, h = box
+    c = np.array([x + w / 2 - 0.5, y + h / 2 - 0.5])  # pixel-centre coordinates
+    s = max(w, h) * PAD
+    if rng is not None:
+        c = c + rng.uniform(-shift, shift, 2) * np.array([w, h])
+        s = s * rng.uniform(1 - scale, 1 + scale)
+    return c, s
+
+
+def crop(image: np.ndarray, center: np.ndarray, size: float, out: int) -> np.ndarray:
+    """Square crop of side `size` px around `center`, resized to out x out (bilinear, border replicated)."""
+    k = out / size
+    A = np.array([[k, 0, out / 2 - 0.5 - k * center[0]], [0, k, out / 2 - 0.5 - k * center[1]]])
+    return cv2.warpAffine(image, A, (out, out), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+class ImageCache:
+    """Decoded images kept in memory (small datasets are read from disk once per run)."""
+
+    def __init__(self, limit_bytes: int = 2 << 30):
+        self.limit, self.used, self.data = limit_bytes, 0, {}
+
+    def get(self, path: Path) -> np.ndarray:
+        img = self.data.get(path)
+        if img is None:
+            img = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            if self.used + img.nbytes <= self.limit:
+                self.data[path] = img
+                self.used += img.nbytes
+        return img
+
+
+def make_sample(item: Item, cache: ImageCache, size: int, diameter: float, rng: np.random.Generator | None):
+    """(crop float32 [3,S,S], target vector [9] or None, centre, size)."""
+    img = cache.get(item.image)
+    c, s = crop_box(item.box, rng)
+    x = crop(img, c, s, size).astype(np.float32) / 255.0
+    if rng is not None:  # photometric jitter only: geometry must stay true to the labels
+        x = np.clip(x * rng.uniform(0.8, 1.2) + rng.uniform(-0.08, 0.08) + rng.normal(0, 0.01, x.shape), 0, 1)
+    x = (x - 0.5).transpose(2, 0, 1).astype(np.float32)
+    target = None
+    if item.R is not None:
+        R_allo, off, zn = encode(item.K, item.R, item.t, c, s, diameter)
+        target = np.concatenate([matrix_to_rot6d(R_allo), off, [zn]]).astype(np.float32)
+    return x, target, c, s

@@ -1,0 +1,214 @@
+"""`datagen train` and `datagen predict`.
+
+Training is seeded and deterministic on the CPU (fixed seeds, deterministic algorithms, no data
+loader workers); a checkpoint is written after every epoch and a rerun resumes from it; `--init RUN`
+starts from another run's weights (fine-tuning, as the paper did on 200 real images).
+Loss: a point-matching loss on the allocentric rotation (mean distance of 256 model points,
+in diameters, minimised over the object's symmetries: symmetry-aware) plus L1 on the centre
+offset and relative depth.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import DatagenError
+from ..evaluate import write_results_csv
+from ..fileio import read_json, write_json_atomic
+from ..metrics import model_points, symmetry_rotations
+from ..ply import read_ply
+from .data import ImageCache, load_items, make_sample
+from .geometry import decode, rot6d_to_matrix
+from .model import PoseNet
+
+CROP = 64
+
+
+def dataset_fingerprint(dataset: Path) -> dict:
+    info = read_json(Path(dataset) / "models" / "models_info.json")
+    cam = read_json(Path(dataset) / "camera.json")
+    objs = {k: round(float(v["diameter"]), 3) for k, v in sorted(info.items(), key=lambda kv: int(kv[0]))}
+    return {"objects": objs, "resolution": [cam["width"], cam["height"]],
+            "hash": hashlib.sha256(json.dumps(objs, sort_keys=True).encode()).hexdigest()[:12]}
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class ObjectTables:
+    """Per-object constants on the device: model points (in diameters) and symmetry rotations."""
+
+    def __init__(self, dataset: Path, obj_ids: list[int], device, n_points: int = 256):
+        info = {int(k): v for k, v in read_json(dataset / "models" / "models_info.json").items()}
+        self.obj_ids = obj_ids
+        self.index = {o: i for i, o in enumerate(obj_ids)}
+        self.diameter = {o: float(info[o]["diameter"]) for o in obj_ids}
+        pts = [model_points(read_ply(dataset / "models" / f"obj_{o:06d}.ply").trimesh(), n_points, seed=o)
+               / self.diameter[o] for o in obj_ids]
+        self.points = torch.tensor(np.stack(pts), dtype=torch.float32, device=device)  # (O, N, 3)
+        syms = [symmetry_rotations(info[o]) for o in obj_ids]
+        m = max(len(s) for s in syms)
+        padded = [np.concatenate([s, np.repeat(s[:1], m - len(s), 0)]) for s in syms]  # repeat identity
+        self.syms = torch.tensor(np.stack(padded), dtype=torch.float32, device=device)  # (O, S, 3, 3)
+
+
+def pose_loss(pred: torch.Tensor, target: torch.Tensor, oi: torch.Tensor, tables: ObjectTables) -> torch.Tensor:
+    Rp = rot6d_to_matrix(pred[:, :6])
+    Rg = rot6d_to_matrix(target[:, :6])
+    P = tables.points[oi]                                  # (B, N, 3)
+    S = tables.syms[oi]                                    # (B, S, 3, 3)
+    pp = P @ Rp.transpose(1, 2)                            # (B, N, 3)
+    pg = torch.einsum("bnk,bsjk,bij->bsni", P, S, Rg)      # GT points under each symmetry
+    lr = (pp[:, None] - pg).norm(dim=-1).mean(-1).min(dim=1).values
+    lt = (pred[:, 6:8] - target[:, 6:8]).abs().sum(-1) + (pred[:, 8] - target[:, 8]).abs()
+    return (lr + lt).mean()
+
+
+def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
+          batch: int = 32, lr: float = 1e-3, init: str | Path | None = None, progress: bool = True,
+          split: str = "train_pbr") -> dict:
+    dataset, run = Path(dataset), Path(run)
+    if not (dataset / "models" / "models_info.json").is_file():
+        raise DatagenError(f"{dataset}: models/models_info.json not found; not a BOP dataset root")
+    items = load_items(dataset, split)
+    fp = dataset_fingerprint(dataset)
+    obj_ids = sorted({it.obj_id for it in items})
+    dev = pick_device(device)
+    cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
+           "crop": CROP, "obj_ids": obj_ids, "fingerprint": fp, "init": str(init) if init else None}
+    run.mkdir(parents=True, exist_ok=True)
+    done = run / "run.json"
+    if done.is_file() and read_json(done).get("config") == cfg and (run / "model.pt").is_file():
+        return read_json(done)
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    tables = ObjectTables(dataset, obj_ids, dev)
+    model = PoseNet(len(obj_ids)).to(dev)
+    if init:
+        src = Path(init) / "model.pt"
+        if not src.is_file():
+            raise DatagenError(f"{src}: no trained model to start from (--init)")
+        state = torch.load(src, map_location=dev, weights_only=False)
+        if state["obj_ids"] != obj_ids:
+            raise DatagenError(f"{src}: trained for objects {state['obj_ids']}, this dataset has {obj_ids}")
+        model.load_state_dict(state["model"])
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
+    start, history = 0, []
+    ckpt = run / "checkpoint.pt"
+    if ckpt.is_file():
+        c = torch.load(ckpt, map_location=dev, weights_only=False)
+        if c["config"] == cfg:
+            model.load_state_dict(c["model"])
+            opt.load_state_dict(c["opt"])
+            sched.load_state_dict(c["sched"])
+            start, history = c["epoch"], c["history"]
+            torch.set_rng_state(c["torch_rng"])
+    cache = ImageCache()
+    from tqdm import tqdm
+    t0 = time.perf_counter()
+    for epoch in range(start, epochs):
+        model.train()
+        rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(epoch,)))
+        order = rng.permutation(len(items))
+        losses = []
+        bar = tqdm(range(0, len(order), batch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress,
+                   file=sys.stderr, leave=False)
+        for b0 in bar:
+            idx = order[b0:b0 + batch]
+            xs, ys, oi = [], [], []
+            for i in idx:
+                it = items[i]
+                x, y, _, _ = make_sample(it, cache, CROP, tables.diameter[it.obj_id], rng)
+                xs.append(x)
+                ys.append(y)
+                oi.append(tables.index[it.obj_id])
+            x = torch.from_numpy(np.stack(xs)).to(dev)
+            y = torch.from_numpy(np.stack(ys)).to(dev)
+            o = torch.tensor(oi, device=dev)
+            loss = pose_loss(model(x, o), y, o, tables)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{np.mean(losses):.4f}")
+        sched.step()
+        history.append(float(np.mean(losses)))
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                    "epoch": epoch + 1, "history": history, "config": cfg, "torch_rng": torch.get_rng_state()},
+                   run / "checkpoint.pt.tmp")
+        (run / "checkpoint.pt.tmp").replace(ckpt)
+    torch.save({"model": model.state_dict(), "obj_ids": obj_ids, "config": cfg}, run / "model.pt.tmp")
+    (run / "model.pt.tmp").replace(run / "model.pt")
+    rec = {"config": cfg, "loss_history": history, "instances": len(items),
+           "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
+    write_json_atomic(done, rec)
+    return rec
+
+
+def _check_run_matches(run: Path, dataset: Path) -> dict:
+    if not (run / "model.pt").is_file() or not (run / "run.json").is_file():
+        raise DatagenError(f"{run}: no finished training run (model.pt, run.json); train it with `datagen train`")
+    rec = read_json(run / "run.json")
+    fp = dataset_fingerprint(dataset)
+    trained = rec["config"]["fingerprint"]["objects"]
+    missing = {k: v for k, v in trained.items() if fp["objects"].get(k) != v}
+    if missing:
+        raise DatagenError(f"{run}: trained on a different dataset ({rec['config']['dataset']}): objects "
+                           f"{sorted(missing, key=int)} have other ids or diameters in {dataset / 'models'}")
+    return rec
+
+
+def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: str = "test", device: str = "auto",
+            baseline: str | None = None) -> int:
+    """Poses for every target instance of the split (boxes from gt_info), written as a BOP results CSV.
+
+    baseline='mean': no network; the training set's mean allocentric rotation, centre offset and
+    relative depth for every crop (the floor a learned estimator must clear).
+    """
+    run, dataset = Path(run), Path(dataset)
+    rec = _check_run_matches(run, dataset)
+    dev = pick_device(device)
+    obj_ids = rec["config"]["obj_ids"]
+    tables = ObjectTables(dataset, obj_ids, dev)
+    items = load_items(dataset, split, targets_only=True, need_gt=False)
+    cache = ImageCache()
+    mean = None
+    if baseline == "mean":
+        train_items = load_items(Path(rec["config"]["dataset"]), rec["config"]["split"])
+        per_obj: dict[int, list] = {}
+        for it in train_items:
+            per_obj.setdefault(it.obj_id, []).append(make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)[1])
+        mean = {o: np.mean(v, axis=0) for o, v in per_obj.items()}
+    else:
+        state = torch.load(run / "model.pt", map_location=dev, weights_only=False)
+        model = PoseNet(len(obj_ids)).to(dev)
+        model.load_state_dict(state["model"])
+        model.eval()
+    rows = []
+    for it in items:
+        if it.obj_id not in tables.index:
+            continue
+        t0 = time.perf_counter()
+        x, _, c, s = make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)
+        if mean is not None:
+            p = mean[it.obj_id]
+        else:
+            with torch.inference_mode():
+                p = model(torch.from_numpy(x[None]).to(dev), torch.tensor([tables.index[it.obj_id]], device=dev))[0]
+            p = p.cpu().numpy()
+        R_allo = rot6d_to_matrix(torch.from_numpy(np.asarray(p[:6], np.float32))).numpy().astype(float)
+        R, t = decode(it.K, R_allo, p[6:8].astype(float), float(p[8]), c, s, tables.diameter[it.obj_id])
+        rows.append({"scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id, "score": 1.0, "R": R, "t": t,
+                     "time": time.perf_counter() - t0})
+    write_results_csv(Path(out_csv), rows)
+    return len(rows)

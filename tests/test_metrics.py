@@ -1,0 +1,74 @@
+"""Pose metrics against hand-computed cases, and results-CSV handling."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datagen.errors import DatagenError
+from datagen.evaluate import read_results_csv, write_results_csv
+from datagen.metrics import add, adds, auc, recall, rotation_error_deg, symmetry_rotations, translation_error_mm
+from datagen.objects import ObjectLibrary
+
+PTS = np.random.default_rng(0).normal(0, 50, (500, 3))
+R0 = Rotation.from_euler("xyz", [10, -40, 70], degrees=True).as_matrix()
+T0 = np.array([10.0, -20.0, 600.0])
+
+
+def test_identity_pose_has_zero_error():
+    assert add(R0, T0, R0, T0, PTS) == 0 and adds(R0, T0, R0, T0, PTS) == 0
+    assert rotation_error_deg(R0, R0) == pytest.approx(0, abs=1e-6) and translation_error_mm(T0, T0) == 0
+
+
+def test_pure_translation_gives_add_equal_to_its_length():
+    d = np.array([3.0, 4.0, 12.0])  # |d| = 13
+    assert add(R0, T0 + d, R0, T0, PTS) == pytest.approx(13.0)
+    assert translation_error_mm(T0 + d, T0) == pytest.approx(13.0)
+
+
+def test_adds_is_at_most_add():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        Re = Rotation.random(random_state=rng).as_matrix()
+        te = T0 + rng.normal(0, 20, 3)
+        assert adds(Re, te, R0, T0, PTS) <= add(Re, te, R0, T0, PTS) + 1e-9
+
+
+def test_adds_is_invariant_under_the_objects_symmetries():
+    block = ObjectLibrary().get("woodblock")
+    pts = block.mesh.vertices  # the box's vertices: a point set with the object's symmetries
+    Re = Rotation.from_euler("xyz", [5, 3, -8], degrees=True).as_matrix() @ R0
+    te = T0 + [2.0, -1.0, 4.0]
+    base = adds(Re, te, R0, T0, pts)
+    syms = symmetry_rotations(block.info)
+    assert len(syms) == 8
+    for S in syms[1:]:
+        assert adds(Re @ S, te, R0, T0, pts) == pytest.approx(base, abs=1e-9)
+        assert add(R0 @ S, T0, R0, T0, pts) > 10  # ADD is not invariant
+        assert adds(R0 @ S, T0, R0, T0, pts) == pytest.approx(0, abs=1e-9)
+
+
+def test_auc_hand_computed_cases():
+    assert auc([0.0, 0.0, 0.0]) == 1.0
+    assert auc([np.inf, 150.0, 100.0]) == 0.0        # misses, including exactly at the 10 cm limit
+    assert auc([50.0]) == pytest.approx(0.5)          # (0.1 - 0.05) / 0.1
+    assert auc([0.0, np.inf]) == pytest.approx(0.5)   # pooled: every instance counts
+    assert auc([20.0, 60.0]) == pytest.approx((0.08 + 0.04) / 0.2)
+
+
+def test_recall_is_strictly_below_k_times_diameter():
+    assert recall([9.99, 10.0, 10.01, np.inf], [100.0] * 4) == 0.25
+
+
+def test_results_csv_round_trip_and_errors(tmp_path):
+    p = tmp_path / "r.csv"
+    write_results_csv(p, [{"scene_id": 0, "im_id": 3, "obj_id": 1, "score": 0.9, "R": R0, "t": T0, "time": 0.01}])
+    rows = read_results_csv(p, {1})
+    assert np.allclose(rows[0]["R"], R0, atol=1e-7) and np.allclose(rows[0]["t"], T0)
+    with pytest.raises(DatagenError, match="obj_id 1 is not in"):
+        read_results_csv(p, {2})
+    bad = tmp_path / "bad.csv"
+    bad.write_text(p.read_text() + "0,4,1,0.5,1 0 0 0 1 0 0 0,1 2 3,-1\n")
+    with pytest.raises(DatagenError, match=r"line 3: malformed row \(R needs 9 numbers"):
+        read_results_csv(bad, {1})
+    bad.write_text("scene,im\n")
+    with pytest.raises(DatagenError, match="line 1: the header"):
+        read_results_csv(bad)

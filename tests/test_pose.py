@@ -1,0 +1,91 @@
+"""The built-in estimator: it learns, is deterministic, resumes, fine-tunes; the study end to end."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from datagen.evaluate import evaluate_files
+from datagen.pose.train import predict, train
+
+from conftest import ROOT, TINY, datagen
+
+pytestmark = pytest.mark.slow
+
+
+def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path):
+    """Fitting its training images well above the mean-pose floor shows the whole chain is right
+    (crops, targets, loss, decoding). Generalisation figures come from the small study."""
+    run = tmp_path / "run"
+    train(tiny_dataset_320, run, epochs=150, seed=0, device="cpu", progress=False)
+    predict(run, tiny_dataset_320, tmp_path / "fit.csv", split="train_pbr", device="cpu")
+    predict(run, tiny_dataset_320, tmp_path / "mean.csv", split="train_pbr", device="cpu", baseline="mean")
+    fit = evaluate_files(tiny_dataset_320, "train_pbr", tmp_path / "fit.csv")
+    mean = evaluate_files(tiny_dataset_320, "train_pbr", tmp_path / "mean.csv")
+    assert fit["overall"]["auc_add_s"] > mean["overall"]["auc_add_s"] + 20
+    # rotation error is meaningful for the asymmetric tea box (obj 1), not for the can
+    assert fit["per_object"]["1"]["rot_err_deg"] < mean["per_object"]["1"]["rot_err_deg"]
+
+
+def test_training_is_deterministic_and_resumes_after_sigkill(tiny_dataset_320, tmp_path):
+    ref = train(tiny_dataset_320, tmp_path / "ref", epochs=120, seed=3, device="cpu", progress=False)
+    run = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "datagen.cli", "train", str(tiny_dataset_320), "--out", str(run), "--epochs", "120",
+           "--seed", "3", "--device", "cpu", "--no-progress"]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None and not (run / "checkpoint.pt").exists():
+        time.sleep(0.01)
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert (run / "checkpoint.pt").exists() and not (run / "run.json").exists(), "killed before it finished"
+    again = train(tiny_dataset_320, run, epochs=120, seed=3, device="cpu", progress=False)
+    assert again["loss_history"] == ref["loss_history"]
+
+
+def test_fine_tuning_and_mismatched_runs(tiny_dataset_320, tiny_dataset, tmp_path):
+    base = tmp_path / "base"
+    train(tiny_dataset_320, base, epochs=2, seed=0, device="cpu", progress=False)
+    datagen("train", tiny_dataset_320, "--out", tmp_path / "ft", "--epochs", "1", "--init", base, "--no-progress")
+    assert json.loads((tmp_path / "ft" / "run.json").read_text())["config"]["init"] == str(base)
+    # a run folder from a different dataset: the objects' ids or diameters differ
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset, other)
+    info = json.loads((other / "models" / "models_info.json").read_text())
+    info["1"]["diameter"] += 50
+    (other / "models" / "models_info.json").write_text(json.dumps(info))
+    p = datagen("predict", base, "--dataset", other, "--split", "train_pbr", "--out", tmp_path / "x.csv", check=False)
+    assert p.returncode != 0 and "trained on a different dataset" in p.stderr and "Traceback" not in p.stderr
+    # a training dataset without images
+    noimg = tmp_path / "noimg"
+    shutil.copytree(tiny_dataset, noimg, ignore=shutil.ignore_patterns("rgb"))
+    p = datagen("train", noimg, "--out", tmp_path / "r2", "--epochs", "1", check=False)
+    assert p.returncode != 0 and "a training dataset needs its images" in p.stderr
+
+
+def test_tiny_study_end_to_end(tmp_path):
+    out = tmp_path / "study"
+    datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress")
+    report = (out / "report.md").read_text()
+    summary = json.loads((out / "study.json").read_text())
+    for v in ("I", "II", "III", "IV", "V", "VI", "VII"):
+        row = [ln for ln in report.splitlines() if ln.startswith(f"| {v} |")]
+        assert row, v
+        cells = [c.strip() for c in row[0].split("|")[3:6]]
+        assert all(c != "-" and float(c.split()[0]) >= 0 for c in cells), row
+    assert (out / "figure5_auc_adds_vs_sigma_t.png").is_file() and (out / "figure6_adds_vs_sigma_t.png").is_file()
+    # every number is reproduced by `datagen evaluate` from the saved CSV
+    for label, rows in summary["results"].items():
+        for r in rows:
+            datagen("evaluate", "--dataset", r["dataset"], "--split", r["split"], "--results", r["csv"], "--out",
+                    tmp_path / label)
+            res = json.loads((tmp_path / f"{label}.json").read_text())["overall"]
+            for k in ("auc_adds", "auc_add_s", "add_s"):
+                assert res[k] == pytest.approx(r[k]), (label, k)
