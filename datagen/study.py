@@ -73,14 +73,14 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
                 evals.append(("test_marker", {"I": "VI", "II": "VII"}[name]))
             for split, label in evals:
                 csv = cdir / _csv_name(name, s, split)
-                if not csv.is_file():
+                if not csv.is_file() or csv.stat().st_mtime < (run / "model.pt").stat().st_mtime:
                     predict(run, ds, csv, split=split, device=device)
                 res = evaluate_files(ds, split, csv)
                 results.setdefault(label, []).append({k: res["overall"][k] for k in KEYS} |
                                                      {"csv": str(csv), "dataset": str(ds), "split": split})
     # the floor: the training set's mean pose, from variant I's first run
     csv = cdir / _csv_name("meanpose", 0, "test")
-    if not csv.is_file():
+    if not csv.is_file() or csv.stat().st_mtime < (rdir / "I" / "seed0" / "model.pt").stat().st_mtime:
         predict(rdir / "I" / "seed0", datasets["I"], csv, split="test", baseline="mean")
     res = evaluate_files(datasets["I"], "test", csv)
     results["mean pose"] = [{k: res["overall"][k] for k in KEYS} |
