@@ -18,11 +18,21 @@ def _resolution(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"--resolution must look like 640x480, got '{s}'") from None
 
 
+def _shard(s: str) -> tuple[int, int]:
+    try:
+        i, n = s.split("/")
+        return int(i), int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard must look like 0/4, got '{s}'") from None
+
+
 def cmd_render(a) -> int:
     from .render.runner import render_dataset
     summary = render_dataset(a.recipe, a.out, split=a.split, scenes=a.scenes, views=a.views, seed=a.seed,
                              resolution=a.resolution, samples=a.samples, threads=a.threads,
-                             progress=not a.no_progress)
+                             progress=not a.no_progress, workers=a.workers,
+                             max_scenes_per_worker=a.max_scenes_per_worker, executor=a.executor,
+                             address=a.address, shard=a.shard)
     spv = summary.get("seconds_per_view")
     if spv:
         print("seconds per view: " + ", ".join(f"{k} {v:.2f}" for k, v in spv.items()))
@@ -182,6 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resolution", type=_resolution, help="WxH (overrides render.resolution; K is scaled)")
     r.add_argument("--samples", type=int, help="Cycles samples (overrides render.samples)")
     r.add_argument("--threads", type=int, default=0, help="Cycles threads (0: all cores)")
+    r.add_argument("--workers", type=int, default=1, help="scenes rendered in this many processes")
+    r.add_argument("--max-scenes-per-worker", type=int, help="restart a worker after this many scenes (flat memory)")
+    r.add_argument("--executor", default="local", help="local (default) or ray")
+    r.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
+    r.add_argument("--shard", type=_shard, help="I/N: render scenes with id %% N == I (job arrays, e.g. SLURM)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_render)
 

@@ -153,3 +153,52 @@ def test_user_models_folder_and_texture_folder_render(tmp_path):
     assert world["floor"]["kind"] == "image" and world["floor"]["image"].endswith("wood.png")
     assert (out / "models" / "obj_000012.png").is_file()
     assert len(json.loads((sd / "scene_markers.json").read_text())["0"]["marker"]) == 4  # generated layout
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                stat = (p / "stat").read_text()
+                cmd = (p / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid and b"spawn_main" in cmd:
+                out.append(int(p.name))
+    return out
+
+
+def test_two_workers_with_one_killed_mid_scene_give_the_same_labels(tiny_dataset, tmp_path):
+    out = tmp_path / "w2"
+    cmd = [sys.executable, "-m", "datagen.cli", "render", str(TINY), "--out", str(out), *TINY_ARGS, "--workers", "2",
+           "--threads", "1"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    killed = None
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and killed is None:
+        if list((out / "train_pbr").glob(".tmp_*/rgb/000000.png")) if (out / "train_pbr").exists() else []:
+            kids = _children(proc.pid)
+            if kids:
+                killed = kids[0]
+                os.kill(killed, signal.SIGKILL)
+        time.sleep(0.02)
+    _, err = proc.communicate(timeout=600)
+    assert killed is not None, "no worker was caught mid-scene"
+    assert proc.returncode == 0, err
+    assert "a render worker died; retrying" in err
+    assert labels(out) == labels(tiny_dataset)
+
+
+def test_shards_together_equal_one_run(tiny_dataset, tmp_path):
+    out = tmp_path / "sharded"
+    for i in range(2):
+        datagen("render", TINY, "--out", out, *TINY_ARGS, "--shard", f"{i}/2")
+    assert labels(out) == labels(tiny_dataset)
+
+
+def test_ray_executor_gives_the_same_labels(tiny_dataset, tmp_path):
+    out = tmp_path / "ray"
+    datagen("render", TINY, "--out", out, *TINY_ARGS, "--executor", "ray", "--threads", "1",
+            "--max-scenes-per-worker", "1")
+    assert labels(out) == labels(tiny_dataset)

@@ -70,10 +70,16 @@ def crop_box(box: np.ndarray, rng: np.random.Generator | None = None, shift: flo
     return c, s
 
 
-def crop(image: np.ndarray, center: np.ndarray, size: float, out: int) -> np.ndarray:
-    """Square crop of side `size` px around `center`, resized to out x out (bilinear, border replicated)."""
-    k = out / size
-    A = np.array([[k, 0, out / 2 - 0.5 - k * center[0]], [0, k, out / 2 - 0.5 - k * center[1]]])
+def rot2(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def crop(image: np.ndarray, center: np.ndarray, size: float, out: int, theta: float = 0.0) -> np.ndarray:
+    """Square crop of side `size` px around `center`, turned by `theta` (image plane), resized to out x out."""
+    M = (out / size) * rot2(theta)
+    o = np.array([out / 2 - 0.5, out / 2 - 0.5])
+    A = np.concatenate([M, (o - M @ center)[:, None]], axis=1)
     return cv2.warpAffine(image, A, (out, out), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -97,12 +103,19 @@ def make_sample(item: Item, cache: ImageCache, size: int, diameter: float, rng: 
     """(crop float32 [3,S,S], target vector [9] or None, centre, size)."""
     img = cache.get(item.image)
     c, s = crop_box(item.box, rng)
-    x = crop(img, c, s, size).astype(np.float32) / 255.0
+    # in-plane turn of the crop: the same as turning the allocentric pose about the viewing ray, so
+    # each training view also teaches the rotated ones
+    theta = float(rng.uniform(-np.pi / 3, np.pi / 3)) if rng is not None else 0.0
+    x = crop(img, c, s, size, theta).astype(np.float32) / 255.0
     if rng is not None:  # photometric jitter only: geometry must stay true to the labels
         x = np.clip(x * rng.uniform(0.8, 1.2) + rng.uniform(-0.08, 0.08) + rng.normal(0, 0.01, x.shape), 0, 1)
     x = (x - 0.5).transpose(2, 0, 1).astype(np.float32)
     target = None
     if item.R is not None:
         R_allo, off, zn = encode(item.K, item.R, item.t, c, s, diameter)
+        if theta:
+            Rz = np.eye(3)
+            Rz[:2, :2] = rot2(theta)
+            R_allo, off = Rz @ R_allo, rot2(theta) @ off
         target = np.concatenate([matrix_to_rot6d(R_allo), off, [zn]]).astype(np.float32)
     return x, target, c, s

@@ -297,13 +297,104 @@ class SceneRenderer:
         return t
 
 
+_WORKER: dict = {}
+
+
+def _render_job(job: dict) -> dict:
+    """Render one scene into its folder (temporary folder, then rename). Runs in any process."""
+    key = job["key"]
+    r = _WORKER.get(key)
+    if r is None:
+        recipe = Recipe.model_validate_json(job["recipe"])
+        _WORKER.clear()
+        r = _WORKER[key] = SceneRenderer(recipe, ObjectLibrary(recipe.objects.models_dir), Intrinsics(*job["intr"]),
+                                         job["threads"])
+    split_dir, s = Path(job["split_dir"]), job["scene_id"]
+    final = split_dir / f"{s:06d}"
+    if final.is_dir():  # a retried task whose first try finished
+        return {"scene_id": s, "timings": read_json(final / "scene_timings.json"), "pid": os.getpid()}
+    tmp = split_dir / f".tmp_{s:06d}_{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        timings = r.render(s, job["split"], job["seed"], tmp)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    import resource
+    return {"scene_id": s, "timings": timings, "pid": os.getpid(),
+            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
+    """Scenes in `workers` spawned processes (each its own bpy), each replaced after `max_scenes`.
+
+    A worker that dies (killed, out of memory) breaks the pool; the scenes not yet finished are
+    submitted again to a new pool, up to `retries` times.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+    pending = {j["scene_id"]: j for j in jobs}
+    tries = 0
+    while pending:
+        broken = False
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 max_tasks_per_child=max_scenes) as pool:
+            futs = {pool.submit(_render_job, j): sid for sid, j in pending.items()}
+            for f in as_completed(futs):
+                sid = futs[f]
+                try:
+                    res = f.result()
+                except BrokenProcessPool:
+                    broken = True
+                    continue
+                pending.pop(sid, None)
+                on_done(res)
+        if broken:
+            tries += 1
+            if tries > retries:
+                raise DatagenError(f"render workers kept dying; scenes {sorted(pending)} not rendered after "
+                                   f"{retries} retries (out of memory? try fewer --workers)")
+            log.warning("a render worker died; retrying %d unfinished scene(s) (attempt %d of %d)", len(pending),
+                        tries, retries)
+
+
+def _run_ray(jobs, address, max_scenes, on_done, retries=3):
+    try:
+        import ray
+    except ImportError:
+        raise DatagenError("--executor ray needs Ray: pip install 'ray[default]' (an optional extra: "
+                           "pip install -e '.[ray]')") from None
+    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
+             **({} if address else {"include_dashboard": False}))
+    task = ray.remote(max_retries=retries, max_calls=max_scenes or 0)(_render_job)
+    refs = [task.remote(j) for j in jobs]
+    while refs:
+        done, refs = ray.wait(refs, num_returns=1)
+        for d in done:
+            on_done(ray.get(d))
+
+
 def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "train_pbr", scenes: int | None = None,
                    views: int | None = None, seed: int | None = None, resolution: tuple[int, int] | None = None,
-                   samples: int | None = None, threads: int = 0, progress: bool = True,
-                   sheet: bool = True) -> dict:
-    """Render (or resume) a dataset; returns a summary with per-stage seconds per view."""
+                   samples: int | None = None, threads: int = 0, progress: bool = True, sheet: bool = True,
+                   workers: int = 1, max_scenes_per_worker: int | None = None, executor: str = "local",
+                   address: str | None = None, shard: tuple[int, int] | None = None) -> dict:
+    """Render (or resume) a dataset; returns a summary with per-stage seconds per view.
+
+    Scenes are independent (seeded by recipe seed, split and scene id), so one worker, K workers,
+    a Ray cluster or N shards of a job array all produce the same dataset.
+    """
     if split not in SPLITS:
         raise DatagenError(f"unknown split '{split}'; choose from {list(SPLITS)}")
+    if workers < 1:
+        raise DatagenError(f"--workers must be >= 1, got {workers}")
+    if executor not in ("local", "ray"):
+        raise DatagenError(f"--executor must be local or ray, got '{executor}'")
+    if shard is not None and not (0 <= shard[0] < shard[1]):
+        raise DatagenError(f"--shard I/N needs 0 <= I < N, got {shard[0]}/{shard[1]}")
     overrides = {}
     if scenes is not None:
         overrides["scenes"] = scenes
@@ -327,37 +418,50 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     split_dir.mkdir(parents=True, exist_ok=True)
     for stale in split_dir.glob(".tmp_*"):
         shutil.rmtree(stale, ignore_errors=True)
-    todo = [s for s in range(recipe.scenes) if not (split_dir / f"{s:06d}").is_dir()]
-    renderer = SceneRenderer(recipe, library, intr, threads) if todo else None
+    mine = [s for s in range(recipe.scenes) if shard is None or s % shard[1] == shard[0]]
+    todo = [s for s in mine if not (split_dir / f"{s:06d}").is_dir()]
+    rj = recipe.model_dump_json()
+    jobs = [{"key": recipe.hash() + str(intr), "recipe": rj, "intr": [intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
+                                                                       intr.height],
+             "threads": threads, "split": split, "seed": recipe.render.seed, "split_dir": str(split_dir),
+             "scene_id": s} for s in todo]
     from tqdm import tqdm
-    bar = tqdm(total=recipe.scenes, initial=recipe.scenes - len(todo), desc=f"render {split}", unit="scene",
+    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"render {split}", unit="scene",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    timings = []
+    done: list[dict] = []
+
+    def on_done(res):
+        done.append(res)
+        bar.update(1)
+
     try:
-        for s in todo:
-            tmp = split_dir / f".tmp_{s:06d}_{os.getpid()}"
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
+        if executor == "ray":
+            _run_ray(jobs, address, max_scenes_per_worker, on_done)
+        elif workers > 1 or max_scenes_per_worker:
+            _run_local_pool(jobs, workers, max_scenes_per_worker, on_done)
+        else:
             try:
-                timings.append(renderer.render(s, split, recipe.render.seed, tmp))
-                os.rename(tmp, split_dir / f"{s:06d}")
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            bar.update(1)
+                for j in jobs:
+                    on_done(_render_job(j))
+            finally:
+                for r in _WORKER.values():
+                    r.bs.close()
+                _WORKER.clear()
     finally:
         bar.close()
-        if renderer is not None:
-            renderer.bs.close()
-    if split.startswith("test"):
+    complete = all((split_dir / f"{s:06d}").is_dir() for s in range(recipe.scenes))
+    if split.startswith("test") and complete:
         write_json_atomic(targets_file(out, split), test_targets(split_dir), indent=None)
-    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo)}
+    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo),
+               "workers": {str(r["pid"]): sum(1 for x in done if x["pid"] == r["pid"]) for r in done}}
+    timings = [r["timings"] for r in sorted(done, key=lambda r: r["scene_id"])]
     if timings:
         n_views = sum(t["views"] for t in timings)
         keys = [k for k in timings[0] if k != "views"]
         summary["seconds_per_view"] = {k: sum(t[k] for t in timings) / n_views for k in keys}
         summary["seconds_per_view"]["total"] = sum(summary["seconds_per_view"].values())
-    if sheet:
+    summary["rss_mb_per_scene"] = [r.get("max_rss_mb") for r in sorted(done, key=lambda r: r["scene_id"])]
+    if sheet and complete:
         p = contact_sheet(split_dir, out / f"contact_sheet_{split}.png")
         summary["contact_sheet"] = str(p) if p else None
     return summary
