@@ -21,7 +21,7 @@ from .variants import VARIANTS, build_variants
 
 SCALES = {
     "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4),
-    "small": dict(scenes=24, views=8, test_scenes=12, test_views=2, resolution=(256, 192), samples=4, epochs=40),
+    "small": dict(scenes=100, views=10, test_scenes=25, test_views=2, resolution=(256, 192), samples=4, epochs=60),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40),
 }
 # The paper's Tables 2 and 3 (teabox, GDR-Net): AUC of ADD-S, AUC of ADD-(S), ADD-(S)
@@ -138,7 +138,12 @@ def _plots(out: Path, summary: dict) -> list[str]:
 
 
 def _orderings(res: dict) -> list[str]:
-    def m(name, key="add_s"):
+    # ADD-(S) separates the variants best (the paper's choice); when it is 0 everywhere (a model too
+    # weak for the 0.1 d threshold), the AUC of ADD-(S) is compared instead
+    primary = "add_s" if any((_stat(r, "add_s")[0] or 0) > 0 for r in res.values()) else "auc_add_s"
+    label = {"add_s": "ADD-(S)", "auc_add_s": "AUC of ADD-(S)"}[primary]
+
+    def m(name, key=primary):
         return _stat(res[name], key)[0] if name in res else None
     checks = [("I", "II", "markerless training beats training with fixed markers"),
               ("III", "II", "inpainting recovers from the markers"),
@@ -152,12 +157,17 @@ def _orderings(res: dict) -> list[str]:
         if ma is None or mb is None:
             continue
         held = "held" if ma > mb else ("tied" if ma == mb else "did not hold")
-        lines.append(f"- {a} > {b} ({what}; the paper: yes): {held} here (ADD-(S) {ma:.1f} vs {mb:.1f}).")
+        lines.append(f"- {a} > {b} ({what}; the paper: yes): {held} here ({label} {ma:.1f} vs {mb:.1f}).")
     if "mean pose" in res and "I" in res:
         a, b = m("I", "auc_add_s"), m("mean pose", "auc_add_s")
         lines.append(f"- The estimator trained on I {'beats' if a > b else 'does not beat'} the training set's mean "
-                     f"pose: AUC of ADD-(S) {a:.1f} vs {b:.1f}, ADD-(S) {m('I'):.1f} vs {m('mean pose'):.1f}"
+                     f"pose: AUC of ADD-(S) {a:.1f} vs {b:.1f}, ADD-(S) {m('I', 'add_s'):.1f} vs {m('mean pose', 'add_s'):.1f}"
                      + ("" if a > b else " (too little data or training for this scale)") + ".")
+    grid = [n for n in res if n.startswith("noise")]
+    if len(grid) > 1:
+        vals = [m(n) for n in grid]
+        lines.append(f"- Across the noise grid {label} spans {min(vals):.1f}-{max(vals):.1f}; with one seed, differences "
+                     f"of that size between variants are not meaningful: use --seeds 3 or more.")
     return lines
 
 

@@ -14,6 +14,7 @@ Table 3 check). Files are hardlinked where the filesystem allows, copied otherwi
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 from pathlib import Path
@@ -78,7 +79,6 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
                 raise DatagenError(f"{sd / d}: missing; variants need a datagen render with marker twins "
                                    f"(rgb/, rgb_marker/, rgb_markeraug/)")
     recipe = render_dir / "recipe.yaml"
-    import hashlib
     recipe_hash = hashlib.sha256(recipe.read_bytes()).hexdigest()[:16] if recipe.is_file() else None
     inpaint_rec = None
     if "III" in variants:

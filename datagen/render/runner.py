@@ -6,6 +6,7 @@ A scene folder that exists is complete; re-running the same command skips it. Se
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import shutil
@@ -96,7 +97,6 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
 
 
 def json_roundtrip(obj):
-    import json
     return json.loads(dumps_json(obj))
 
 
