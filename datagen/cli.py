@@ -92,7 +92,7 @@ def cmd_fidelity(a) -> int:
 
 def cmd_bench(a) -> int:
     from .bench import run_bench
-    run_bench(Path(a.dataset), Path(a.out))
+    run_bench(Path(a.dataset), Path(a.out), quick=a.quick)
     print((Path(a.out) / "bench.md").read_text())
     return 0
 
@@ -245,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="per-stage speed on a rendered dataset (JSON + markdown)")
     b.add_argument("dataset", nargs="?", default="output/default")
     b.add_argument("--out", default="output/bench")
+    b.add_argument("--quick", action="store_true", help="skip the measurements that render")
     b.set_defaults(func=cmd_bench)
 
     va = sub.add_parser("validate", help="check any BOP dataset; exit 1 with a report of every problem")

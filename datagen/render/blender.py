@@ -17,7 +17,7 @@ import OpenEXR
 from scipy.spatial.transform import Rotation
 
 from ..errors import DatagenError
-from ..fileio import read_image, write_image_atomic
+from ..fileio import read_image
 from ..geometry import Intrinsics, blender_camera_from_K, opencv_cam_world_to_blender
 from ..objects import ObjectLibrary
 from ..ply import MeshData
@@ -412,9 +412,20 @@ class BlenderScene:
     def set_camera(self, T_world_cam_cv_mm: np.ndarray) -> None:
         _set_matrix(self.camera, _to_m(opencv_cam_world_to_blender(np.asarray(T_world_cam_cv_mm, float))))
 
-    def render_beauty(self, path: Path, cfg, seed: int, jpg_quality: int = 95) -> float:
-        """Path-traced RGB written to `path` (PNG or JPEG by its suffix). Returns the render seconds."""
+    def render_beauty(self, cfg, seed: int, region: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, float]:
+        """Path-traced RGB (uint8, H x W x 3) and the render seconds.
+
+        `region` (x0, y0, x1, y1, pixels, end exclusive) renders only that box (Cycles render border,
+        full frame kept); pixels outside it are undefined and must come from elsewhere.
+        """
         sc = self.sc
+        W, H = self.intr.width, self.intr.height
+        sc.render.use_border = region is not None
+        sc.render.use_crop_to_border = False
+        if region is not None:
+            x0, y0, x1, y1 = region
+            sc.render.border_min_x, sc.render.border_max_x = x0 / W, x1 / W
+            sc.render.border_min_y, sc.render.border_max_y = 1.0 - y1 / H, 1.0 - y0 / H  # Blender: y up
         c = sc.cycles
         c.samples = cfg.samples
         c.use_adaptive_sampling = cfg.adaptive_threshold > 0
@@ -440,9 +451,8 @@ class BlenderScene:
         t0 = time.perf_counter()
         bpy.ops.render.render(write_still=True)
         dt = time.perf_counter() - t0
-        # re-encode: drops Cycles' timing metadata (same scene, same bytes) and writes atomically
-        write_image_atomic(path, read_image(raw), jpg_quality)
-        return dt
+        sc.render.use_border = False
+        return read_image(raw), dt
 
     def render_labels(self, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
         """Exact per-pixel Z depth (mm, 0 = none) and object pass index at pixel centres.

@@ -49,6 +49,16 @@ def quiet_stdout():
         os.close(devnull)
 
 
+def twin_region(marker_px: np.ndarray, margin: int) -> tuple:
+    """Box (x0, y0, x1, y1) around every marker pixel grown by `margin`; () when no marker shows."""
+    ys, xs = np.nonzero(marker_px)
+    if len(xs) == 0:
+        return ()
+    H, W = marker_px.shape
+    return (max(0, int(xs.min()) - margin), max(0, int(ys.min()) - margin),
+            min(W, int(xs.max()) + 1 + margin), min(H, int(ys.max()) + 1 + margin))
+
+
 def resolve_intrinsics(recipe: Recipe, resolution: tuple[int, int] | None = None) -> Intrinsics:
     r = recipe.render
     if r.camera_json is not None:
@@ -228,15 +238,28 @@ class SceneRenderer:
             rc = R.render
             self.bs.show_markers(None)
             with quiet_stdout():
-                t["render_rgb"] += self.bs.render_beauty(folder / "rgb" / name, rc, view_seed, R.output.jpg_quality)
+                plain, dt = self.bs.render_beauty(rc, view_seed)
+            t["render_rgb"] += dt
+            write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
             variant_passes = {}
             for variant, spec in (("marker", fixed), ("markeraug", aug)):
                 self.bs.show_markers(variant)
                 with quiet_stdout():
-                    t[f"render_rgb_{variant}"] += self.bs.render_beauty(folder / f"rgb_{variant}" / name, rc,
-                                                                        view_seed, R.output.jpg_quality)
                     d_v, i_v, dt = self.bs.render_labels(view_seed)
                 t["labels"] += dt
+                region = twin_region(i_v >= MARKER_BASE, rc.twin_margin_px) if rc.twin_margin_px is not None else None
+                if region == ():  # cheaper twins and no marker in view: the twin is the markerless render
+                    img, dt = plain, 0.0
+                else:
+                    with quiet_stdout():
+                        img, dt = self.bs.render_beauty(rc, view_seed, region or None)
+                    if region:
+                        x0, y0, x1, y1 = region
+                        comp = plain.copy()
+                        comp[y0:y1, x0:x1] = img[y0:y1, x0:x1]
+                        img = comp
+                t[f"render_rgb_{variant}"] += dt
+                write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
                 variant_passes[variant] = (d_v, i_v, spec)
             self.bs.show_markers(None)
 
@@ -323,7 +346,9 @@ def _render_job(job: dict) -> dict:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     import resource
-    return {"scene_id": s, "timings": timings, "pid": os.getpid(),
+    with open("/proc/self/statm") as f:  # resident set now, after the scene
+        rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    return {"scene_id": s, "timings": timings, "pid": os.getpid(), "rss_mb": rss,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -381,7 +406,8 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
                    views: int | None = None, seed: int | None = None, resolution: tuple[int, int] | None = None,
                    samples: int | None = None, threads: int = 0, progress: bool = True, sheet: bool = True,
                    workers: int = 1, max_scenes_per_worker: int | None = None, executor: str = "local",
-                   address: str | None = None, shard: tuple[int, int] | None = None) -> dict:
+                   address: str | None = None, shard: tuple[int, int] | None = None,
+                   overrides: dict | None = None) -> dict:
     """Render (or resume) a dataset; returns a summary with per-stage seconds per view.
 
     Scenes are independent (seeded by recipe seed, split and scene id), so one worker, K workers,
@@ -395,7 +421,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         raise DatagenError(f"--executor must be local or ray, got '{executor}'")
     if shard is not None and not (0 <= shard[0] < shard[1]):
         raise DatagenError(f"--shard I/N needs 0 <= I < N, got {shard[0]}/{shard[1]}")
-    overrides = {}
+    overrides = dict(overrides or {})
     if scenes is not None:
         overrides["scenes"] = scenes
     if views is not None:
@@ -460,7 +486,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         keys = [k for k in timings[0] if k != "views"]
         summary["seconds_per_view"] = {k: sum(t[k] for t in timings) / n_views for k in keys}
         summary["seconds_per_view"]["total"] = sum(summary["seconds_per_view"].values())
-    summary["rss_mb_per_scene"] = [r.get("max_rss_mb") for r in sorted(done, key=lambda r: r["scene_id"])]
+    summary["rss_mb_per_scene"] = [r.get("rss_mb") for r in sorted(done, key=lambda r: r["scene_id"])]
     if sheet and complete:
         p = contact_sheet(split_dir, out / f"contact_sheet_{split}.png")
         summary["contact_sheet"] = str(p) if p else None
