@@ -352,6 +352,10 @@ def _render_job(job: dict) -> dict:
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def _worker_init(sys_path: list[str]) -> None:
+    sys.path[:] = sys_path
+
+
 def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     """Scenes in `workers` spawned processes (each its own bpy), each replaced after `max_scenes`.
 
@@ -365,8 +369,10 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     tries = 0
     while pending:
         broken = False
+        from .. import SYS_PATH_BEFORE_BPY
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 max_tasks_per_child=max_scenes) as pool:
+                                 max_tasks_per_child=max_scenes, initializer=_worker_init,
+                                 initargs=(SYS_PATH_BEFORE_BPY,)) as pool:
             futs = {pool.submit(_render_job, j): sid for sid, j in pending.items()}
             for f in as_completed(futs):
                 sid = futs[f]
