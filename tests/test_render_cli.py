@@ -228,3 +228,22 @@ def test_cheaper_twins_match_full_twins_inside_their_region(tiny_dataset, tmp_pa
             assert np.array_equal(cheap[inside], full[inside]), "the render border reproduces the full render"
             assert np.array_equal(cheap[~inside], plain[~inside])
     assert checked
+
+
+def test_full_disk_gives_a_clear_error_and_keeps_completed_scenes(tmp_path):
+    from datagen.bop.validate import validate
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        out = mnt / "ds"
+        p = datagen("render", TINY, "--out", out, "--scenes", "40", "--no-progress", check=False)
+        _assert_fails(p, "No space left on device", "complete and intact", "rerun the same command")
+        done = [d for d in (out / "train_pbr").iterdir() if d.is_dir() and d.name.isdigit()]
+        assert done, "some scenes fitted before the disk was full"
+        assert not list((out / "train_pbr").glob(".tmp_*")), "no half scene left behind"
+        rep = validate(out)
+        assert rep.ok, rep.problems[:5]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)

@@ -408,6 +408,21 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
             on_done(ray.get(d))
 
 
+def _dispatch(jobs, executor, workers, max_scenes, address, on_done) -> None:
+    if executor == "ray":
+        _run_ray(jobs, address, max_scenes, on_done)
+    elif workers > 1 or max_scenes:
+        _run_local_pool(jobs, workers, max_scenes, on_done)
+    else:
+        try:
+            for j in jobs:
+                on_done(_render_job(j))
+        finally:
+            for r in _WORKER.values():
+                r.bs.close()
+            _WORKER.clear()
+
+
 def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "train_pbr", scenes: int | None = None,
                    views: int | None = None, seed: int | None = None, resolution: tuple[int, int] | None = None,
                    samples: int | None = None, threads: int = 0, progress: bool = True, sheet: bool = True,
@@ -467,18 +482,12 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         bar.update(1)
 
     try:
-        if executor == "ray":
-            _run_ray(jobs, address, max_scenes_per_worker, on_done)
-        elif workers > 1 or max_scenes_per_worker:
-            _run_local_pool(jobs, workers, max_scenes_per_worker, on_done)
-        else:
-            try:
-                for j in jobs:
-                    on_done(_render_job(j))
-            finally:
-                for r in _WORKER.values():
-                    r.bs.close()
-                _WORKER.clear()
+        try:
+            _dispatch(jobs, executor, workers, max_scenes_per_worker, address, on_done)
+        except OSError as e:  # a full disk, a file made unwritable under us
+            raise DatagenError(f"{e.filename or out}: {e.strerror} while rendering; the {len(done)} scene(s) "
+                               f"finished in this run and all earlier ones are complete and intact; fix it "
+                               f"(free space, permissions) and rerun the same command to resume") from None
     finally:
         bar.close()
     complete = all((split_dir / f"{s:06d}").is_dir() for s in range(recipe.scenes))
