@@ -9,6 +9,7 @@ import contextlib
 import json
 import logging
 import os
+import resource
 import shutil
 import sys
 import time
@@ -345,7 +346,6 @@ def _render_job(job: dict) -> dict:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    import resource
     with open("/proc/self/statm") as f:  # resident set now, after the scene
         rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     return {"scene_id": s, "timings": timings, "pid": os.getpid(), "rss_mb": rss,
@@ -365,11 +365,11 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
+    from .. import SYS_PATH_BEFORE_BPY
     pending = {j["scene_id"]: j for j in jobs}
     tries = 0
     while pending:
         broken = False
-        from .. import SYS_PATH_BEFORE_BPY
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  max_tasks_per_child=max_scenes, initializer=_worker_init,
                                  initargs=(SYS_PATH_BEFORE_BPY,)) as pool:
