@@ -5,7 +5,6 @@ scene_timings.json (written while rendering); masks and inpainting are timed her
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 

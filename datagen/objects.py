@@ -173,8 +173,7 @@ def fixed_marker_layout(tm: trimesh.Trimesh, radius: float, count: int, seed: in
             if any(d < spacing for d in d_new):
                 continue
             existing = [float(np.linalg.norm(a - b)) for i, a in enumerate(chosen) for b in chosen[i + 1:]]
-            pool = existing + []
-            if any(abs(a - b) < distinct_mm for a in d_new for b in pool) or any(
+            if any(abs(a - b) < distinct_mm for a in d_new for b in existing) or any(
                     abs(a - b) < distinct_mm for i, a in enumerate(d_new) for b in d_new[i + 1:]):
                 continue
             chosen.append(c)

@@ -6,7 +6,6 @@ evaluate -> STUDY/report.md with tables, plots and a reading of the paper's orde
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np

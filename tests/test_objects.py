@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from datagen.objects import DEFAULT_LIBRARY, ObjectLibrary, build_shipped_library, models_info_entry
-from datagen.ply import MeshData, read_ply, write_ply
+from datagen.objects import DEFAULT_LIBRARY, ObjectLibrary, models_info_entry
+from datagen.ply import read_ply, write_ply
 from datagen.procedural import uv_box
 
-from conftest import ROOT, datagen
+from conftest import datagen
 
 
 def _digest(folder: Path) -> dict:

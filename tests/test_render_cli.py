@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from conftest import ROOT, TINY, TINY_ARGS, datagen
-from helpers import labels, scenes
+from helpers import labels
 
 pytestmark = pytest.mark.slow
 

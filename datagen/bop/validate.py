@@ -139,7 +139,6 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
         if not _floats(c.get("cam_K"), 9):
             rep.add(where_c, "cam_K must be 9 numbers")
             continue
-        K = np.array(c["cam_K"]).reshape(3, 3)
         ds = c.get("depth_scale", cam.get("depth_scale"))
         if not isinstance(ds, (int, float)) or ds <= 0:
             rep.add(where_c, f"depth_scale {ds!r} must be a positive number")

@@ -199,7 +199,7 @@ def _fmt(x, nd=2):
 
 
 def markdown(rep: dict) -> str:
-    lines = [f"# Inpainting fidelity against the markerless twin", "",
+    lines = ["# Inpainting fidelity against the markerless twin", "",
              f"{rep['images']} images of {rep['dataset']} ({rep['split']}, variant {rep['variant']}); masks: "
              f"dilations {rep['masks']['dilations']} ({rep['masks']['element']}).", "",
              f"- M0 vs exact marker masks: mean IoU {_fmt(rep['m0_iou']['mean'], 3)} (min "

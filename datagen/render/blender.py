@@ -21,7 +21,6 @@ from ..fileio import read_image
 from ..geometry import Intrinsics, blender_camera_from_K, opencv_cam_world_to_blender
 from ..objects import ObjectLibrary
 from ..ply import MeshData
-from ..procedural import primitive_mesh
 from ..scene import Material, SceneDesc
 
 log = logging.getLogger("datagen.render")
