@@ -94,6 +94,16 @@ def read_image(path: str | os.PathLike, unchanged: bool = False) -> np.ndarray:
     return img
 
 
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) from the file header alone: input checks need no full decode."""
+    from PIL import Image
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, ValueError):
+        raise DatagenError(f"{path}: missing or unreadable image") from None
+
+
 def check_writable_dir(path: str | os.PathLike) -> Path:
     """Create `path` if needed and prove it is writable, with a clear error otherwise."""
     path = Path(path)

@@ -12,12 +12,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .bop.reader import camera_K, check_dataset_camera, find_image, list_scenes, read_depth_mm
 from .errors import DatagenError
-from .fileio import read_json, write_image_atomic, write_json_atomic
+from .fileio import image_size, read_json, write_image_atomic, write_json_atomic
 from .markerfile import load_marker_file
 from .masking import ELEMENTS, dilate, project_markers
 
@@ -144,16 +143,10 @@ def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker",
     dataset = Path(dataset)
     jobs = plan_masks(dataset, split, variant, markers_file)
     # sizes: image, depth must agree (checked before writing anything)
-    shapes = {}
     for j in jobs:
-        img = cv2.imread(str(j.image_path), cv2.IMREAD_UNCHANGED)
-        dep = cv2.imread(str(j.depth_path), cv2.IMREAD_UNCHANGED)
-        if img is None or dep is None:
-            raise DatagenError(f"{j.image_path if img is None else j.depth_path}: unreadable image")
-        if img.shape[:2] != dep.shape[:2]:
-            raise DatagenError(f"{j.depth_path}: depth is {dep.shape[1]}x{dep.shape[0]} but the image "
-                               f"{j.image_path} is {img.shape[1]}x{img.shape[0]}")
-        shapes[(j.scene_dir, j.im_id)] = img.shape[:2]
+        (iw, ih), (dw, dh) = image_size(j.image_path), image_size(j.depth_path)
+        if (iw, ih) != (dw, dh):
+            raise DatagenError(f"{j.depth_path}: depth is {dw}x{dh} but the image {j.image_path} is {iw}x{ih}")
     from tqdm import tqdm
     folders = mask_folders(variant, dilations)
     by_scene: dict[Path, list[ImageJob]] = {}

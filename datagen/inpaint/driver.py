@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ..bop.reader import find_image, list_scenes
 from ..errors import DatagenError
-from ..fileio import read_image, read_json, write_image_atomic, write_json_atomic
+from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from ..mask_stage import image_folder, load_masks_record
 from .backends import get_backend
 from .passes import MODES, run_passes
@@ -65,11 +65,11 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
     rec, jobs = plan_inpaint(dataset, split, variant)
     # sizes checked before any output exists
     for sd, im, img_p, m4_p, m8_p in jobs:
-        shape = read_image(img_p).shape[:2]
+        w, h = image_size(img_p)
         for m_p in (m4_p, m8_p):
-            ms = read_image(m_p, unchanged=True).shape[:2]
-            if ms != shape:
-                raise DatagenError(f"{m_p}: mask is {ms[1]}x{ms[0]} but {img_p} is {shape[1]}x{shape[0]}")
+            mw, mh = image_size(m_p)
+            if (mw, mh) != (w, h):
+                raise DatagenError(f"{m_p}: mask is {mw}x{mh} but {img_p} is {w}x{h}")
     from tqdm import tqdm
     t0 = time.perf_counter()
     by_scene: dict[Path, list] = {}
