@@ -6,18 +6,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .bop.reader import find_image
 from .fileio import read_image, read_json, write_image_atomic
 from .geometry import project
 
 TWINS = (("rgb", None), ("rgb_marker", "marker"), ("rgb_markeraug", "markeraug"))
-
-
-def _find(scene_dir: Path, folder: str, im_id: int) -> Path:
-    for ext in (".png", ".jpg"):
-        p = scene_dir / folder / f"{im_id:06d}{ext}"
-        if p.is_file():
-            return p
-    return scene_dir / folder / f"{im_id:06d}.png"
 
 
 def annotate_view(scene_dir: Path, im_id: int, tile_w: int = 480) -> np.ndarray:
@@ -28,7 +21,7 @@ def annotate_view(scene_dir: Path, im_id: int, tile_w: int = 480) -> np.ndarray:
     K = np.array(cam["cam_K"]).reshape(3, 3)
     tiles = []
     for folder, variant in TWINS:
-        img = read_image(_find(scene_dir, folder, im_id)).copy()
+        img = read_image(find_image(scene_dir, folder, im_id) or scene_dir / folder / f"{im_id:06d}.png").copy()
         for gt_id in range(len(gt)):
             m = read_image(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png", unchanged=True) > 0
             cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

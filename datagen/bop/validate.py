@@ -13,6 +13,7 @@ import numpy as np
 import trimesh
 
 from ..labels import bbox_xywh
+from .reader import find_image
 from .writer import targets_file
 
 PLY_TYPES = {"char", "uchar", "short", "ushort", "int", "uint", "float", "double"}
@@ -102,14 +103,6 @@ def check_models(root: Path, rep: Report) -> dict:
     return models
 
 
-def _find(sd: Path, folder: str, im: int) -> Path | None:
-    for ext in (".png", ".jpg", ".jpeg", ".tif"):
-        p = sd / folder / f"{im:06d}{ext}"
-        if p.is_file():
-            return p
-    return None
-
-
 def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb") -> None:
     W, H = cam.get("width"), cam.get("height")
     gt = _load_json(sd / "scene_gt.json", rep)
@@ -143,7 +136,7 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
         if not isinstance(ds, (int, float)) or ds <= 0:
             rep.add(where_c, f"depth_scale {ds!r} must be a positive number")
             ds = None
-        img = _find(sd, rgb, im)
+        img = find_image(sd, rgb, im)
         if img is None:
             rep.add(sd / rgb, f"image {im:06d} missing")
         else:
@@ -151,7 +144,7 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
             if a is None or a.shape[:2] != (H, W):
                 rep.add(img, f"size {None if a is None else a.shape[1::-1]} but camera.json says {W}x{H}")
         depth = None
-        dpath = _find(sd, "depth", im)
+        dpath = find_image(sd, "depth", im)
         if dpath is not None:
             depth = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
             if depth is None or depth.dtype != np.uint16 or depth.ndim != 2 or depth.shape != (H, W):
