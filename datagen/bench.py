@@ -24,10 +24,13 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
     views = sum(r["views"] for r in rows)
     per_view = {k: sum(r[k] for r in rows) / views for k in rows[0] if k != "views"} if rows else {}
     per_view["total"] = sum(per_view.values())
-    cycles = sum(v for k, v in per_view.items() if k.startswith("render_rgb"))
+    beauty = sum(v for k, v in per_view.items() if k.startswith("render_rgb"))
+    cycles = beauty + per_view.get("labels", 0.0)  # the label renders (masks, depth) are Cycles renders too
     return {"scenes": len(rows), "views": views, "seconds_per_view": per_view,
-            "twin_cost_ratio": cycles / per_view["render_rgb"] if per_view.get("render_rgb") else None,
-            "overhead_ratio": per_view["total"] / cycles if cycles else None}
+            "twin_cost_ratio": beauty / per_view["render_rgb"] if per_view.get("render_rgb") else None,
+            "overhead_ratio": per_view["total"] / cycles if cycles else None,
+            "overhead_ratio_beauty_only": per_view["total"] / beauty if beauty else None,
+            "label_render_share": per_view.get("labels", 0.0) / cycles if cycles else None}
 
 
 def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = "marker",
@@ -99,6 +102,27 @@ def bench_twins(recipe: Path, out: Path, margin: int = 32, scenes: int = 1, view
             "seconds_per_view_cheap": tc["seconds_per_view"]["total"]}
 
 
+def bench_persistent(recipe: Path, out: Path, scenes: int = 1, views: int = 4) -> dict:
+    """Cycles persistent data on and off for the same scenes: render time per view, and whether the
+    images and labels stay identical."""
+    from .render.runner import render_dataset
+    kw = dict(scenes=scenes, views=views, progress=False, sheet=False)
+    dirs = {flag: out / f"persistent_{'on' if flag else 'off'}" for flag in (False, True)}
+    for flag, d in dirs.items():
+        render_dataset(recipe, d, overrides={"render.persistent_data": flag}, **kw)
+    same = True
+    for sd in list_scenes(dirs[False] / "train_pbr"):
+        other = dirs[True] / "train_pbr" / sd.name
+        for f in sorted(sd.rglob("*")):
+            if f.is_file() and f.name != "scene_timings.json":
+                same &= (other / f.relative_to(sd)).read_bytes() == f.read_bytes()
+    off, on = (bench_render(dirs[f])["seconds_per_view"] for f in (False, True))
+    cyc = lambda r: sum(v for k, v in r.items() if k.startswith("render_rgb") or k == "labels")  # noqa: E731
+    return {"views": scenes * views, "seconds_per_view_off": off["total"], "seconds_per_view_on": on["total"],
+            "cycles_seconds_per_view_off": cyc(off), "cycles_seconds_per_view_on": cyc(on),
+            "speedup": off["total"] / on["total"], "identical_output": bool(same)}
+
+
 def bench_memory(recipe: Path, out: Path, scenes: int = 60) -> dict:
     """Resident memory after each scene, all in one worker process (no restarts)."""
     from .render.runner import render_dataset
@@ -143,6 +167,7 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
     res = {"dataset": str(dataset), "render": bench_render(dataset), "masks_inpaint": bench_masks_inpaint(dataset)}
     if not quick:
         res["twins"] = bench_twins(recipe, out)
+        res["persistent_data"] = bench_persistent(recipe, out)
         res["memory"] = bench_memory(tiny, out)
         res["scaling"] = bench_scaling(tiny, out)
     out.mkdir(parents=True, exist_ok=True)
@@ -157,7 +182,9 @@ def markdown(res: dict) -> str:
              "| stage | seconds per view |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in r["seconds_per_view"].items()]
     lines += ["", f"- three twins / one render (Cycles time): {r['twin_cost_ratio']:.2f}",
-              f"- total wall / Cycles render time (overhead ratio): {r['overhead_ratio']:.2f}", "",
+              f"- total wall / Cycles render time (overhead ratio): {r['overhead_ratio']:.3f} (the label renders, "
+              f"{100 * r['label_render_share']:.0f} % of Cycles time, counted as Cycles; against the beauty renders "
+              f"alone {r['overhead_ratio_beauty_only']:.2f})", "",
               f"masks + double-pass {m['backend']} at {m['resolution']}, {m['markers_per_image']:.1f} markers/image: "
               f"{m['masks_ms_per_image']:.1f} ms masks + {m['inpaint_ms_per_image']:.1f} ms inpaint = "
               f"{m['images_per_second']:.1f} images/s"]
@@ -168,6 +195,11 @@ def markdown(res: dict) -> str:
                       f"{t['seconds_per_view_full']:.2f} -> {t['seconds_per_view_cheap']:.2f}; difference from the "
                       f"full twin outside the region: mean {t['mean_abs_diff_outside']:.3f}, max "
                       f"{t['max_abs_diff_outside']:.0f} (of 255); inside: mean {t['mean_abs_diff_inside']:.3f}"]
+    if "persistent_data" in res:
+        p = res["persistent_data"]
+        lines += ["", f"Cycles persistent data ({p['views']} views of one scene): {p['seconds_per_view_off']:.2f} -> "
+                      f"{p['seconds_per_view_on']:.2f} s per view (x{p['speedup']:.2f}); output identical: "
+                      f"{p['identical_output']}"]
     if "memory" in res:
         mm = res["memory"]
         lines += ["", f"memory, one worker, {mm['scenes']} scenes: RSS {mm['rss_mb_scene10']:.0f} MB at scene 10, "

@@ -116,6 +116,16 @@ def cmd_validate(a) -> int:
     return 0 if rep.ok else 1
 
 
+def cmd_export(a) -> int:
+    from .export.layout import export_dataset
+    m = export_dataset(a.dataset, a.out, a.trainer, a.name, a.fps_count, a.jpg_quality, progress=not a.no_progress)
+    d = m["disk"]
+    print(f"exported {a.dataset} for {m['trainer']} as '{m['name']}' -> {a.out} "
+          f"(objects {m['objects']}; {d['new_bytes'] / 1e6:.1f} MB new, {d['apparent_bytes'] / 1e6:.1f} MB as copies)")
+    print(f"next: {Path(a.out) / 'TRAINING.md'}")
+    return 0
+
+
 def cmd_variants(a) -> int:
     from .variants import build_variants
     from .variants import VARIANTS
@@ -170,7 +180,14 @@ def cmd_evaluate(a) -> int:
 
 def cmd_study(a) -> int:
     from .study import run_study
-    run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress)
+    external = []
+    for spec in a.external or []:
+        head, sep, csv = spec.partition("=")
+        label, sep2, variant = head.partition(":")
+        if not (sep and sep2 and label and variant and csv):
+            raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
+        external.append((label, variant, csv))
+    run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external)
     print((Path(a.out) / "report.md").read_text())
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
@@ -253,6 +270,16 @@ def build_parser() -> argparse.ArgumentParser:
     va.add_argument("--max-problems", type=int, default=200)
     va.set_defaults(func=cmd_validate)
 
+    ex = sub.add_parser("export", help="a dataset laid out for GDR-Net, GDRNPP or ZebraPose, with their targets")
+    ex.add_argument("dataset")
+    ex.add_argument("--for", dest="trainer", required=True, help="gdrnet, gdrnpp or zebrapose")
+    ex.add_argument("--out", required=True)
+    ex.add_argument("--name", help="dataset name for the trainer (lowercase letters/digits; default dg<folder>)")
+    ex.add_argument("--fps-count", type=int, default=64, help="farthest points per object (GDR-Net NUM_REGIONS)")
+    ex.add_argument("--jpg-quality", type=int, default=95, help="JPEG quality of the re-encoded training rgb")
+    ex.add_argument("--no-progress", action="store_true")
+    ex.set_defaults(func=cmd_export)
+
     vr = sub.add_parser("variants", help="training variants I-V as BOP datasets")
     vr.add_argument("render_dir")
     vr.add_argument("--out", required=True)
@@ -309,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), paper (GPU)")
     st.add_argument("--seeds", type=int, default=1)
     st.add_argument("--device", default="auto")
+    st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
+                    help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     st.add_argument("--no-progress", action="store_true")
     st.set_defaults(func=cmd_study)
 

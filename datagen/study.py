@@ -20,7 +20,7 @@ from .variants import VARIANTS, build_variants
 
 SCALES = {
     "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4),
-    "small": dict(scenes=100, views=10, test_scenes=25, test_views=2, resolution=(256, 192), samples=4, epochs=100),
+    "small": dict(scenes=50, views=10, test_scenes=25, test_views=2, resolution=(256, 192), samples=4, epochs=60),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40),
 }
 # The paper's Tables 2 and 3 (teabox, GDR-Net): AUC of ADD-S, AUC of ADD-(S), ADD-(S)
@@ -35,7 +35,10 @@ def _csv_name(dataset: str, seed: int, split: str) -> str:
 
 
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int = 1, device: str = "auto",
-              progress: bool = True, noise: bool = True) -> dict:
+              progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None) -> dict:
+    """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
+    trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
+    test split; its numbers go in the report beside the built-in estimator's."""
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
@@ -87,8 +90,16 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     for r, t, name in grid:
         if (r, t) == (0.0, 0.0):
             results[name] = results["I"]
+    ext = []
+    for label, variant, csv in external or []:
+        if variant not in datasets:
+            raise DatagenError(f"--external {label}:{variant}={csv}: unknown variant '{variant}' "
+                               f"(choose from {', '.join(datasets)})")
+        res = evaluate_files(datasets[variant], "test", csv)
+        ext.append({"trainer": label, "variant": variant, "csv": str(csv), "dataset": str(datasets[variant]),
+                    "split": "test"} | {k: res["overall"][k] for k in KEYS})
     summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds, "settings": sc,
-               "results": results, "grid": [[r, t, n] for r, t, n in grid]}
+               "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext}
     write_json_atomic(out / "study.json", summary)
     write_report(out, summary)
     return summary
@@ -190,6 +201,13 @@ def write_report(out: Path, summary: dict) -> None:
             lines.append(f"| {v if v != 'mean pose' else '-'} | {names[v]} | {_cell(rows, 'auc_adds')} | "
                          f"{_cell(rows, 'auc_add_s')} | {_cell(rows, 'add_s')} | {_cell(rows, 'rot_err_deg', 2)} | "
                          f"{_cell(rows, 'trans_err_mm', 2)} | {' / '.join(map(str, p)) if p else '-'} |")
+    if summary.get("external"):
+        lines += ["", "## External trainers (their results CSVs, evaluated here)", "",
+                  "| trainer | trained on | AUC of ADD-S | AUC of ADD-(S) | ADD-(S) | rot err (deg) | trans err (mm) |",
+                  "|---|---|---|---|---|---|---|"]
+        for e in summary["external"]:
+            lines.append(f"| {e['trainer']} | {e['variant']} | {_cell([e], 'auc_adds')} | {_cell([e], 'auc_add_s')} | "
+                         f"{_cell([e], 'add_s')} | {_cell([e], 'rot_err_deg', 2)} | {_cell([e], 'trans_err_mm', 2)} |")
     lines += ["", "## Table 3: tested on images with markers", "",
               "| | trained on | AUC of ADD-S | AUC of ADD-(S) | ADD-(S) | paper |", "|---|---|---|---|---|---|"]
     for v in ("VI", "VII"):

@@ -89,3 +89,24 @@ def test_tiny_study_end_to_end(tmp_path):
             res = json.loads((tmp_path / f"{label}.json").read_text())["overall"]
             for k in ("auc_adds", "auc_add_s", "add_s"):
                 assert res[k] == pytest.approx(r[k]), (label, k)
+    # an external trainer's CSV (GDR-Net style: unpadded ids, per-image time) goes in the report beside ours;
+    # every finished step is reused, so the rerun only evaluates it
+    test = out / "variants" / "I" / "test"
+    rows = ["scene_id,im_id,obj_id,score,R,t,time"]
+    for sd in sorted(p for p in test.iterdir() if p.name.isdigit()):
+        for k, insts in json.loads((sd / "scene_gt.json").read_text()).items():
+            for g in insts:
+                t = [g["cam_t_m2c"][0] + 1.0] + g["cam_t_m2c"][1:]
+                rows.append(f"{int(sd.name)},{k},{g['obj_id']},0.9,{' '.join(map(str, g['cam_R_m2c']))},"
+                            f"{' '.join(map(str, t))},0.05")
+    csv = tmp_path / "gdrn-iter0_I-test.csv"
+    csv.write_text("\n".join(rows) + "\n")
+    model_mtime = (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns
+    datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress",
+            "--external", f"gdrnet:I={csv}")
+    assert (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns == model_mtime
+    ext = [ln for ln in (out / "report.md").read_text().splitlines() if ln.startswith("| gdrnet | I |")]
+    assert ext and "100.0" in ext[0] and "1.00" in ext[0], ext
+    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--no-progress", "--external", "gdrnet=x.csv",
+                check=False)
+    assert p.returncode != 0 and "TRAINER:VARIANT=RESULTS.csv" in p.stderr

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -247,3 +248,16 @@ def test_full_disk_gives_a_clear_error_and_keeps_completed_scenes(tmp_path):
         assert rep.ok, rep.problems[:5]
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_a_folder_rendered_before_a_recipe_field_existed_resumes(tiny_dataset, tmp_path):
+    """A recipe.yaml without a field added later (at its default) is the same recipe."""
+    out = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, out)
+    rfile = out / "recipe.yaml"
+    body = yaml.safe_load(rfile.read_text())
+    assert body["render"].pop("persistent_data") is False
+    rfile.write_text(yaml.safe_dump(body, sort_keys=False))
+    p = datagen("render", TINY, "--out", out, *TINY_ARGS)
+    assert p.returncode == 0
+    assert "persistent_data" in yaml.safe_load(rfile.read_text())["render"]

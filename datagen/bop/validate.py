@@ -231,8 +231,10 @@ def validate(root: str | Path, splits: list[str] | None = None) -> Report:
             rep.add(root / "camera.json", f"field '{key}' missing or not a number")
     models = check_models(root, rep)
     if splits is None:
+        # a split holds scene folders with BOP label files (not e.g. ZebraPose's train_pbr_GT/ label images)
         splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models"
-                        and any(c.is_dir() and c.name.isdigit() for c in p.iterdir()))
+                        and any(c.is_dir() and c.name.isdigit() and (c / "scene_camera.json").is_file()
+                                for c in p.iterdir()))
     if not splits:
         rep.add(root, "no split folder with scene folders (e.g. train_pbr/000000/)")
     for split in splits:

@@ -18,9 +18,10 @@ def camera_json(intr: Intrinsics, depth_scale: float) -> dict:
 def write_models(library: ObjectLibrary, obj_ids: list[int], out_dir: Path) -> None:
     """Copy the models a dataset uses (PLY, textures) and their models_info entries."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    info = {}
+    info, names = {}, {}
     for oid in sorted(set(obj_ids)):
         model = library.get(oid)
+        names[model.name] = oid
         for src in [model.ply_path] + ([model.mesh.texture] if model.mesh.texture else []):
             dst = out_dir / src.name
             if not dst.exists() or dst.stat().st_size != src.stat().st_size:
@@ -29,6 +30,7 @@ def write_models(library: ObjectLibrary, obj_ids: list[int], out_dir: Path) -> N
                 tmp.replace(dst)
         info[str(oid)] = model.info
     write_json_atomic(out_dir / "models_info.json", info)
+    write_json_atomic(out_dir / "names.json", names)  # ours, beside BOP's files: exporters name objects by it
 
 
 def test_targets(split_dir: Path, min_visib: float = 0.1) -> list[dict]:

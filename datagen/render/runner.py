@@ -93,6 +93,10 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     body_cmp = {k: v for k, v in body.items() if k != "scenes"}  # more scenes may be added later
     if rfile.is_file():
         old = yaml.safe_load(rfile.read_text()) or {}
+        try:  # fields added to the recipe since that render read as their defaults
+            old = type(recipe).model_validate(old).model_dump(mode="json")
+        except Exception:
+            pass  # compared as written: any difference is reported below
         old.pop("scenes", None)
         if old != body_cmp:
             diff = sorted(k for k in set(old) | set(body_cmp) if old.get(k) != body_cmp.get(k))
@@ -129,6 +133,7 @@ class SceneRenderer:
         rngs = scene_rngs(seed, split, scene_id)
         with quiet_stdout():
             self.bs.build(desc)
+        self.bs.sc.render.use_persistent_data = R.render.persistent_data  # across this scene's renders
         t["build"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with quiet_stdout():

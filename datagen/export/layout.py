@@ -1,0 +1,285 @@
+"""Write a dataset folder laid out for GDR-Net, GDRNPP or ZebraPose, with their training targets.
+
+What each trainer reads (from their loaders; see ../shared/DESIGN.md and README "External trainers"):
+- all: BOP files, object ids contiguous from 1, `models/` and `models_eval/` (mm), `camera.json`,
+  test splits with png rgb, full GT, masks, `test_targets_bop19.json` at the root;
+- GDR-Net / GDRNPP: train rgb as `.jpg` (their PBR loaders hard-code it),
+  `train_pbr/xyz_crop/{scene}/{im}_{inst}-xyz.pkl` and `models/fps_points.pkl`;
+- ZebraPose: `train_pbr_GT/{scene}/{im}_{inst}.png` surface-code images and
+  `models_GT_color/Class_CorresPoint{obj}.txt` (+ the coded mesh).
+Files equal to the source's are hardlinks. The export is built in a temporary folder beside OUT,
+scene by scene (a rerun resumes), and renamed to OUT when complete and valid.
+"""
+from __future__ import annotations
+
+import logging
+import pickle
+import re
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ..bop.reader import find_image, list_scenes
+from ..bop.validate import validate
+from ..errors import DatagenError
+from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
+from ..links import disk_usage, is_inside, link_or_copy, link_tree
+from ..ply import MeshData, read_ply, write_ply
+from .coords import cast_object, xyz_crop
+from .surface import FPS_COUNTS, CodedModel, code_image, dense_vertices, fps_entry, surface_codes
+
+log = logging.getLogger(__name__)
+TRAINERS = ("gdrnet", "gdrnpp", "zebrapose")
+RESERVED = {"lm", "lmo", "ycbv", "tless", "tudl", "hb", "icbin", "itodd", "hope", "ruapc", "icmi", "tyol"}
+CODE_BITS = 16  # ZebraPose's default: divide_number_each_itration = 2, number_of_itration = 16
+EXPORT_VERSION = 1
+
+
+def dataset_name(src: Path, name: str | None) -> str:
+    """A BOP dataset name: lowercase letters and digits only ('_' and '-' break BOP result-file parsing)."""
+    if name is None:
+        name = "dg" + re.sub(r"[^a-z0-9]", "", src.resolve().name.lower().replace(".", "p"))
+    if not re.fullmatch(r"[a-z][a-z0-9]*", name):
+        raise DatagenError(f"--name '{name}': use lowercase letters and digits only, starting with a letter "
+                           f"(BOP result files are named METHOD_DATASET-SPLIT.csv, so '_' and '-' are not allowed)")
+    if name in RESERVED:
+        raise DatagenError(f"--name '{name}' is a BOP dataset the trainers special-case; choose another name")
+    return name
+
+
+def _obj_names(models_dir: Path, obj_ids: list[int]) -> dict[int, str]:
+    names = {}
+    nfile = models_dir / "names.json"
+    if nfile.is_file():
+        names = {int(v): re.sub(r"[^a-z0-9]", "", str(k).lower()) for k, v in read_json(nfile).items()}
+    out = {}
+    for oid in obj_ids:
+        n = names.get(oid) or f"obj{oid:06d}"
+        out[oid] = n if n not in out.values() else f"{n}{oid}"
+    return out
+
+
+def _splits(src: Path) -> list[str]:
+    return sorted(p.name for p in src.iterdir() if p.is_dir() and p.name not in ("models", "models_eval")
+                  and any((c / "scene_gt.json").is_file() for c in p.iterdir() if c.is_dir() and c.name.isdigit()))
+
+
+def _write_models(src: Path, tmp: Path, id_map: dict[int, int], names: dict[int, str]) -> dict[int, MeshData]:
+    """models/ (renamed to the new ids, textures kept) and models_eval/ (geometry only, as BOP ships it)."""
+    info = read_json(src / "models" / "models_info.json")
+    meshes = {}
+    new_info, new_names = {}, {}
+    for old, new in id_map.items():
+        ply = src / "models" / f"obj_{old:06d}.ply"
+        mesh = read_ply(ply)
+        meshes[new] = mesh
+        tex_name = None
+        if mesh.texture is not None:
+            tex_name = f"obj_{new:06d}{mesh.texture.suffix}"
+            link_or_copy(mesh.texture, tmp / "models" / tex_name)
+        if old == new:
+            link_or_copy(ply, tmp / "models" / ply.name)
+        else:
+            write_ply(tmp / "models" / f"obj_{new:06d}.ply", mesh, tex_name)
+        write_ply(tmp / "models_eval" / f"obj_{new:06d}.ply", MeshData(mesh.vertices, mesh.faces, mesh.normals))
+        new_info[str(new)] = info[str(old)]
+        new_names[names[old]] = new
+    for d in ("models", "models_eval"):
+        write_json_atomic(tmp / d / "models_info.json", new_info)
+    write_json_atomic(tmp / "models" / "names.json", new_names)
+    return meshes
+
+
+def _coded_models(meshes: dict[int, MeshData], tmp: Path, progress: bool) -> dict[int, CodedModel]:
+    """ZebraPose's coded vertices per object, written as Class_CorresPoint + a vertex-coloured mesh."""
+    out = {}
+    gdir = tmp / "models_GT_color"
+    for oid, mesh in tqdm(meshes.items(), desc="surface codes", unit="obj", disable=not progress):
+        v, f = dense_vertices(mesh.trimesh(), 2 ** CODE_BITS)
+        ids = surface_codes(v, CODE_BITS)
+        cm = CodedModel(v, f, ids, CODE_BITS)
+        lines = [f"{2 ** CODE_BITS} 2 {CODE_BITS}"] + [f"{i} {c[0]:.6f} {c[1]:.6f} {c[2]:.6f}"
+                                                       for i, c in enumerate(cm.centres)]
+        write_bytes_atomic(gdir / f"Class_CorresPoint{oid:06d}.txt", ("\n".join(lines) + "\n").encode())
+        colors = np.stack([ids & 0xFF, (ids >> 8) & 0xFF, (ids >> 16) & 0xFF], 1).astype(np.uint8)
+        write_ply(gdir / f"obj_{oid:06d}.ply", MeshData(v, f, colors=colors))
+        out[oid] = cm
+    return out
+
+
+def _remap_gt(gt: dict, id_map: dict[int, int]) -> dict:
+    return {k: [dict(inst, obj_id=id_map[inst["obj_id"]]) for inst in v] for k, v in gt.items()}
+
+
+def oracle_detections(split_dir: Path, targets: list[dict]) -> dict:
+    """Detections from the ground truth, in GDR-Net's / ZebraPose's format: {"scene/im": [{"obj_id",
+    "bbox_est": bbox_visib [x, y, w, h], "score": visib_fract, "time": 0}]} for the instances with
+    visib_fract >= 0.1, and an (empty) entry for every target image so no loader misses a key."""
+    out: dict[str, list] = {}
+    cache: dict[int, tuple] = {}
+    for t in targets:
+        sid, im = t["scene_id"], t["im_id"]
+        if sid not in cache:
+            sd = split_dir / f"{sid:06d}"
+            cache[sid] = (read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json"))
+        gt, info = cache[sid]
+        key = f"{sid}/{im}"
+        if key in out:
+            continue
+        out[key] = [{"obj_id": g["obj_id"], "bbox_est": [int(x) for x in inf["bbox_visib"]],
+                     "score": round(float(inf["visib_fract"]), 4), "time": 0.0}
+                    for g, inf in zip(gt[str(im)], info[str(im)]) if inf["visib_fract"] >= 0.1]
+    return out
+
+
+def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[int, int], meshes, coded,
+                  jpg_quality: int, shape: tuple[int, int]) -> dict:
+    """One scene folder (+ its xyz_crop or code-label folder), each renamed into place when complete."""
+    train = split.startswith("train")
+    gt = read_json(sd / "scene_gt.json")
+    cams = read_json(sd / "scene_camera.json")
+    part = dst.parent / f".part_{dst.name}"
+    shutil.rmtree(part, ignore_errors=True)
+    stats = {"images": 0, "instances": 0, "jpg_reencoded": 0}
+    extra_dir = None
+    if train and trainer in ("gdrnet", "gdrnpp"):
+        extra_dir = dst.parent / "xyz_crop" / sd.name
+    elif train and trainer == "zebrapose":
+        extra_dir = dst.parent.parent / f"{split}_GT" / sd.name
+    extra_part = None
+    if extra_dir is not None:
+        extra_part = extra_dir.parent / f".part_{extra_dir.name}"
+        shutil.rmtree(extra_part, ignore_errors=True)
+        extra_part.mkdir(parents=True)
+    for k in sorted(gt, key=int):
+        im = int(k)
+        rgb = find_image(sd, "rgb", im)
+        if rgb is None:
+            raise DatagenError(f"{sd / 'rgb'}: image {im:06d} missing (it is in scene_gt.json)")
+        if train and trainer in ("gdrnet", "gdrnpp") and rgb.suffix.lower() != ".jpg":
+            write_image_atomic(part / "rgb" / f"{im:06d}.jpg", read_image(rgb), jpg_quality)
+            stats["jpg_reencoded"] += 1
+        else:
+            link_or_copy(rgb, part / "rgb" / rgb.name)
+        stats["images"] += 1
+        if extra_part is None:
+            continue
+        K = np.asarray(cams[k]["cam_K"], float).reshape(3, 3)
+        for i, inst in enumerate(gt[k]):
+            oid = id_map[inst["obj_id"]]
+            R = np.asarray(inst["cam_R_m2c"], float).reshape(3, 3)
+            t = np.asarray(inst["cam_t_m2c"], float)
+            hits = cast_object(meshes[oid].trimesh(), K, R, t, shape)
+            if trainer == "zebrapose":
+                img = code_image(shape, hits.ys, hits.xs, coded[oid].classify(hits.points))
+                ok, buf = cv2.imencode(".png", img)
+                write_bytes_atomic(extra_part / f"{im:06d}_{i:06d}.png", buf.tobytes())
+            else:
+                write_bytes_atomic(extra_part / f"{im:06d}_{i:06d}-xyz.pkl",
+                                   pickle.dumps(xyz_crop(hits, shape), protocol=4))
+            stats["instances"] += 1
+    for d in ("depth", "mask", "mask_visib"):
+        if (sd / d).is_dir():
+            link_tree(sd / d, part / d)
+    for f in ("scene_camera.json", "scene_gt_info.json", "scene_markers.json"):
+        if (sd / f).is_file():
+            link_or_copy(sd / f, part / f)
+    if all(a == b for a, b in id_map.items()):
+        link_or_copy(sd / "scene_gt.json", part / "scene_gt.json")
+    else:
+        write_json_atomic(part / "scene_gt.json", _remap_gt(gt, id_map))
+    if extra_part is not None:
+        shutil.rmtree(extra_dir, ignore_errors=True)
+        extra_part.rename(extra_dir)
+    part.rename(dst)  # the scene folder last: its presence marks the scene done
+    return stats
+
+
+def _options(src: Path, trainer: str, name: str, fps_count: int, jpg_quality: int) -> dict:
+    return {"version": EXPORT_VERSION, "source": str(src.resolve()), "trainer": trainer, "name": name,
+            "fps_count": fps_count, "jpg_quality": jpg_quality}
+
+
+def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | None = None, fps_count: int = 64,
+                   jpg_quality: int = 95, progress: bool = True) -> dict:
+    """Export a datagen (BOP) dataset for `trainer`; returns the manifest written to OUT/export.json."""
+    from .snippets import write_snippets
+    src, out = Path(src), Path(out)
+    if trainer not in TRAINERS:
+        raise DatagenError(f"--for must be one of {', '.join(TRAINERS)}, got '{trainer}'")
+    for f in ("camera.json", "models/models_info.json"):
+        if not (src / f).is_file():
+            raise DatagenError(f"{src / f}: missing; DATASET must be a BOP dataset written by datagen "
+                               f"(render, variants or perturb output)")
+    if fps_count < 1:
+        raise DatagenError(f"--fps-count must be >= 1, got {fps_count}")
+    if not 1 <= jpg_quality <= 100:
+        raise DatagenError(f"--jpg-quality must be in 1..100, got {jpg_quality}")
+    if is_inside(out, src) or is_inside(src, out):
+        raise DatagenError(f"--out {out} must be outside the dataset {src} (inputs are never modified)")
+    name = dataset_name(src, name)
+    opts = _options(src, trainer, name, fps_count, jpg_quality)
+    if out.exists():
+        manifest = out / "export.json"
+        if manifest.is_file() and {k: read_json(manifest).get(k) for k in opts} == opts:
+            log.info("%s: already exported with these options", out)
+            return read_json(manifest)
+        raise DatagenError(f"{out}: exists and is not an export of {src} with these options; choose a new --out")
+    splits = _splits(src)
+    if not splits:
+        raise DatagenError(f"{src}: no split with scenes (e.g. train_pbr/000000/scene_gt.json)")
+    cam = read_json(src / "camera.json")
+    shape = (int(cam["height"]), int(cam["width"]))
+    src_ids = sorted(int(k) for k in read_json(src / "models" / "models_info.json"))
+    id_map = {old: new for new, old in enumerate(src_ids, start=1)}
+    names = _obj_names(src / "models", src_ids)
+    tmp = out.parent / f".tmp_{out.name}"
+    tmp.mkdir(parents=True, exist_ok=True)
+    old_opts = tmp / "export_options.json"
+    if old_opts.is_file() and read_json(old_opts) != opts:
+        shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+    write_json_atomic(old_opts, opts)
+    link_or_copy(src / "camera.json", tmp / "camera.json") if not (tmp / "camera.json").exists() else None
+    meshes = _write_models(src, tmp, id_map, names)
+    coded = {}
+    if trainer == "zebrapose":
+        coded = _coded_models(meshes, tmp, progress)
+    else:
+        fps = {str(oid): fps_entry(dense_vertices(m.trimesh(), 2 ** 14)[0], m.vertices,
+                                   sorted(set(FPS_COUNTS) | {fps_count})) for oid, m in meshes.items()}
+        write_bytes_atomic(tmp / "models" / "fps_points.pkl", pickle.dumps(fps, protocol=4))
+    stats = {"images": 0, "instances": 0, "jpg_reencoded": 0}
+    scene_ids: dict[str, list[int]] = {}
+    for split in splits:
+        scenes = list_scenes(src / split)
+        scene_ids[split] = [int(sd.name) for sd in scenes]
+        (tmp / split).mkdir(exist_ok=True)
+        for sd in tqdm(scenes, desc=f"export {split}", unit="scene", disable=not progress):
+            dst = tmp / split / sd.name
+            if dst.is_dir():
+                continue
+            for key, v in _export_scene(sd, dst, split, trainer, id_map, meshes, coded, jpg_quality, shape).items():
+                stats[key] += v
+        tsrc = src / ("test_targets_bop19.json" if split == "test" else f"{split}_targets_bop19.json")
+        if tsrc.is_file():
+            targets = [dict(t, obj_id=id_map[t["obj_id"]]) for t in read_json(tsrc)]
+            write_json_atomic(tmp / tsrc.name, targets)
+            write_json_atomic(tmp / split / "test_bboxes" / f"oracle_{name}_{split}.json",
+                              oracle_detections(tmp / split, targets))
+    write_snippets(tmp, trainer, name, names={id_map[o]: n for o, n in names.items()}, scene_ids=scene_ids,
+                   cam=cam, fps_count=fps_count)
+    rep = validate(tmp)
+    if not rep.ok:
+        raise DatagenError(f"{tmp}: the export does not validate ({len(rep.problems)} problems), first: {rep.problems[0]}")
+    usage = disk_usage(tmp, besides=src)
+    manifest = opts | {"id_map": {str(k): v for k, v in id_map.items()}, "objects": {str(id_map[o]): n for o, n in names.items()},
+                       "splits": scene_ids, "counts_this_run": stats,
+                       "disk": {"apparent_bytes": usage["apparent"], "new_bytes": usage["actual"]}}
+    write_json_atomic(tmp / "export.json", manifest)
+    (tmp / "export_options.json").unlink()
+    tmp.rename(out)
+    return manifest

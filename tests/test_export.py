@@ -1,0 +1,335 @@
+"""`datagen export` for GDR-Net / GDRNPP / ZebraPose: targets checked against the posed models, and
+the exported folders read the way those trainers' loaders read them (paths, keys, dtypes)."""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+import os
+import pickle
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from conftest import TINY, datagen
+from helpers import read_mask, scenes
+
+from datagen.errors import DatagenError
+from datagen.evaluate import evaluate_files
+from datagen.export.layout import export_dataset
+from datagen.export.surface import farthest_points, fps_entry, dense_vertices, surface_codes
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def src(tiny_dataset, tmp_path_factory) -> Path:
+    """The tiny training set (hardlinked) plus a one-scene markerless test split."""
+    d = tmp_path_factory.mktemp("export_src") / "ds"
+    shutil.copytree(tiny_dataset, d, copy_function=os.link)
+    datagen("render", TINY, "--out", d, "--split", "test", "--seed", "99", "--scenes", "1", "--resolution",
+            "160x120", "--no-progress")
+    return d
+
+
+@pytest.fixture(scope="module")
+def exports(src, tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("exports")
+    out = {}
+    for trainer in ("gdrnet", "gdrnpp", "zebrapose"):
+        out[trainer] = root / trainer
+        datagen("export", src, "--for", trainer, "--out", out[trainer], "--name", "dgtiny", "--no-progress")
+    return out
+
+
+def _gt(scene: Path):
+    return (json.loads((scene / f).read_text()) for f in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"))
+
+
+def _instances(ds: Path, split: str = "train_pbr"):
+    for sd in scenes(ds, split):
+        gt, cams, info = _gt(sd)
+        for k in sorted(gt, key=int):
+            K = np.array(cams[k]["cam_K"], float).reshape(3, 3)
+            for i, inst in enumerate(gt[k]):
+                R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
+                yield sd, int(k), i, inst["obj_id"], K, R, np.array(inst["cam_t_m2c"], float), info[k][i]
+
+
+def _mesh(ds: Path, oid: int) -> trimesh.Trimesh:
+    return trimesh.load(ds / "models" / f"obj_{oid:06d}.ply", process=False, force="mesh")
+
+
+def test_xyz_maps_lie_on_the_model_and_reproject_to_their_pixels(exports):
+    ds = exports["gdrnet"]
+    H, W = 120, 160
+    checked = 0
+    for sd, im, i, oid, K, R, t, info in _instances(ds):
+        rec = pickle.loads((ds / "train_pbr" / "xyz_crop" / sd.name / f"{im:06d}_{i:06d}-xyz.pkl").read_bytes())
+        assert set(rec) == {"xyz_crop", "xyxy"} and rec["xyz_crop"].dtype == np.float16
+        x1, y1, x2, y2 = rec["xyxy"]  # inclusive, as GDR-Net's loader pastes it
+        assert rec["xyz_crop"].shape == (y2 - y1 + 1, x2 - x1 + 1, 3)
+        xyz = np.zeros((H, W, 3), np.float32)
+        xyz[y1:y2 + 1, x1:x2 + 1] = rec["xyz_crop"]
+        obj = (xyz != 0).any(2)
+        full = read_mask(sd / "mask" / f"{im:06d}_{i:06d}.png")
+        if full.sum() < 100:
+            continue
+        iou = (obj & full).sum() / (obj | full).sum()
+        assert iou > 0.97, (sd, im, i, iou)  # the full (amodal) silhouette, as the rendered mask
+        ys, xs = np.nonzero(obj)
+        pts = xyz[ys, xs].astype(float) * 1000.0
+        _, dist, _ = trimesh.proximity.closest_point(_mesh(ds, oid), pts)
+        assert np.median(dist) <= 1.0, np.median(dist)
+        uv = (pts @ R.T + t) @ K.T
+        uv = uv[:, :2] / uv[:, 2:3]
+        err = np.linalg.norm(uv - np.stack([xs, ys], 1), axis=1)
+        assert np.median(err) <= 0.5, np.median(err)
+        checked += 1
+    assert checked >= 4
+
+
+def test_fps_points_on_the_model_spread_and_deterministic(exports):
+    ds = exports["gdrnet"]
+    fps = pickle.loads((ds / "models" / "fps_points.pkl").read_bytes())
+    info = json.loads((ds / "models" / "models_info.json").read_text())
+    assert set(fps) == set(info)
+    for key, entry in fps.items():
+        mesh = _mesh(ds, int(key))
+        pts = entry["fps64_and_center"]
+        assert pts.shape == (65, 3)
+        assert np.allclose(pts[-1], np.asarray(mesh.vertices).mean(0) / 1000.0, atol=1e-6)
+        _, dist, _ = trimesh.proximity.closest_point(mesh, pts[:-1] * 1000.0)
+        assert dist.max() < 0.01  # on the surface (mm)
+        d = np.linalg.norm(pts[:-1, None] - pts[None, :-1], axis=2) * 1000.0
+        np.fill_diagonal(d, np.inf)
+        # 64 evenly spread points on a surface of area A are ~sqrt(A / 64) apart; FPS keeps them above half that
+        assert d.min() > 0.5 * np.sqrt(mesh.area / 64), (key, d.min())
+        assert np.array_equal(entry["fps8_and_center"][:-1], pts[:8])
+    m = trimesh.creation.box((40, 60, 80))
+    v, _ = dense_vertices(m, 5000)
+    a, b = fps_entry(v, m.vertices, (8, 64)), fps_entry(v, m.vertices, (8, 64))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert len(farthest_points(v, 10)) == 10
+
+
+def test_surface_codes_match_the_nearest_coded_vertex(exports, src):
+    ds = exports["zebrapose"]
+    gdir = ds / "models_GT_color"
+    checked = 0
+    coded = {}
+    for sd, im, i, oid, K, R, t, info in _instances(ds):
+        if oid not in coded:
+            lines = (gdir / f"Class_CorresPoint{oid:06d}.txt").read_text().splitlines()
+            assert lines[0] == "65536 2 16" and len(lines) == 65537
+            centres = np.array([[float(x) for x in ln.split()[1:]] for ln in lines[1:]])
+            assert np.isfinite(centres).all()
+            cm = trimesh.load(gdir / f"obj_{oid:06d}.ply", process=False, force="mesh")
+            c = np.asarray(cm.visual.vertex_colors)[:, :3].astype(np.int64)
+            ids = c[:, 0] + (c[:, 1] << 8) + (c[:, 2] << 16)
+            assert len(np.unique(ids)) == 65536  # every class has vertices
+            coded[oid] = (cKDTree(np.asarray(cm.vertices)), ids, centres)
+        img = cv2.imread(str(ds / "train_pbr_GT" / sd.name / f"{im:06d}_{i:06d}.png"))  # as ZebraPose reads it
+        assert img is not None and img.dtype == np.uint8 and img.shape == (120, 160, 3)
+        cls = (img[..., 0].astype(np.int64) << 16) + (img[..., 1].astype(np.int64) << 8) + img[..., 2]
+        full = read_mask(sd / "mask" / f"{im:06d}_{i:06d}.png")
+        if full.sum() < 100:
+            continue
+        # surface point of each pixel: the xyz map of the GDR-Net export of the same data
+        rec = pickle.loads((exports["gdrnet"] / "train_pbr" / "xyz_crop" / sd.name /
+                            f"{im:06d}_{i:06d}-xyz.pkl").read_bytes())
+        x1, y1, x2, y2 = rec["xyxy"]
+        xyz = np.zeros((120, 160, 3), np.float32)
+        xyz[y1:y2 + 1, x1:x2 + 1] = rec["xyz_crop"]
+        ys, xs = np.nonzero((xyz != 0).any(2))
+        tree, ids, centres = coded[oid]
+        _, nn = tree.query(xyz[ys, xs].astype(float) * 1000.0)
+        agree = (cls[ys, xs] == ids[nn]).mean()
+        assert agree > 0.97, agree  # float16 xyz moves a few points across a class border
+        # the class's correspondence point is within a class size of the pixel's surface point
+        gap = np.linalg.norm(centres[cls[ys, xs]] - xyz[ys, xs] * 1000.0, axis=1)
+        assert np.median(gap) < 3.0, np.median(gap)
+        # the 16 code bits, most significant first, as ZebraPose's encoder splits them
+        bits = (cls[ys, xs, None] >> np.arange(15, -1, -1)) & 1
+        assert bits.shape[1] == 16 and set(np.unique(bits)) <= {0, 1}
+        checked += 1
+    assert checked >= 4
+
+
+def test_surface_code_splits_are_balanced_and_deterministic():
+    pts = np.random.default_rng(0).normal(size=(2 ** 10 + 7, 3))
+    a, b = surface_codes(pts, bits=10), surface_codes(pts, bits=10)
+    assert np.array_equal(a, b)
+    counts = np.bincount(a, minlength=1024)
+    assert counts.min() >= 1 and counts.max() <= 2
+    top = a >> 9  # the first split halves the points along their widest spread
+    assert abs(int(top.sum()) - len(pts) // 2) <= 1
+    with pytest.raises(ValueError):
+        surface_codes(pts[:100], bits=10)
+
+
+def test_gdrnet_layout_reads_like_its_loaders(exports, src):
+    for trainer in ("gdrnet", "gdrnpp"):
+        ds = exports[trainer]
+        rep = datagen("validate", ds)
+        assert "OK" in rep.stdout
+        tr = ds / "train_pbr"
+        for sd in scenes(ds, "train_pbr"):  # lm_pbr.py: per scene json, rgb .jpg asserted, masks asserted
+            gt, cams, info = _gt(sd)
+            for k, insts in gt.items():
+                im = int(k)
+                assert (sd / "rgb" / f"{im:06d}.jpg").is_file()
+                assert cv2.imread(str(sd / "rgb" / f"{im:06d}.jpg")).shape == (120, 160, 3)
+                assert 1000.0 / cams[k]["depth_scale"] > 0
+                for i, inst in enumerate(insts):
+                    for d in ("mask", "mask_visib"):
+                        assert (sd / d / f"{im:06d}_{i:06d}.png").is_file()
+                    assert (tr / "xyz_crop" / sd.name / f"{im:06d}_{i:06d}-xyz.pkl").is_file()
+                    assert {"bbox_obj", "bbox_visib", "visib_fract", "px_count_visib"} <= set(info[k][i])
+                    assert 1 <= inst["obj_id"] <= 2
+        # the BOP test module: targets at the root, png rgb, full GT and masks
+        targets = json.loads((ds / "test_targets_bop19.json").read_text())
+        assert targets and all((ds / "test" / f"{t['scene_id']:06d}" / "rgb" / f"{t['im_id']:06d}.png").is_file()
+                               for t in targets)
+        dets = json.loads((ds / "test" / "test_bboxes" / "oracle_dgtiny_test.json").read_text())
+        assert set(dets) == {f"{t['scene_id']}/{t['im_id']}" for t in targets}
+        for key, lst in dets.items():
+            for d in lst:
+                assert set(d) == {"obj_id", "bbox_est", "score", "time"} and len(d["bbox_est"]) == 4
+        # unchanged files are hardlinks of the source
+        a = next((src / "train_pbr").glob("*/depth/*.png"))
+        b = ds / a.relative_to(src)
+        assert os.stat(a).st_ino == os.stat(b).st_ino
+        man = json.loads((ds / "export.json").read_text())
+        assert man["disk"]["new_bytes"] < man["disk"]["apparent_bytes"]
+        # the generated ref module works where the README says to put it
+        proj = ds.parent / f"proj_{trainer}"
+        (proj / "ref").mkdir(parents=True)
+        (proj / "datasets" / "BOP_DATASETS").mkdir(parents=True)
+        os.symlink(ds, proj / "datasets" / "BOP_DATASETS" / "dgtiny")
+        shutil.copy(ds / trainer / "ref_dgtiny.py", proj / "ref" / "dgtiny.py")
+        spec = importlib.util.spec_from_file_location("dgtiny", proj / "ref" / "dgtiny.py")
+        ref = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(ref)
+        info = ref.get_models_info()
+        assert sorted(ref.id2obj) == [1, 2] and ref.obj2id[ref.objects[0]] == 1
+        assert np.allclose(ref.diameters * 1000, [info["1"]["diameter"], info["2"]["diameter"]])
+        cam = json.loads((ds / "camera.json").read_text())
+        assert (ref.width, ref.height) == (cam["width"], cam["height"])
+        assert np.allclose(ref.camera_matrix, [[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+        assert "fps64_and_center" in ref.get_fps_points()["2"]
+        assert ref.sym_obj_ids == [2]  # the can
+        assert ref.train_pbr_scenes == [int(s.name) for s in scenes(ds, "train_pbr")]
+        mod = ast.parse((ds / trainer / "dgtiny_datagen.py").read_text())
+        names = {n.name for n in mod.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        assert {"register_with_name_cfg", "get_available_datasets", "PBRDataset", "TestDataset"} <= names
+
+
+def test_zebrapose_layout_reads_like_its_loaders(exports):
+    ds = exports["zebrapose"]
+    assert "OK" in datagen("validate", ds).stdout
+    for sd in scenes(ds, "train_pbr"):
+        gt, _, _ = _gt(sd)
+        for k, insts in gt.items():
+            assert (sd / "rgb" / f"{int(k):06d}.png").is_file()  # png first, as bop_io tries
+            for i in range(len(insts)):
+                assert (ds / "train_pbr_GT" / sd.name / f"{int(k):06d}_{i:06d}.png").is_file()
+    ns: dict = {}
+    exec((ds / "zebrapose" / "common_dataset_info_dgtiny.py").read_text(), ns)
+    assert sorted(ns["dgtiny_obj_name_obj_id"].values()) == [1, 2] and len(ns["dgtiny_symmetry_obj"]) == 1
+    cfg = {}
+    for line in (ds / "zebrapose" / "exp_dgtiny_BOP.txt").read_text().splitlines():  # their config_parser
+        if "=" in line and not line.startswith("#"):
+            k, v = line.split("=", 1)
+            cfg[k.strip()] = v.strip()
+    assert cfg["dataset_name"] == "dgtiny" and int(cfg["divide_number_each_itration"]) ** int(
+        cfg["number_of_itration"]) == 65536
+    assert (ds / "models_eval" / "models_info.json").is_file()
+
+
+def test_export_renumbers_objects_contiguously(src, tmp_path):
+    """Object ids 3 and 7 in the source become 1 and 2, models, textures and labels renamed with them."""
+    d = tmp_path / "ids37"
+    shutil.copytree(src, d, copy_function=shutil.copy2)
+    remap = {1: 3, 2: 7}
+    info = json.loads((d / "models" / "models_info.json").read_text())
+    (d / "models" / "models_info.json").write_text(json.dumps({str(remap[int(k)]): v for k, v in info.items()}))
+    for old, new in remap.items():
+        ply = d / "models" / f"obj_{old:06d}.ply"
+        data = ply.read_bytes()
+        tex = d / "models" / f"obj_{old:06d}.png"
+        if tex.is_file():
+            tex.rename(d / "models" / f"obj_{new:06d}.png")
+            data = data.replace(f"TextureFile obj_{old:06d}.png".encode(), f"TextureFile obj_{new:06d}.png".encode())
+        (d / "models" / f"obj_{new:06d}.ply").write_bytes(data)
+        ply.unlink()
+    for f in d.glob("*/*/scene_gt.json"):
+        gt = json.loads(f.read_text())
+        f.write_text(json.dumps({k: [dict(g, obj_id=remap[g["obj_id"]]) for g in v] for k, v in gt.items()}))
+    t = d / "test_targets_bop19.json"
+    t.write_text(json.dumps([dict(x, obj_id=remap[x["obj_id"]]) for x in json.loads(t.read_text())]))
+    (d / "models" / "names.json").unlink(missing_ok=True)
+    out = tmp_path / "exp"
+    man = export_dataset(d, out, "gdrnet", name="dgids", progress=False)
+    assert man["id_map"] == {"3": 1, "7": 2}
+    assert sorted(json.loads((out / "models" / "models_info.json").read_text())) == ["1", "2"]
+    head = (out / "models" / "obj_000001.ply").read_bytes().split(b"end_header")[0]
+    assert b"TextureFile obj_000001.png" in head and (out / "models" / "obj_000001.png").is_file()
+    for sd in scenes(out, "train_pbr"):
+        ids = {g["obj_id"] for v in json.loads((sd / "scene_gt.json").read_text()).values() for g in v}
+        assert ids <= {1, 2}
+    assert {x["obj_id"] for x in json.loads((out / "test_targets_bop19.json").read_text())} <= {1, 2}
+
+
+def test_export_errors_and_rerun(src, exports, tmp_path):
+    with pytest.raises(DatagenError, match="lowercase letters and digits"):
+        export_dataset(src, tmp_path / "a", "gdrnet", name="my_set", progress=False)
+    with pytest.raises(DatagenError, match="special-case"):
+        export_dataset(src, tmp_path / "a", "gdrnet", name="ycbv", progress=False)
+    with pytest.raises(DatagenError, match="--for must be one of"):
+        export_dataset(src, tmp_path / "a", "pvnet", progress=False)
+    with pytest.raises(DatagenError, match="outside the dataset"):
+        export_dataset(src, src / "exp", "gdrnet", progress=False)
+    with pytest.raises(DatagenError, match="camera.json: missing; DATASET must be a BOP dataset"):
+        export_dataset(src / "train_pbr", tmp_path / "a", "gdrnet", progress=False)
+    # same options: nothing redone; other options into the same folder: refused
+    before = (exports["gdrnet"] / "export.json").stat().st_mtime_ns
+    export_dataset(src, exports["gdrnet"], "gdrnet", name="dgtiny", progress=False)
+    assert (exports["gdrnet"] / "export.json").stat().st_mtime_ns == before
+    with pytest.raises(DatagenError, match="exists and is not an export"):
+        export_dataset(src, exports["gdrnet"], "gdrnet", name="dgtiny", fps_count=8, progress=False)
+    # an interrupted export (a half-written scene left behind) resumes to the same result
+    out = tmp_path / "resume"
+    part = tmp_path / ".tmp_resume" / "train_pbr" / ".part_000000"
+    (part / "rgb").mkdir(parents=True)
+    (part / "rgb" / "000000.jpg").write_bytes(b"half")
+    export_dataset(src, out, "gdrnet", name="dgtiny", progress=False)
+    assert not (tmp_path / ".tmp_resume").exists()
+    assert "OK" in datagen("validate", out).stdout
+
+
+@pytest.mark.parametrize("style", ["gdrnet", "zebrapose"])
+def test_evaluate_reads_the_trainers_result_csvs(exports, tmp_path, style):
+    """GDR-Net writes unpadded ids and per-image times; ZebraPose zero-padded ids and time -1."""
+    ds = exports[style if style == "zebrapose" else "gdrnet"]
+    rows = ["scene_id,im_id,obj_id,score,R,t,time"]
+    targets = json.loads((ds / "test_targets_bop19.json").read_text())
+    keys = {(t["scene_id"], t["im_id"]) for t in targets}
+    for sd, im, i, oid, K, R, t, info in _instances(ds, "test"):
+        if (int(sd.name), im) not in keys or info["visib_fract"] < 0.1:
+            continue
+        sid = f"{int(sd.name):06d}" if style == "zebrapose" else str(int(sd.name))
+        imid = f"{im:06d}" if style == "zebrapose" else str(im)
+        rows.append(f"{sid},{imid},{oid},1.0,{' '.join(map(str, R.ravel()))},{' '.join(map(str, t + [2, 0, 0]))},"
+                    f"{-1 if style == 'zebrapose' else 0.0312}")
+    csv = tmp_path / "method_dgtiny-test.csv"
+    csv.write_text("\n".join(rows) + "\n")
+    res = evaluate_files(ds, "test", csv)
+    assert res["overall"]["instances"] == len(rows) - 1 and res["overall"]["missing"] == 0
+    assert res["overall"]["add_s"] == pytest.approx(100.0)
+    assert res["overall"]["trans_err_mm"] == pytest.approx(2.0, abs=1e-6)
