@@ -140,17 +140,21 @@ def test_surface_codes_match_the_nearest_coded_vertex(exports, src):
         full = read_mask(sd / "mask" / f"{im:06d}_{i:06d}.png")
         if full.sum() < 100:
             continue
-        # surface point of each pixel: the xyz map of the GDR-Net export of the same data
-        rec = pickle.loads((exports["gdrnet"] / "train_pbr" / "xyz_crop" / sd.name /
-                            f"{im:06d}_{i:06d}-xyz.pkl").read_bytes())
-        x1, y1, x2, y2 = rec["xyxy"]
-        xyz = np.zeros((120, 160, 3), np.float32)
-        xyz[y1:y2 + 1, x1:x2 + 1] = rec["xyz_crop"]
-        ys, xs = np.nonzero((xyz != 0).any(2))
+        # surface point of each pixel, cast here with trimesh's own (non-Embree) ray-triangle intersector
+        ys, xs = np.nonzero(cls > 0)
+        rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(float) @ np.linalg.inv(K).T @ R
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        model = _mesh(ds, oid)
+        loc, ri, _ = trimesh.ray.ray_triangle.RayMeshIntersector(model).intersects_location(
+            np.broadcast_to(-R.T @ t, rays.shape), rays, multiple_hits=False)
+        assert len(ri) >= 0.99 * len(xs)  # every coded pixel is on the object
+        ys, xs, pts = ys[ri], xs[ri], loc
         tree, ids, centres = coded[oid]
-        _, nn = tree.query(xyz[ys, xs].astype(float) * 1000.0)
+        _, nn = tree.query(pts)
         agree = (cls[ys, xs] == ids[nn]).mean()
-        assert agree > 0.97, agree  # float16 xyz moves a few points across a class border
+        assert agree > 0.999, agree
+        xyz = np.zeros((120, 160, 3))
+        xyz[ys, xs] = pts / 1000.0
         # the class's correspondence point is within a class size of the pixel's surface point
         gap = np.linalg.norm(centres[cls[ys, xs]] - xyz[ys, xs] * 1000.0, axis=1)
         assert np.median(gap) < 3.0, np.median(gap)
