@@ -177,9 +177,9 @@ class RenderCfg(Strict):
     max_bounces: int = Field(2, ge=0)
     light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
     threads: int = Field(0, ge=0, description="0: all cores")
-    persistent_data: bool = Field(False, description=(
+    persistent_data: bool = Field(True, description=(
         "Cycles persistent data: keep the scene's BVH and images between the renders of a scene (see "
-        "`make bench` for what it saves)"))
+        "`make bench`: 5 % faster, identical output; off re-syncs the scene for every render)"))
     twin_margin_px: Optional[int] = Field(None, ge=0, description=(
         "cheaper twins: render a marker twin only inside its markers' box grown by this margin and "
         "composite it into the markerless render; unset renders every twin in full (see README)"))

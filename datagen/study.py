@@ -20,7 +20,7 @@ from .variants import VARIANTS, build_variants
 
 SCALES = {
     "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4),
-    "small": dict(scenes=50, views=10, test_scenes=25, test_views=2, resolution=(256, 192), samples=4, epochs=60),
+    "small": dict(scenes=50, views=10, test_scenes=25, test_views=2, resolution=(256, 192), samples=4, epochs=150),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40),
 }
 # The paper's Tables 2 and 3 (teabox, GDR-Net): AUC of ADD-S, AUC of ADD-(S), ADD-(S)

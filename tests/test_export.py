@@ -307,14 +307,35 @@ def test_export_errors_and_rerun(src, exports, tmp_path):
     assert (exports["gdrnet"] / "export.json").stat().st_mtime_ns == before
     with pytest.raises(DatagenError, match="exists and is not an export"):
         export_dataset(src, exports["gdrnet"], "gdrnet", name="dgtiny", fps_count=8, progress=False)
-    # an interrupted export (a half-written scene left behind) resumes to the same result
+
+def test_an_interrupted_export_resumes_to_the_same_result(src, exports, tmp_path, monkeypatch):
+    from datagen.export import layout
+    real = layout._export_scene
+    calls = []
+
+    def dies_on_the_second_scene(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            part = a[1].parent / f".part_{a[1].name}"  # a half-written scene left behind
+            (part / "rgb").mkdir(parents=True)
+            (part / "rgb" / "000000.jpg").write_bytes(b"half")
+            raise KeyboardInterrupt
+        return real(*a, **kw)
     out = tmp_path / "resume"
-    part = tmp_path / ".tmp_resume" / "train_pbr" / ".part_000000"
-    (part / "rgb").mkdir(parents=True)
-    (part / "rgb" / "000000.jpg").write_bytes(b"half")
+    monkeypatch.setattr(layout, "_export_scene", dies_on_the_second_scene)
+    with pytest.raises(KeyboardInterrupt):
+        export_dataset(src, out, "gdrnet", name="dgtiny", progress=False)
+    done = [p for p in (tmp_path / ".tmp_resume").glob("*/0*") if p.is_dir()]
+    assert not out.exists() and len(done) == 1  # one scene finished before the interruption
+    monkeypatch.setattr(layout, "_export_scene", real)
     export_dataset(src, out, "gdrnet", name="dgtiny", progress=False)
     assert not (tmp_path / ".tmp_resume").exists()
     assert "OK" in datagen("validate", out).stdout
+    ref = exports["gdrnet"]
+    files = sorted(str(p.relative_to(ref)) for p in ref.rglob("*") if p.is_file() and p.name != "export.json")
+    assert files == sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file() and p.name != "export.json")
+    for f in files:  # the same bytes as an uninterrupted export (the snippets name the same dataset)
+        assert (ref / f).read_bytes() == (out / f).read_bytes(), f
 
 
 @pytest.mark.parametrize("style", ["gdrnet", "zebrapose"])

@@ -256,7 +256,7 @@ def test_a_folder_rendered_before_a_recipe_field_existed_resumes(tiny_dataset, t
     shutil.copytree(tiny_dataset, out)
     rfile = out / "recipe.yaml"
     body = yaml.safe_load(rfile.read_text())
-    assert body["render"].pop("persistent_data") is False
+    assert body["render"].pop("persistent_data") is True  # the default
     rfile.write_text(yaml.safe_dump(body, sort_keys=False))
     p = datagen("render", TINY, "--out", out, *TINY_ARGS)
     assert p.returncode == 0

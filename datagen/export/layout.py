@@ -70,6 +70,8 @@ def _splits(src: Path) -> list[str]:
 def _write_models(src: Path, tmp: Path, id_map: dict[int, int], names: dict[int, str]) -> dict[int, MeshData]:
     """models/ (renamed to the new ids, textures kept) and models_eval/ (geometry only, as BOP ships it)."""
     info = read_json(src / "models" / "models_info.json")
+    for d in ("models", "models_eval"):  # rewritten on every (resumed) run: small, and never half-linked
+        shutil.rmtree(tmp / d, ignore_errors=True)
     meshes = {}
     new_info, new_names = {}, {}
     for old, new in id_map.items():
@@ -222,6 +224,8 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
         raise DatagenError(f"--out {out} must be outside the dataset {src} (inputs are never modified)")
     name = dataset_name(src, name)
     opts = _options(src, trainer, name, fps_count, jpg_quality)
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()  # an empty folder made beforehand is fine
     if out.exists():
         manifest = out / "export.json"
         if manifest.is_file() and {k: read_json(manifest).get(k) for k in opts} == opts:
@@ -243,7 +247,8 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
         shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
     write_json_atomic(old_opts, opts)
-    link_or_copy(src / "camera.json", tmp / "camera.json") if not (tmp / "camera.json").exists() else None
+    (tmp / "camera.json").unlink(missing_ok=True)
+    link_or_copy(src / "camera.json", tmp / "camera.json")
     meshes = _write_models(src, tmp, id_map, names)
     coded = {}
     if trainer == "zebrapose":
