@@ -137,8 +137,8 @@ def oracle_detections(split_dir: Path, targets: list[dict]) -> dict:
     return out
 
 
-def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[int, int], meshes, coded,
-                  jpg_quality: int, shape: tuple[int, int]) -> dict:
+def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[int, int], meshes: dict,
+                  coded: dict, jpg_quality: int, shape: tuple[int, int]) -> dict:
     """One scene folder (+ its xyz_crop or code-label folder), each renamed into place when complete."""
     train = split.startswith("train")
     gt = read_json(sd / "scene_gt.json")
@@ -174,10 +174,12 @@ def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[in
             oid = id_map[inst["obj_id"]]
             R = np.asarray(inst["cam_R_m2c"], float).reshape(3, 3)
             t = np.asarray(inst["cam_t_m2c"], float)
-            hits = cast_object(meshes[oid].trimesh(), K, R, t, shape)
+            hits = cast_object(meshes[oid], K, R, t, shape)
             if trainer == "zebrapose":
                 img = code_image(shape, hits.ys, hits.xs, coded[oid].classify(hits.points))
                 ok, buf = cv2.imencode(".png", img)
+                if not ok:
+                    raise DatagenError(f"{extra_part}: could not encode the label image of {im:06d}_{i:06d}")
                 write_bytes_atomic(extra_part / f"{im:06d}_{i:06d}.png", buf.tobytes())
             else:
                 write_bytes_atomic(extra_part / f"{im:06d}_{i:06d}-xyz.pkl",
@@ -258,6 +260,7 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
                                    sorted(set(FPS_COUNTS) | {fps_count})) for oid, m in meshes.items()}
         write_bytes_atomic(tmp / "models" / "fps_points.pkl", pickle.dumps(fps, protocol=4))
     stats = {"images": 0, "instances": 0, "jpg_reencoded": 0}
+    tms = {oid: m.trimesh() for oid, m in meshes.items()}  # one ray-casting structure per object
     scene_ids: dict[str, list[int]] = {}
     for split in splits:
         scenes = list_scenes(src / split)
@@ -267,7 +270,7 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
             dst = tmp / split / sd.name
             if dst.is_dir():
                 continue
-            for key, v in _export_scene(sd, dst, split, trainer, id_map, meshes, coded, jpg_quality, shape).items():
+            for key, v in _export_scene(sd, dst, split, trainer, id_map, tms, coded, jpg_quality, shape).items():
                 stats[key] += v
         tsrc = src / ("test_targets_bop19.json" if split == "test" else f"{split}_targets_bop19.json")
         if tsrc.is_file():
@@ -279,10 +282,11 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
                    cam=cam, fps_count=fps_count)
     rep = validate(tmp)
     if not rep.ok:
-        raise DatagenError(f"{tmp}: the export does not validate ({len(rep.problems)} problems), first: {rep.problems[0]}")
+        raise DatagenError(f"{tmp}: the export does not validate ({len(rep.problems)} problems), "
+                           f"first: {rep.problems[0]}")
     usage = disk_usage(tmp, besides=src)
-    manifest = opts | {"id_map": {str(k): v for k, v in id_map.items()}, "objects": {str(id_map[o]): n for o, n in names.items()},
-                       "splits": scene_ids, "counts_this_run": stats,
+    manifest = opts | {"id_map": {str(k): v for k, v in id_map.items()},
+                       "objects": {str(id_map[o]): n for o, n in names.items()}, "splits": scene_ids, "counts_this_run": stats,
                        "disk": {"apparent_bytes": usage["apparent"], "new_bytes": usage["actual"]}}
     write_json_atomic(tmp / "export.json", manifest)
     (tmp / "export_options.json").unlink()
