@@ -28,6 +28,7 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
     cycles = beauty + per_view.get("labels", 0.0)  # the label renders (masks, depth) are Cycles renders too
     return {"scenes": len(rows), "views": views, "seconds_per_view": per_view,
             "twin_cost_ratio": beauty / per_view["render_rgb"] if per_view.get("render_rgb") else None,
+            "cycles_seconds_per_view": cycles,
             "overhead_ratio": per_view["total"] / cycles if cycles else None,
             "overhead_ratio_beauty_only": per_view["total"] / beauty if beauty else None,
             "label_render_share": per_view.get("labels", 0.0) / cycles if cycles else None}
@@ -116,11 +117,12 @@ def bench_persistent(recipe: Path, out: Path, scenes: int = 1, views: int = 4) -
         for f in sorted(sd.rglob("*")):
             if f.is_file() and f.name != "scene_timings.json":
                 same &= (other / f.relative_to(sd)).read_bytes() == f.read_bytes()
-    off, on = (bench_render(dirs[f])["seconds_per_view"] for f in (False, True))
-    cyc = lambda r: sum(v for k, v in r.items() if k.startswith("render_rgb") or k == "labels")  # noqa: E731
-    return {"views": scenes * views, "seconds_per_view_off": off["total"], "seconds_per_view_on": on["total"],
-            "cycles_seconds_per_view_off": cyc(off), "cycles_seconds_per_view_on": cyc(on),
-            "speedup": off["total"] / on["total"], "identical_output": bool(same)}
+    off, on = (bench_render(dirs[f]) for f in (False, True))
+    t_off, t_on = off["seconds_per_view"]["total"], on["seconds_per_view"]["total"]
+    return {"views": scenes * views, "seconds_per_view_off": t_off, "seconds_per_view_on": t_on,
+            "cycles_seconds_per_view_off": off["cycles_seconds_per_view"],
+            "cycles_seconds_per_view_on": on["cycles_seconds_per_view"],
+            "speedup": t_off / t_on, "identical_output": bool(same)}
 
 
 def bench_memory(recipe: Path, out: Path, scenes: int = 60) -> dict:

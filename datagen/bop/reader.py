@@ -19,6 +19,16 @@ def list_scenes(split_dir: Path) -> list[Path]:
     return sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
 
 
+def list_splits(root: Path) -> list[str]:
+    """Split folders of a dataset: those with scene folders holding BOP label files (not e.g.
+    ZebraPose's train_pbr_GT/ label images or models/)."""
+    root = Path(root)
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("models")
+                  and any(c.is_dir() and c.name.isdigit() and
+                          ((c / "scene_camera.json").is_file() or (c / "scene_gt.json").is_file())
+                          for c in p.iterdir()))
+
+
 def find_image(scene_dir: Path, folder: str, im_id: int) -> Path | None:
     for ext in IMAGE_EXTS:
         p = scene_dir / folder / f"{im_id:06d}{ext}"

@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from ..labels import bbox_xywh
-from .reader import find_image
+from .reader import find_image, list_splits
 from .writer import targets_file
 
 PLY_TYPES = {"char", "uchar", "short", "ushort", "int", "uint", "float", "double"}
@@ -231,10 +231,7 @@ def validate(root: str | Path, splits: list[str] | None = None) -> Report:
             rep.add(root / "camera.json", f"field '{key}' missing or not a number")
     models = check_models(root, rep)
     if splits is None:
-        # a split holds scene folders with BOP label files (not e.g. ZebraPose's train_pbr_GT/ label images)
-        splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models"
-                        and any(c.is_dir() and c.name.isdigit() and (c / "scene_camera.json").is_file()
-                                for c in p.iterdir()))
+        splits = list_splits(root)
     if not splits:
         rep.add(root, "no split folder with scene folders (e.g. train_pbr/000000/)")
     for split in splits:

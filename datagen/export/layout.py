@@ -22,8 +22,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..bop.reader import find_image, list_scenes
+from ..bop.reader import find_image, list_scenes, list_splits
 from ..bop.validate import validate
+from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
 from ..links import disk_usage, is_inside, link_or_copy, link_tree
@@ -60,11 +61,6 @@ def _obj_names(models_dir: Path, obj_ids: list[int]) -> dict[int, str]:
         n = names.get(oid) or f"obj{oid:06d}"
         out[oid] = n if n not in out.values() else f"{n}{oid}"
     return out
-
-
-def _splits(src: Path) -> list[str]:
-    return sorted(p.name for p in src.iterdir() if p.is_dir() and p.name not in ("models", "models_eval")
-                  and any((c / "scene_gt.json").is_file() for c in p.iterdir() if c.is_dir() and c.name.isdigit()))
 
 
 def _write_models(src: Path, tmp: Path, id_map: dict[int, int], names: dict[int, str]) -> dict[int, MeshData]:
@@ -234,7 +230,7 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
             log.info("%s: already exported with these options", out)
             return read_json(manifest)
         raise DatagenError(f"{out}: exists and is not an export of {src} with these options; choose a new --out")
-    splits = _splits(src)
+    splits = list_splits(src)
     if not splits:
         raise DatagenError(f"{src}: no split with scenes (e.g. train_pbr/000000/scene_gt.json)")
     cam = read_json(src / "camera.json")
@@ -272,7 +268,7 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
                 continue
             for key, v in _export_scene(sd, dst, split, trainer, id_map, tms, coded, jpg_quality, shape).items():
                 stats[key] += v
-        tsrc = src / ("test_targets_bop19.json" if split == "test" else f"{split}_targets_bop19.json")
+        tsrc = targets_file(src, split)
         if tsrc.is_file():
             targets = [dict(t, obj_id=id_map[t["obj_id"]]) for t in read_json(tsrc)]
             write_json_atomic(tmp / tsrc.name, targets)

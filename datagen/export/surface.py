@@ -146,8 +146,3 @@ def code_image(shape: tuple[int, int], ys: np.ndarray, xs: np.ndarray, ids: np.n
     img[ys, xs, 0] = (ids >> 16) & 0xFF
     return img
 
-
-def decode_image_bgr(img_bgr: np.ndarray) -> np.ndarray:
-    """Inverse of code_image (what ZebraPose's loader computes from cv2.imread)."""
-    img = img_bgr.astype(np.int64)
-    return (img[..., 0] << 16) + (img[..., 1] << 8) + img[..., 2]
