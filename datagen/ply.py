@@ -45,8 +45,10 @@ def write_ply(path: str | Path, mesh: MeshData, texture_name: str | None = None)
         fields += [("texture_u", "<f4"), ("texture_v", "<f4")]
     v = np.zeros(n, dtype=fields)
     v["x"], v["y"], v["z"] = mesh.vertices.T
-    nrm = mesh.vertex_normals()
-    v["nx"], v["ny"], v["nz"] = np.asarray(nrm).T
+    # rounded (and -0.0 made 0.0): the last bits of averaged normals differ between CPUs' SIMD paths,
+    # and the files must be bit-identical on every machine
+    nrm = np.round(np.asarray(mesh.vertex_normals(), float), 6) + 0.0
+    v["nx"], v["ny"], v["nz"] = nrm.T
     if mesh.colors is not None:
         v["red"], v["green"], v["blue"] = np.asarray(mesh.colors, np.uint8).T
     if mesh.uv is not None:
