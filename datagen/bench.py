@@ -12,6 +12,7 @@ import numpy as np
 
 from .bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from .fileio import read_image, read_json, write_bytes_atomic, write_json_atomic
+from .guard import check_out
 from .inpaint.backends import get_backend
 from .inpaint.passes import run_passes
 from .mask_stage import depth_folder, image_folder
@@ -162,7 +163,7 @@ def bench_scaling(recipe: Path, out: Path, scenes: int = 4, resolution=(160, 120
 def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path | None = None,
               quick: bool = False) -> dict:
     """Every measurement; `quick` skips the ones that render (twins, memory, scaling)."""
-    dataset = Path(dataset)
+    dataset, out = Path(dataset), check_out(out, "--out")
     root = Path(__file__).resolve().parent.parent / "blender_scenes"
     recipe = recipe or root / "default.yaml"
     tiny = tiny or root / "tiny.yaml"

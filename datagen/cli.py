@@ -60,7 +60,8 @@ def cmd_masks(a) -> int:
     rec = make_masks(a.dataset, a.split, a.variant, a.dilations, a.element, a.markers, a.depth_tol_rel,
                      progress=not a.no_progress)
     print(f"masks: {rec['images']} images, {rec['markers']} markers -> {', '.join(rec['folders'])} "
-          f"(settings in {Path(a.dataset) / 'masks.json'})")
+          f"({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
+          f"{Path(a.dataset) / 'masks.json'})")
     return 0
 
 
@@ -69,7 +70,8 @@ def cmd_inpaint(a) -> int:
     rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
                           progress=not a.no_progress)
     print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
-          f"{rec['seconds']:.1f} s (settings in {Path(a.dataset) / 'inpaint.json'})")
+          f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
+          f"{Path(a.dataset) / 'inpaint.json'})")
     if a.report:
         _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [a.backend], a.max_images,
                   a.lama_weights, a.device)
@@ -105,6 +107,8 @@ def _float_list(s: str) -> list[float]:
 
 def cmd_validate(a) -> int:
     from .bop.validate import validate
+    if not Path(a.dataset).is_dir():
+        raise DatagenError(f"{a.dataset}: dataset folder not found")
     rep = validate(a.dataset, a.split)
     for p in rep.problems[: a.max_problems]:
         print(p)
@@ -348,16 +352,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    from . import interrupt
+    interrupt.install()  # before any library starts threads: SIGINT goes to one waiting thread
     try:
+        args = build_parser().parse_args(argv)
+        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                            format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
         return args.func(args)
     except DatagenError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except FileNotFoundError as e:  # a file removed under a running command
+        print(f"error: {e.filename or 'a file'}: not found (removed while datagen ran?); rerun the same command",
+              file=sys.stderr)
+        return 2
+    except OSError as e:  # the environment, not the input: a full disk, a file made unwritable
+        where = e.filename or "output"
+        print(f"error: {where}: {e.strerror or e}; fix it (free space, permissions) and rerun the same command "
+              f"to resume: finished work is kept", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("interrupted; completed scenes are kept, re-run the same command to resume", file=sys.stderr)
+        interrupt.say()
         return 130
 
 

@@ -21,10 +21,11 @@ def link_or_copy(src: Path, dst: Path) -> bool:
 
 
 def link_tree(src: Path, dst: Path) -> tuple[int, int]:
-    """Mirror a folder by links; returns (linked, copied) file counts."""
+    """Mirror a folder by links; returns (linked, copied) file counts. Hidden names (stage records,
+    locks, temporaries) stay behind: they describe the source folder, not the copy."""
     linked = copied = 0
     for p in sorted(Path(src).rglob("*")):
-        if p.is_file():
+        if p.is_file() and not any(s.startswith(".") for s in p.relative_to(src).parts):
             if link_or_copy(p, Path(dst) / p.relative_to(src)):
                 linked += 1
             else:

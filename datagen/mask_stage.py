@@ -17,6 +17,7 @@ import numpy as np
 from .bop.reader import camera_K, check_dataset_camera, find_image, list_scenes, read_depth_mm
 from .errors import DatagenError
 from .fileio import image_size, read_json, write_image_atomic, write_json_atomic
+from .guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
 from .markerfile import load_marker_file
 from .masking import ELEMENTS, dilate, project_markers
 
@@ -132,15 +133,53 @@ def _file_markers(mf, mfile, sd, im_key, gts, cam, cam_file, seen_objects, seen_
     return centers, np.full(len(centers), mf.radius)
 
 
+STAGE = "masks"
+
+
+def _scene_inputs(sd: Path, sjobs: list[ImageJob], markers_file: Path | None) -> str:
+    files = [sd / "scene_gt.json", sd / "scene_camera.json"] + ([] if markers_file else [sd / "scene_markers.json"])
+    return fingerprint(*files, *sorted({j.depth_path.parent for j in sjobs}))
+
+
+def scene_masks_current(sd: Path, folders: list[str], options: dict, inputs: str | None = None) -> bool:
+    """True when every mask folder of the scene was made with `options` (and, if given, these inputs)."""
+    return all(is_current(sd / f, STAGE, options, inputs) for f in folders)
+
+
+def _replaceable(sd: Path, f: str, made_here_before: bool) -> bool:
+    """An existing mask folder may be replaced only when it is an output of this stage: it has its
+    record, or (made before records existed) masks.json lists masks of this variant."""
+    p = sd / f
+    if not p.exists():
+        return True
+    r = read_record(p)
+    return r.get("stage") == STAGE if r is not None else made_here_before
+
+
 def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
                element: str = "cross", markers_file: Path | None = None, depth_tol_rel: float = 0.5,
                progress: bool = True) -> dict:
+    """Masks for every image; scenes already made with the same options and inputs are kept (resume),
+    scenes made with other options are rebuilt; the settings go to masks.json when all are done."""
+    check_name(variant, "--variant")
+    check_name(split, "--split")
     if element not in ELEMENTS:
         raise DatagenError(f"--element must be one of {list(ELEMENTS)}, got '{element}'")
     dilations = sorted({int(d) for d in dilations})
     if any(d < 0 for d in dilations):
         raise DatagenError(f"--dilations must be non-negative, got {dilations}")
+    if not (depth_tol_rel >= 0 and np.isfinite(depth_tol_rel)):
+        raise DatagenError(f"--depth-tol-rel must be a finite number >= 0, got {depth_tol_rel}")
     dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise DatagenError(f"{dataset}: dataset folder not found")
+    with output_lock(dataset):
+        return _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress)
+
+
+def _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress) -> dict:
+    clean_stale(dataset, (".*.tmp", f"{split}/*/.mask_{variant}_*.tmp_*", f"{split}/*/.mask_{variant}_*.old_*",
+                          f"{split}/*/.*.datagen.json.*.tmp"))
     jobs = plan_masks(dataset, split, variant, markers_file)
     # sizes: image, depth must agree (checked before writing anything)
     for j in jobs:
@@ -149,41 +188,68 @@ def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker",
             raise DatagenError(f"{j.depth_path}: depth is {dw}x{dh} but the image {j.image_path} is {iw}x{ih}")
     from tqdm import tqdm
     folders = mask_folders(variant, dilations)
+    options = {"variant": variant, "split": split, "dilations": dilations, "element": element,
+               "depth_tol_rel": depth_tol_rel,
+               "markers_source": str(Path(markers_file).resolve()) if markers_file else "scene_markers.json",
+               "markers_file": fingerprint(Path(markers_file)) if markers_file else None}
     by_scene: dict[Path, list[ImageJob]] = {}
     for j in jobs:
         by_scene.setdefault(j.scene_dir, []).append(j)
+    path = dataset / "masks.json"
+    key = f"{split}/{variant}"
+    existing = read_json(path) if path.is_file() else {}
+    old = existing.get(key) or {}
+    for sd in by_scene:
+        for f in folders:
+            if not _replaceable(sd, f, key in existing):
+                raise DatagenError(f"{sd / f}: exists and was not written by `datagen masks`; it is never "
+                                   f"overwritten: move it away, or use another --variant")
+    if old.get("options") != options or not old.get("complete"):
+        # the dataset-level record says "incomplete" until every scene is made with these options
+        existing[key] = {"options": options, "complete": False, "folders": folders}
+        write_json_atomic(path, existing)
     stats = {"images": 0, "markers": 0, "mask_px": {f: 0 for f in folders}}
+    made = 0
     for sd, sjobs in tqdm(by_scene.items(), desc=f"masks {variant}", unit="scene", disable=not progress,
                           file=sys.stderr):
-        tmp = {f: sd / f".{f}.tmp_{os.getpid()}" for f in folders}
-        for p in tmp.values():
-            shutil.rmtree(p, ignore_errors=True)
-            p.mkdir()
-        try:
-            for j in sjobs:
-                depth = read_depth_mm(j.depth_path, j.depth_scale)
-                m0, _ = project_markers(j.K, j.centers, j.radii, depth, j.depth_scale, depth_tol_rel)
-                masks = [m0] + [dilate(m0, n, element) for n in dilations]
-                for f, m in zip(folders, masks):
-                    write_image_atomic(tmp[f] / f"{j.im_id:06d}.png", m.astype(np.uint8) * 255)
-                    stats["mask_px"][f] += int(m.sum())
-                stats["images"] += 1
-                stats["markers"] += len(j.centers)
-            for f in folders:
-                shutil.rmtree(sd / f, ignore_errors=True)
-                os.rename(tmp[f], sd / f)
-        finally:
-            for p in tmp.values():
-                shutil.rmtree(p, ignore_errors=True)
+        inputs = _scene_inputs(sd, sjobs, markers_file)
+        if not scene_masks_current(sd, folders, options, inputs):
+            _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, options, inputs)
+            made += 1
+        for f in folders:
+            stats["mask_px"][f] += read_record(sd / f)["px"]
+        stats["images"] += len(sjobs)
+        stats["markers"] += sum(len(j.centers) for j in sjobs)
     record = {"variant": variant, "split": split, "dilations": dilations, "element": element,
               "folders": folders, "depth_tolerance": f"{depth_tol_rel} * radius + depth_scale",
-              "depth_tol_rel": depth_tol_rel,
-              "markers_source": str(markers_file) if markers_file else "scene_markers.json", **stats}
-    path = dataset / "masks.json"
+              "depth_tol_rel": depth_tol_rel, "markers_source": options["markers_source"],
+              "options": options, "complete": True, "scenes_made": made, **stats}
     existing = read_json(path) if path.is_file() else {}
-    existing[f"{split}/{variant}"] = record
+    existing[key] = record
     write_json_atomic(path, existing)
     return record
+
+
+def _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, options, inputs) -> None:
+    """One scene's mask folders: written to temporary folders, each with its record, then moved into place."""
+    tmp = {f: sd / f".{f}.tmp_{os.getpid()}" for f in folders}
+    px = {f: 0 for f in folders}
+    for p in tmp.values():
+        shutil.rmtree(p, ignore_errors=True)
+        p.mkdir()
+    try:
+        for j in sjobs:
+            depth = read_depth_mm(j.depth_path, j.depth_scale)
+            m0, _ = project_markers(j.K, j.centers, j.radii, depth, j.depth_scale, depth_tol_rel)
+            masks = [m0] + [dilate(m0, n, element) for n in dilations]
+            for f, m in zip(folders, masks):
+                write_image_atomic(tmp[f] / f"{j.im_id:06d}.png", m.astype(np.uint8) * 255)
+                px[f] += int(m.sum())
+        for f in folders:
+            publish_dir(tmp[f], sd / f, {"stage": STAGE, "options": options, "inputs": inputs, "px": px[f]})
+    finally:
+        for p in tmp.values():
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def load_masks_record(dataset: Path, split: str, variant: str) -> dict:
@@ -192,4 +258,7 @@ def load_masks_record(dataset: Path, split: str, variant: str) -> dict:
     if rec is None:
         raise DatagenError(f"{path}: no masks for {split}/{variant}; run `datagen masks {dataset} --variant "
                            f"{variant}` first")
+    if not rec.get("complete", True):
+        raise DatagenError(f"{path}: the masks of {split}/{variant} are incomplete (an interrupted `datagen masks`); "
+                           f"rerun it to finish them")
     return rec

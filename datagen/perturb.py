@@ -25,7 +25,8 @@ from scipy.spatial.transform import Rotation
 from .bop.reader import list_scenes
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
-from .links import disk_usage, is_inside, link_or_copy, link_tree
+from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock
+from .links import disk_usage, link_or_copy, link_tree
 
 MODELS = ("axis", "euler", "annotation")
 PAPER_GRID = {"sigma_r": (0.0, 2.5, 5.0), "sigma_t": (0.0, 2.0, 4.0, 8.0)}
@@ -63,20 +64,37 @@ def noise_name(sigma_r: float, sigma_t: float) -> str:
 
 def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_t: float, seed: int = 0,
                     model: str = "axis", split: str = "train_pbr") -> dict:
-    dataset, out = Path(dataset), Path(out)
-    if sigma_r < 0 or sigma_t < 0:
-        raise DatagenError(f"--sigma-r and --sigma-t must be >= 0 (got {sigma_r}, {sigma_t})")
+    """One noisy copy of a dataset. An existing OUT is reused only when made with the same options from
+    unchanged inputs; otherwise the command stops and says how to rebuild it."""
+    dataset = Path(dataset)
+    if not (np.isfinite(sigma_r) and np.isfinite(sigma_t)) or sigma_r < 0 or sigma_t < 0:
+        raise DatagenError(f"--sigma-r and --sigma-t must be finite and >= 0 (got {sigma_r}, {sigma_t})")
     if model not in MODELS:
         raise DatagenError(f"unknown noise model '{model}'; choose from {list(MODELS)}")
-    if is_inside(out, dataset):
-        raise DatagenError(f"--out {out} is inside the input {dataset}; choose a folder outside it")
+    out = check_out(out, "--out", inputs=(dataset,))
     if not (dataset / "camera.json").is_file():
         raise DatagenError(f"{dataset}: camera.json not found; not a BOP dataset root")
     scenes = list_scenes(dataset / split)
-    if out.exists():
-        if (out / "perturb.json").is_file():
-            return read_json(out / "perturb.json")  # complete: resumable no-op
-        raise DatagenError(f"{out}: exists but holds no finished perturbation; remove it or choose another --out")
+    options = {"source": str(dataset.resolve()), "split": split, "model": model, "sigma_r_deg": sigma_r,
+               "sigma_t_mm": sigma_t, "seed": seed}
+    inputs = fingerprint(dataset)
+    lock = out.parent / f".{out.name}.lock"
+    with output_lock(out.parent, lock_file=lock):
+        if out.exists():
+            rec = read_json(out / "perturb.json") if (out / "perturb.json").is_file() else None
+            if rec is not None and rec.get("options") == options and rec.get("inputs") == inputs:
+                return rec  # complete: resumable no-op
+            why = ("it holds no finished perturbation" if rec is None else
+                   f"it was made with other options ({options_diff(rec.get('options') or {}, options)})"
+                   if rec.get("options") != options else f"its source {dataset} changed since")
+            raise DatagenError(f"{out}: exists, but {why}; delete it to rebuild, or choose another --out")
+        clean_stale(out.parent, (f".{out.name}.tmp_*",), lock_file=lock)
+        return _perturb_into(dataset, out, scenes, options, inputs)
+
+
+def _perturb_into(dataset: Path, out: Path, scenes: list[Path], options: dict, inputs: str) -> dict:
+    split, model, sigma_r, sigma_t, seed = (options[k] for k in ("split", "model", "sigma_r_deg", "sigma_t_mm",
+                                                                 "seed"))
     tmp = out.with_name(f".{out.name}.tmp_{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -92,7 +110,7 @@ def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_
             for p in sorted(sd.iterdir()):
                 if p.is_dir():
                     link_tree(p, dst / p.name)
-                elif p.name not in LABEL_FILES and p.name != "scene_gt_noise.json":
+                elif p.name not in LABEL_FILES and p.name != "scene_gt_noise.json" and not p.name.startswith("."):
                     link_or_copy(p, dst / p.name)
             gt = read_json(sd / "scene_gt.json")
             rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(int(sd.name),)))
@@ -120,7 +138,8 @@ def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_
                   "sigma_t_mm": sigma_t, "seed": seed, "instances": len(angles),
                   "measured": {"mean_angle_deg": float(np.mean(angles)) if angles else 0.0,
                                "dt_std_mm": dts.std(0).tolist() if len(dts) else [0, 0, 0]},
-                  "masks": "kept (image-derived)", "gt_info": "kept (image-derived)"}
+                  "masks": "kept (image-derived)", "gt_info": "kept (image-derived)",
+                  "options": options, "inputs": inputs}
         write_json_atomic(tmp / "perturb.json", record)
         os.rename(tmp, out)
     except BaseException:
@@ -131,9 +150,7 @@ def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_
 
 
 def perturb_grid(dataset, out, sigmas_r, sigmas_t, seed=0, model="axis", split="train_pbr") -> list[dict]:
-    out = Path(out)
-    if is_inside(out, dataset):
-        raise DatagenError(f"--out {out} is inside the input {dataset}; choose a folder outside it")
+    out = check_out(out, "--out", inputs=(dataset,))
     if any(s < 0 for s in list(sigmas_r) + list(sigmas_t)):
         raise DatagenError(f"sigmas must be >= 0 (got sigma_R {list(sigmas_r)}, sigma_t {list(sigmas_t)})")
     return [perturb_dataset(dataset, out / noise_name(r, t), r, t, seed, model, split)

@@ -253,7 +253,7 @@ class Recipe(Strict):
         return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:16]
 
 
-def _format_errors(path: str, e: ValidationError) -> str:
+def format_errors(path: str, e: ValidationError) -> str:
     lines = [f"{path}: invalid recipe"]
     for err in e.errors():
         loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
@@ -273,6 +273,8 @@ def load_recipe(path: str | Path, overrides: dict | None = None) -> Recipe:
         raise DatagenError(f"{path}: recipe file not found")
     try:
         data = yaml.safe_load(path.read_text()) or {}
+    except UnicodeDecodeError:
+        raise DatagenError(f"{path}: not a text file; a recipe is YAML (see blender_scenes/default.yaml)") from None
     except yaml.YAMLError as e:
         raise DatagenError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(data, dict):
@@ -288,7 +290,7 @@ def load_recipe(path: str | Path, overrides: dict | None = None) -> Recipe:
     try:
         recipe = Recipe.model_validate(data)
     except ValidationError as e:
-        raise DatagenError(_format_errors(str(path), e)) from None
+        raise DatagenError(format_errors(str(path), e)) from None
     # relative paths in a recipe are relative to the recipe file
     upd = {}
     if recipe.objects.models_dir and not recipe.objects.models_dir.is_absolute():

@@ -13,6 +13,7 @@ import numpy as np
 from .errors import DatagenError
 from .evaluate import evaluate_files
 from .fileio import write_bytes_atomic, write_json_atomic
+from .guard import check_out
 from .perturb import PAPER_GRID, noise_name, perturb_grid
 from .pose.train import predict, train
 from .render.runner import render_dataset
@@ -42,7 +43,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
-    out = Path(out)
+    out = check_out(out, "--out")
     render_dir = out / "render"
     common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False)
     render_dataset(recipe, render_dir, scenes=sc["scenes"], views=sc["views"], **common)

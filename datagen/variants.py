@@ -22,10 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from .bop.reader import list_scenes
+from .bop.validate import require_valid
 from .bop.writer import targets_file, test_targets
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
-from .links import disk_usage, is_inside, link_or_copy, link_tree
+from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock
+from .links import disk_usage, link_or_copy, link_tree
 
 SOURCES = {"I": ("rgb", "depth"), "II": ("rgb_marker", "depth_marker"), "III": ("rgb_inpaint", "depth_marker"),
            "IV": ("rgb_markeraug", "depth_markeraug")}
@@ -57,16 +59,44 @@ def mix_choice(scene_ids: list[int], mix: float, seed: int) -> set[int]:
     return {scene_ids[i] for i in order[:k]}
 
 
+def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[int]) -> str:
+    """Identity of every source file a variant links (name, size, mtime), checked on each rerun."""
+    paths = []
+    for sd in train:
+        rgb, depth = SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
+        paths += [sd / rgb, sd / depth, *(sd / d for d in SHARED_DIRS), *(sd / f for f in SHARED)]
+    for sd in tests:
+        paths += [sd / "rgb", sd / "depth", sd / "rgb_marker", sd / "depth_marker",
+                  *(sd / d for d in SHARED_DIRS), *(sd / f for f in SHARED)]
+    return fingerprint(*paths)
+
+
+def _inpaint_for_iii(render_dir: Path, backend: str, mode: str, progress: bool) -> dict:
+    """Masks and inpainting for III, each resumed or redone scene by scene as their records say, so III
+    is never built from a mix of old and new images. Masks made earlier keep their settings."""
+    from .inpaint.driver import inpaint_dataset
+    from .mask_stage import make_masks
+    mpath = render_dir / "masks.json"
+    prev = (read_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
+    o = prev.get("options") if prev.get("complete") else None
+    if o and o["markers_source"] == "scene_markers.json":
+        make_masks(render_dir, "train_pbr", "marker", o["dilations"], o["element"], None, o["depth_tol_rel"],
+                   progress=progress)
+    else:
+        make_masks(render_dir, "train_pbr", "marker", progress=progress)
+    return inpaint_dataset(render_dir, "train_pbr", "marker", backend, "rgb_inpaint", mode, progress=progress)
+
+
 def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, inpaint_backend: str | None = None,
                    inpaint_mode: str | None = None, seed: int = 0, variants=VARIANTS, progress: bool = True) -> dict:
-    from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE, inpaint_dataset
-    from .mask_stage import make_masks
-    render_dir, out = Path(render_dir), Path(out)
+    """Build (or reuse) each variant. A variant already in OUT is reused only when it was built with the
+    same options from unchanged inputs; otherwise the command stops and says how to rebuild it."""
+    from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
+    render_dir = Path(render_dir)
     backend, mode = inpaint_backend or DEFAULT_BACKEND, inpaint_mode or DEFAULT_MODE
     if not 0.0 <= mix <= 1.0:
         raise DatagenError(f"--mix must be in [0, 1], got {mix}")
-    if is_inside(out, render_dir):
-        raise DatagenError(f"--out {out} is inside the render folder {render_dir}; choose a folder outside it")
+    out = check_out(out, "--out", inputs=(render_dir,))
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise DatagenError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
@@ -78,28 +108,42 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
             if not (sd / d).is_dir():
                 raise DatagenError(f"{sd / d}: missing; variants need a datagen render with marker twins "
                                    f"(rgb/, rgb_marker/, rgb_markeraug/)")
+    test_dir = render_dir / "test"
+    splits = ["train_pbr"] + (["test"] if test_dir.is_dir() else [])
+    require_valid(render_dir, splits, why="; variants are built from it")
+    with output_lock(out):
+        return _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir)
+
+
+def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir) -> dict:
+    clean_stale(out, (".*.tmp", *(f".{v}.tmp_*" for v in VARIANTS)))
     recipe = render_dir / "recipe.yaml"
     recipe_hash = hashlib.sha256(recipe.read_bytes()).hexdigest()[:16] if recipe.is_file() else None
-    inpaint_rec = None
-    if "III" in variants:
-        rec_path = render_dir / "inpaint.json"
-        inpaint_rec = (read_json(rec_path).get("train_pbr/rgb_inpaint") if rec_path.is_file() else None)
-        if not inpaint_rec or inpaint_rec["backend"] != backend or inpaint_rec["mode"] != mode:
-            make_masks(render_dir, "train_pbr", "marker", progress=progress)
-            inpaint_rec = inpaint_dataset(render_dir, "train_pbr", "marker", backend, "rgb_inpaint", mode,
-                                          progress=progress)
-    out.mkdir(parents=True, exist_ok=True)
-    test_dir = render_dir / "test"
+    inpaint_rec = _inpaint_for_iii(render_dir, backend, mode, progress) if "III" in variants else None
     tests = list_scenes(test_dir) if test_dir.is_dir() else []
     targets = test_targets(test_dir) if tests else None
     ids = [int(sd.name) for sd in train]
     from_ii = mix_choice(ids, mix, seed)
     summary = {"variants": {}}
-    for v in variants:
+    plan = {}
+    for v in variants:  # every existing variant is checked before anything is built
         dst = out / v
-        if (dst / "manifest.json").is_file():
-            summary["variants"][v] = read_json(dst / "manifest.json")
-            continue
+        options = {"variant": v, "source": str(render_dir.resolve()), "recipe_hash": recipe_hash,
+                   "mix": mix if v == "V" else None, "seed": seed if v == "V" else None,
+                   "inpaint": inpaint_rec["options"] if v == "III" else None}
+        inputs = _variant_inputs(train, tests, v, from_ii)
+        if dst.exists():
+            m = read_json(dst / "manifest.json") if (dst / "manifest.json").is_file() else {}
+            if m.get("options") == options and m.get("inputs") == inputs:
+                summary["variants"][v] = m
+                continue
+            why = (f"options differ ({options_diff(m['options'], options)})" if m.get("options") not in (None, options)
+                   else "its source files changed since" if m.get("options") else "it has no manifest of this datagen")
+            raise DatagenError(f"{dst}: holds variant {v} built otherwise: {why}; delete {dst} to rebuild it, "
+                               f"or choose a new --out")
+        plan[v] = (options, inputs)
+    for v, (options, inputs) in plan.items():
+        dst = out / v
         tmp = out / f".{v}.tmp_{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
@@ -121,7 +165,7 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
                 for split in ("test", "test_marker"):
                     write_json_atomic(targets_file(tmp, split), targets, indent=None)
             manifest = {"variant": v, "description": DESCRIPTIONS[v], "source": str(render_dir.resolve()),
-                        "recipe_hash": recipe_hash, "seed": seed,
+                        "recipe_hash": recipe_hash, "seed": seed, "options": options, "inputs": inputs,
                         "counts": {"scenes": len(train), "images": images, "instances": instances,
                                    "test_scenes": len(tests)}}
             if v == "V":
@@ -135,6 +179,7 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         summary["variants"][v] = manifest
+    summary["variants"] = {v: summary["variants"][v] for v in variants}
     usage = disk_usage(*[out / v for v in variants], besides=render_dir)
     one = disk_usage(out / variants[0])["apparent"] if variants else 0
     summary["disk"] = {"all_variants_as_copies": usage["apparent"], "one_variant_copy": one,

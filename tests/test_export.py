@@ -297,7 +297,7 @@ def test_export_errors_and_rerun(src, exports, tmp_path):
         export_dataset(src, tmp_path / "a", "gdrnet", name="ycbv", progress=False)
     with pytest.raises(DatagenError, match="--for must be one of"):
         export_dataset(src, tmp_path / "a", "pvnet", progress=False)
-    with pytest.raises(DatagenError, match="outside the dataset"):
+    with pytest.raises(DatagenError, match="inside the input"):
         export_dataset(src, src / "exp", "gdrnet", progress=False)
     with pytest.raises(DatagenError, match="camera.json: missing; DATASET must be a BOP dataset"):
         export_dataset(src / "train_pbr", tmp_path / "a", "gdrnet", progress=False)

@@ -56,7 +56,7 @@ def test_inpaint_writes_a_new_folder_and_never_touches_inputs(tiny_dataset_320):
     before = _tree_digest(tiny_dataset_320 / "train_pbr")
     datagen("inpaint", tiny_dataset_320, "--backend", "telea", "--name", "rgb_inpaint_t", "--no-progress")
     after = _tree_digest(tiny_dataset_320 / "train_pbr")
-    new = {k for k in after if "/rgb_inpaint_t/" in k}
+    new = {k for k in after if "/rgb_inpaint_t/" in k or k.endswith("/.rgb_inpaint_t.datagen.json")}  # + its record
     assert new and {k: v for k, v in after.items() if k not in new} == before
     rec = json.loads((tiny_dataset_320 / "inpaint.json").read_text())["train_pbr/rgb_inpaint_t"]
     assert rec["backend"] == "telea" and rec["masks"] == ["mask_marker_d4", "mask_marker_d8"]
@@ -111,8 +111,8 @@ def _copy(ds, tmp_path):
         (dst / f).unlink(missing_ok=True)
     for sd in scenes(dst):
         for d in sd.iterdir():
-            if d.name.startswith(("mask_marker_proj", "mask_marker_d", "rgb_inpaint", "rgb_lama")):
-                shutil.rmtree(d)
+            if d.name.lstrip(".").startswith(("mask_marker_proj", "mask_marker_d", "rgb_inpaint", "rgb_lama")):
+                shutil.rmtree(d) if d.is_dir() else d.unlink()  # the folders and their records
     return dst
 
 
@@ -144,7 +144,8 @@ def test_bad_input_is_reported_and_nothing_written(tiny_dataset_320, tmp_path):
     # an inpainting mask of the wrong size
     m = cv2.imread(str(sd / "mask_marker_d8" / "000001.png"), cv2.IMREAD_UNCHANGED)
     cv2.imwrite(str(sd / "mask_marker_d8" / "000001.png"), m[:50])
-    _assert_error(datagen("inpaint", ds, "--backend", "telea", check=False), "mask_marker_d8/000001.png", "320x50")
+    _assert_error(datagen("inpaint", ds, "--backend", "telea", check=False), "mask_marker_d8", "changed since",
+                  "rerun `datagen masks`")
     assert not list(ds.rglob("rgb_inpaint"))
 
 

@@ -67,7 +67,7 @@ def test_fine_tuning_and_mismatched_runs(tiny_dataset_320, tiny_dataset, tmp_pat
     noimg = tmp_path / "noimg"
     shutil.copytree(tiny_dataset, noimg, ignore=shutil.ignore_patterns("rgb"))
     p = datagen("train", noimg, "--out", tmp_path / "r2", "--epochs", "1", check=False)
-    assert p.returncode != 0 and "a training dataset needs its images" in p.stderr
+    assert p.returncode == 2 and "does not validate" in p.stderr and "rgb: image 000000 missing" in p.stderr
 
 
 def test_tiny_study_end_to_end(tmp_path):

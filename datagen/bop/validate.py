@@ -8,11 +8,12 @@ import json
 import re
 from pathlib import Path
 
-import cv2
 import numpy as np
 import trimesh
+from PIL import Image
 
 from ..labels import bbox_xywh
+from ..errors import DatagenError
 from .reader import find_image, list_splits
 from .writer import targets_file
 
@@ -103,6 +104,54 @@ def check_models(root: Path, rep: Report) -> dict:
     return models
 
 
+PER_INSTANCE = ("mask", "mask_visib")
+PER_IMAGE_NAME = re.compile(r"^\d{6}\.(png|jpg|jpeg|tif)$", re.IGNORECASE)
+
+
+def decode_image(path: Path) -> np.ndarray | None:
+    """The pixels of an image file, fully decoded (a truncated file fails here, not in training)."""
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return np.asarray(im)
+    except (OSError, ValueError, SyntaxError):
+        return None
+
+
+def image_folders(sd: Path) -> list[str]:
+    """Every per-image folder of a scene (rgb, the marker twins, depth, marker masks, inpainted images...):
+    a folder holding files named {im_id:06d}.ext, besides the per-instance mask/ and mask_visib/."""
+    return sorted(p.name for p in sd.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and p.name not in PER_INSTANCE and any(PER_IMAGE_NAME.match(q.name) for q in p.iterdir()))
+
+
+def _check_image(sd: Path, folder: str, im: int, W, H, rep: Report) -> np.ndarray | None:
+    """Decode one image of a per-image folder and check its size and type by what the folder holds."""
+    path = find_image(sd, folder, im)
+    if path is None:
+        rep.add(sd / folder, f"image {im:06d} missing")
+        return None
+    a = decode_image(path)
+    if a is None:
+        rep.add(path, "unreadable or truncated image")
+        return None
+    if a.shape[:2] != (H, W):
+        rep.add(path, f"size {a.shape[1]}x{a.shape[0]} but camera.json says {W}x{H}")
+        return None
+    if folder.startswith("depth") or (folder.startswith("mask") and folder.endswith("_id")):
+        if a.dtype != np.uint16 or a.ndim != 2:
+            rep.add(path, f"must be a single-channel uint16 PNG (got {a.dtype}, shape {a.shape})")
+            return None
+    elif folder.startswith("mask"):
+        if a.dtype != np.uint8 or a.ndim != 2 or not np.isin(a, (0, 255)).all():
+            rep.add(path, "must be a single-channel uint8 PNG with values 0 and 255")
+            return None
+    elif a.dtype != np.uint8 or a.ndim not in (2, 3):
+        rep.add(path, f"must be an 8-bit grey or colour image (got {a.dtype}, shape {a.shape})")
+        return None
+    return a
+
+
 def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb") -> None:
     W, H = cam.get("width"), cam.get("height")
     gt = _load_json(sd / "scene_gt.json", rep)
@@ -122,6 +171,7 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
         for k in sorted(set(gt) ^ set(info)):
             rep.add(sd / "scene_gt_info.json", f"image {k}: present in only one of scene_gt / scene_gt_info")
     expected_masks = {"mask": set(), "mask_visib": set()}
+    folders = image_folders(sd)
     for k in sorted((set(gt) & set(cams)), key=lambda x: int(x) if x.isdigit() else -1):
         if not k.isdigit():
             continue
@@ -136,21 +186,10 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
         if not isinstance(ds, (int, float)) or ds <= 0:
             rep.add(where_c, f"depth_scale {ds!r} must be a positive number")
             ds = None
-        img = find_image(sd, rgb, im)
-        if img is None:
+        if find_image(sd, rgb, im) is None and rgb not in folders:
             rep.add(sd / rgb, f"image {im:06d} missing")
-        else:
-            a = cv2.imread(str(img), cv2.IMREAD_UNCHANGED)
-            if a is None or a.shape[:2] != (H, W):
-                rep.add(img, f"size {None if a is None else a.shape[1::-1]} but camera.json says {W}x{H}")
-        depth = None
-        dpath = find_image(sd, "depth", im)
-        if dpath is not None:
-            depth = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-            if depth is None or depth.dtype != np.uint16 or depth.ndim != 2 or depth.shape != (H, W):
-                rep.add(dpath, f"depth must be a {W}x{H} uint16 PNG (got "
-                               f"{None if depth is None else (depth.dtype, depth.shape)})")
-                depth = None
+        decoded = {f: _check_image(sd, f, im, W, H, rep) for f in folders}
+        depth, dpath = decoded.get("depth"), find_image(sd, "depth", im)
         insts = gt[k]
         if not isinstance(insts, list):
             rep.add(f"{sd / 'scene_gt.json'}: image {k}", "must be a list of instances")
@@ -186,7 +225,7 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
                 if not p.is_file():
                     rep.add(p, "missing")
                     continue
-                m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                m = decode_image(p)
                 if m is None or m.ndim != 2 or m.dtype != np.uint8 or m.shape != (H, W):
                     rep.add(p, f"mask must be a {W}x{H} single-channel uint8 PNG")
                     continue
@@ -253,3 +292,13 @@ def validate(root: str | Path, splits: list[str] | None = None) -> Report:
                     elif not (sdir / f"{t['scene_id']:06d}").is_dir():
                         rep.add(tfile, f"entry {i}: scene {t['scene_id']} not in {split}/")
     return rep
+
+
+def require_valid(root: str | Path, splits: list[str] | None = None, why: str = "") -> None:
+    """Refuse to build on a dataset that does not validate, naming the first problems."""
+    rep = validate(root, splits)
+    if not rep.ok:
+        shown = "\n  ".join(rep.problems[:8])
+        more = f"\n  ... and {len(rep.problems) - 8} more" if len(rep.problems) > 8 else ""
+        raise DatagenError(f"{root}: the dataset does not validate ({len(rep.problems)} problem(s)){why}:\n  {shown}"
+                           f"{more}\nfix or re-create these files (`datagen validate {root}` lists them all)")

@@ -23,11 +23,12 @@ import numpy as np
 from tqdm import tqdm
 
 from ..bop.reader import find_image, list_scenes, list_splits
-from ..bop.validate import validate
+from ..bop.validate import require_valid, validate
 from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
-from ..links import disk_usage, is_inside, link_or_copy, link_tree
+from ..guard import check_out, fingerprint, output_lock
+from ..links import disk_usage, link_or_copy, link_tree
 from ..ply import MeshData, read_ply, write_ply
 from .coords import cast_object, xyz_crop
 from .surface import FPS_COUNTS, CodedModel, code_image, dense_vertices, fps_entry, surface_codes
@@ -200,13 +201,12 @@ def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[in
 
 def _options(src: Path, trainer: str, name: str, fps_count: int, jpg_quality: int) -> dict:
     return {"version": EXPORT_VERSION, "source": str(src.resolve()), "trainer": trainer, "name": name,
-            "fps_count": fps_count, "jpg_quality": jpg_quality}
+            "fps_count": fps_count, "jpg_quality": jpg_quality, "inputs": fingerprint(src)}
 
 
 def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | None = None, fps_count: int = 64,
                    jpg_quality: int = 95, progress: bool = True) -> dict:
     """Export a datagen (BOP) dataset for `trainer`; returns the manifest written to OUT/export.json."""
-    from .snippets import write_snippets
     src, out = Path(src), Path(out)
     if trainer not in TRAINERS:
         raise DatagenError(f"--for must be one of {', '.join(TRAINERS)}, got '{trainer}'")
@@ -218,10 +218,17 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
         raise DatagenError(f"--fps-count must be >= 1, got {fps_count}")
     if not 1 <= jpg_quality <= 100:
         raise DatagenError(f"--jpg-quality must be in 1..100, got {jpg_quality}")
-    if is_inside(out, src) or is_inside(src, out):
-        raise DatagenError(f"--out {out} must be outside the dataset {src} (inputs are never modified)")
+    out = check_out(out, "--out", inputs=(src,))
     name = dataset_name(src, name)
+    require_valid(src, why="; an export is built from it")
     opts = _options(src, trainer, name, fps_count, jpg_quality)
+    lock = out.parent / f".{out.name}.lock"
+    with output_lock(out.parent, lock_file=lock):
+        return _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progress)
+
+
+def _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progress) -> dict:
+    from .snippets import write_snippets
     if out.is_dir() and not any(out.iterdir()):
         out.rmdir()  # an empty folder made beforehand is fine
     if out.exists():
@@ -229,7 +236,8 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
         if manifest.is_file() and {k: read_json(manifest).get(k) for k in opts} == opts:
             log.info("%s: already exported with these options", out)
             return read_json(manifest)
-        raise DatagenError(f"{out}: exists and is not an export of {src} with these options; choose a new --out")
+        raise DatagenError(f"{out}: exists and is not an export of {src} as it is now with these options "
+                           f"(other options, or the source changed since); delete it to rebuild, or choose a new --out")
     splits = list_splits(src)
     if not splits:
         raise DatagenError(f"{src}: no split with scenes (e.g. train_pbr/000000/scene_gt.json)")

@@ -16,7 +16,8 @@ from pathlib import Path
 from ..bop.reader import find_image, list_scenes
 from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
-from ..mask_stage import image_folder, load_masks_record
+from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
+from ..mask_stage import image_folder, load_masks_record, scene_masks_current
 from .backends import get_backend
 from .passes import MODES, run_passes
 
@@ -35,11 +36,22 @@ def mask_pair(record: dict) -> tuple[str, str]:
     return f"mask_{record['variant']}_d{d[0]}", f"mask_{record['variant']}_d{d[1]}"
 
 
+STAGE = "inpaint"
+INPUT_FOLDERS = ("rgb", "rgb_marker*", "depth*", "mask*", "scene*")
+
+
 def plan_inpaint(dataset: Path, split: str, variant: str):
     rec = load_masks_record(dataset, split, variant)
+    if "options" not in rec:
+        raise DatagenError(f"{Path(dataset) / 'masks.json'}: the masks of {split}/{variant} were made by an older "
+                           f"datagen; rerun `datagen masks {dataset} --variant {variant}`")
     f4, f8 = mask_pair(rec)
     jobs = []
     for sd in list_scenes(Path(dataset) / split):
+        for f in (f4, f8):
+            if not scene_masks_current(sd, [f], rec["options"]):
+                raise DatagenError(f"{sd / f}: not the masks `datagen masks` made with the settings masks.json "
+                                   f"records (interrupted, or changed since); rerun `datagen masks` to remake them")
         ids = sorted(int(k) for k in read_json(sd / "scene_gt.json"))
         for im in ids:
             img = find_image(sd, image_folder(sd, variant), im)
@@ -53,16 +65,63 @@ def plan_inpaint(dataset: Path, split: str, variant: str):
     return rec, jobs
 
 
+def scene_inpaint_current(sd: Path, name: str, options: dict) -> bool:
+    return is_current(sd / name, STAGE, options, _inputs(sd, options))
+
+
+def _inputs(sd: Path, options: dict) -> str:
+    """The identity of the scene's input images and of the two mask folders (rewritten masks change it)."""
+    return fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]))
+
+
+def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode: str,
+                    lama_weights: str | None) -> dict:
+    """The options an inpainted folder is made with (compared on every rerun)."""
+    rec = load_masks_record(dataset, split, variant)
+    scenes = list_scenes(Path(dataset) / split)
+    return {"split": split, "variant": variant, "backend": backend, "mode": mode,
+            "image_folder": image_folder(scenes[0], variant) if scenes else f"rgb_{variant}",
+            "masks": list(mask_pair(rec)), "mask_options": rec.get("options"),
+            "lama_weights": str(Path(lama_weights).resolve()) if backend == "lama" and lama_weights else None,
+            "lama_weights_file": fingerprint(Path(lama_weights)) if backend == "lama" and lama_weights else None}
+
+
 def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
                     backend: str = DEFAULT_BACKEND, name: str = "rgb_inpaint", mode: str = DEFAULT_MODE,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True) -> dict:
+    """Inpaint every image of the variant. Scenes already inpainted with the same options and inputs are
+    kept (a rerun resumes); scenes made with other options are redone; `inpaint.json` records the
+    settings when every scene is done."""
     dataset = Path(dataset)
+    check_name(split, "--split")
+    check_name(variant, "--variant")
+    check_name(name, "--name", reserved=INPUT_FOLDERS)
     if mode not in MODES:
         raise DatagenError(f"--mode must be one of {list(MODES)}, got '{mode}'")
-    if not name or "/" in name or name.startswith(("rgb_marker", "depth", "mask")) or name == "rgb":
-        raise DatagenError(f"--name '{name}' would overwrite an input folder; choose a new one (e.g. rgb_inpaint)")
+    if not dataset.is_dir():
+        raise DatagenError(f"{dataset}: dataset folder not found")
     fn = get_backend(backend, lama_weights=lama_weights, device=device)
+    with output_lock(dataset):
+        return _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress)
+
+
+def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress) -> dict:
+    clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
+                          f"{split}/*/.*.datagen.json.*.tmp"))
     rec, jobs = plan_inpaint(dataset, split, variant)
+    options = inpaint_options(dataset, split, variant, backend, mode, lama_weights)
+    path = dataset / "inpaint.json"
+    existing = read_json(path) if path.is_file() else {}
+    key = f"{split}/{name}"
+    by_scene: dict[Path, list] = {}
+    for j in jobs:
+        by_scene.setdefault(j[0], []).append(j)
+    for sd in by_scene:  # never overwrite a folder this stage did not write
+        p = sd / name
+        r = read_record(p) if p.exists() else None
+        if p.exists() and not ((r or {}).get("stage") == STAGE or (r is None and key in existing)):
+            raise DatagenError(f"{p}: exists and was not written by `datagen inpaint`; it is never overwritten: "
+                               f"choose another --name")
     # sizes checked before any output exists
     for sd, im, img_p, m4_p, m8_p in jobs:
         w, h = image_size(img_p)
@@ -70,13 +129,17 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
             mw, mh = image_size(m_p)
             if (mw, mh) != (w, h):
                 raise DatagenError(f"{m_p}: mask is {mw}x{mh} but {img_p} is {w}x{h}")
+    if (existing.get(key) or {}).get("options") != options or not existing[key].get("complete"):
+        existing[key] = {"name": name, "options": options, "complete": False}
+        write_json_atomic(path, existing)
     from tqdm import tqdm
     t0 = time.perf_counter()
-    by_scene: dict[Path, list] = {}
-    for j in jobs:
-        by_scene.setdefault(j[0], []).append(j)
+    made = 0
     for sd, sj in tqdm(by_scene.items(), desc=f"inpaint {backend}", unit="scene", disable=not progress,
                        file=sys.stderr):
+        if scene_inpaint_current(sd, name, options):
+            continue
+        inputs = _inputs(sd, options)
         tmp = sd / f".{name}.tmp_{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
@@ -87,17 +150,17 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
                 m8 = read_image(m8_p, unchanged=True) > 0
                 _, out = run_passes(img, m4, m8, fn, mode)
                 write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
-            shutil.rmtree(sd / name, ignore_errors=True)
-            os.rename(tmp, sd / name)
+            publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
+            made += 1
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     seconds = time.perf_counter() - t0
     record = {"name": name, "split": split, "variant": variant, "backend": backend, "mode": mode,
               "masks": list(mask_pair(rec)), "dilations": rec["dilations"], "element": rec["element"],
-              "images": len(jobs), "seconds": round(seconds, 3),
-              "lama_weights": str(lama_weights) if backend == "lama" else None}
-    path = dataset / "inpaint.json"
+              "images": len(jobs), "seconds": round(seconds, 3), "scenes_made": made,
+              "lama_weights": str(lama_weights) if backend == "lama" else None,
+              "options": options, "complete": True}
     existing = read_json(path) if path.is_file() else {}
-    existing[f"{split}/{name}"] = record
+    existing[key] = record
     write_json_atomic(path, existing)
     return record

@@ -21,6 +21,7 @@ from skimage.metrics import structural_similarity
 from ..bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from ..errors import DatagenError
 from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
+from ..guard import check_out
 from ..mask_stage import depth_folder, load_masks_record
 from ..masking import project_markers
 from .backends import get_backend
@@ -71,7 +72,7 @@ def _aggregate(rows: list[dict]) -> dict:
 def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "train_pbr", variant: str = "marker",
                     backends=("telea", "ns", "biharmonic", "fsr"), max_images: int | None = None,
                     lama_weights: str | None = None, device: str = "auto", sheet_images: int = 4) -> dict:
-    dataset, out_dir = Path(dataset), Path(out_dir)
+    dataset, out_dir = Path(dataset), check_out(out_dir, "--out")
     rec = load_masks_record(dataset, split, variant)
     f4, f8 = mask_pair(rec)
     fns = {b: get_backend(b, lama_weights=lama_weights, device=device) for b in backends}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -18,7 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..bop.validate import require_valid
 from ..errors import DatagenError
+from ..guard import check_out, fingerprint, output_lock
 from ..evaluate import write_results_csv
 from ..fileio import read_json, write_json_atomic
 from ..metrics import model_points, symmetry_rotations
@@ -73,22 +76,58 @@ def pose_loss(pred: torch.Tensor, target: torch.Tensor, oi: torch.Tensor, tables
     return (lr + lt).mean()
 
 
+def load_weights(path: Path, dev) -> dict:
+    """A checkpoint or model file: tensors and plain data only. torch's weights-only unpickler refuses
+    any other object, so opening someone else's run folder never runs their code."""
+    try:
+        return torch.load(path, map_location=dev, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DatagenError(f"{path}: not a datagen model or checkpoint, or corrupt ({first[:200]}); it is not "
+                           f"loaded (files holding arbitrary Python objects could run code); retrain with "
+                           f"`datagen train`") from None
+
+
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
           batch: int = 32, lr: float = 1e-3, init: str | Path | None = None, progress: bool = True,
           split: str = "train_pbr") -> dict:
-    dataset, run = Path(dataset), Path(run)
+    """Train (or resume, or find finished) a run. A run folder holding a run or checkpoint made with other
+    settings or from a dataset that changed since is never overwritten: the command stops and says so."""
+    dataset = Path(dataset)
     if not (dataset / "models" / "models_info.json").is_file():
         raise DatagenError(f"{dataset}: models/models_info.json not found; not a BOP dataset root")
-    items = load_items(dataset, split)
+    if epochs < 1 or batch < 1 or not (np.isfinite(lr) and lr > 0):
+        raise DatagenError(f"--epochs and --batch must be >= 1 and --lr > 0 (got {epochs}, {batch}, {lr})")
+    run = check_out(run, "--out", inputs=(dataset,))
+    with output_lock(run):
+        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split)
+
+
+def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split) -> dict:
     fp = dataset_fingerprint(dataset)
-    obj_ids = sorted({it.obj_id for it in items})
-    dev = pick_device(device)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
-           "crop": CROP, "obj_ids": obj_ids, "fingerprint": fp, "init": str(init) if init else None}
-    run.mkdir(parents=True, exist_ok=True)
+           "crop": CROP, "fingerprint": fp, "init": str(init) if init else None,
+           "data": fingerprint(dataset / split, dataset / "models")}
     done = run / "run.json"
-    if done.is_file() and read_json(done).get("config") == cfg and (run / "model.pt").is_file():
-        return read_json(done)
+    ckpt = run / "checkpoint.pt"
+    if done.is_file():
+        old = read_json(done).get("config") or {}
+        if {k: v for k, v in old.items() if k != "obj_ids"} == cfg and (run / "model.pt").is_file():
+            return read_json(done)
+        raise DatagenError(f"{run}: holds a run trained otherwise ({_why(old, cfg)}); it is never overwritten: "
+                           f"choose a new --out, or delete {run} to retrain")
+    require_valid(dataset, [split], why="; training reads it")
+    items = load_items(dataset, split)
+    obj_ids = sorted({it.obj_id for it in items})
+    cfg["obj_ids"] = obj_ids
+    dev = pick_device(device)
+    c = None
+    if ckpt.is_file():
+        c = load_weights(ckpt, dev)
+        if c.get("config") != cfg:
+            raise DatagenError(f"{ckpt}: an unfinished run with other settings ({_why(c.get('config') or {}, cfg)}); "
+                               f"it is never overwritten: rerun with its settings to resume, choose a new --out, "
+                               f"or delete {run}")
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     tables = ObjectTables(dataset, obj_ids, dev)
@@ -97,22 +136,19 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
         src = Path(init) / "model.pt"
         if not src.is_file():
             raise DatagenError(f"{src}: no trained model to start from (--init)")
-        state = torch.load(src, map_location=dev, weights_only=False)
-        if state["obj_ids"] != obj_ids:
-            raise DatagenError(f"{src}: trained for objects {state['obj_ids']}, this dataset has {obj_ids}")
+        state = load_weights(src, dev)
+        if state.get("obj_ids") != obj_ids:
+            raise DatagenError(f"{src}: trained for objects {state.get('obj_ids')}, this dataset has {obj_ids}")
         model.load_state_dict(state["model"])
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
     start, history = 0, []
-    ckpt = run / "checkpoint.pt"
-    if ckpt.is_file():
-        c = torch.load(ckpt, map_location=dev, weights_only=False)
-        if c["config"] == cfg:
-            model.load_state_dict(c["model"])
-            opt.load_state_dict(c["opt"])
-            sched.load_state_dict(c["sched"])
-            start, history = c["epoch"], c["history"]
-            torch.set_rng_state(c["torch_rng"])
+    if c is not None:
+        model.load_state_dict(c["model"])
+        opt.load_state_dict(c["opt"])
+        sched.load_state_dict(c["sched"])
+        start, history = c["epoch"], c["history"]
+        torch.set_rng_state(c["torch_rng"])
     cache = ImageCache()
     from tqdm import tqdm
     t0 = time.perf_counter()
@@ -136,6 +172,10 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
             y = torch.from_numpy(np.stack(ys)).to(dev)
             o = torch.tensor(oi, device=dev)
             loss = pose_loss(model(x, o), y, o, tables)
+            if not torch.isfinite(loss):
+                raise DatagenError(f"training {dataset}: the loss is {float(loss.detach())} at epoch {epoch + 1}, batch "
+                                   f"{b0 // batch + 1}; no model is written (check the labels with `datagen "
+                                   f"validate {dataset}`, or lower --lr)")
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -153,6 +193,12 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
            "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
     write_json_atomic(done, rec)
     return rec
+
+
+def _why(old: dict, new: dict) -> str:
+    keys = sorted(k for k in set(old) | set(new) if k != "obj_ids" and old.get(k) != new.get(k))
+    return "; ".join("the dataset's files changed since" if k == "data" else f"{k}: {old.get(k)!r} -> {new.get(k)!r}"
+                     for k in keys) or "unknown settings"
 
 
 def _check_run_matches(run: Path, dataset: Path) -> dict:
@@ -190,7 +236,7 @@ def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: st
             per_obj.setdefault(it.obj_id, []).append(make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)[1])
         mean = {o: np.mean(v, axis=0) for o, v in per_obj.items()}
     else:
-        state = torch.load(run / "model.pt", map_location=dev, weights_only=False)
+        state = load_weights(run / "model.pt", dev)
         model = PoseNet(len(obj_ids)).to(dev)
         model.load_state_dict(state["model"])
         model.eval()

@@ -17,17 +17,20 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from pydantic import ValidationError
 
 from ..bop.writer import camera_json, targets_file, test_targets, write_models
 from ..contact import contact_sheet
+from .. import interrupt
 from ..errors import DatagenError
 from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atomic, write_image_atomic, \
     write_json_atomic
 from ..geometry import Intrinsics, invert_pose
+from ..guard import check_out, clean_stale, output_lock, replace_dir
 from ..labels import bbox_projected, depth_to_png, group_non_overlapping, gt_info
 from ..markers import Obstacle, sample_markers_on_host
 from ..objects import ObjectLibrary
-from ..recipe import Recipe, load_recipe
+from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
 
 log = logging.getLogger("datagen.render")
@@ -76,8 +79,21 @@ def resolve_intrinsics(recipe: Recipe, resolution: tuple[int, int] | None = None
     else:
         intr = Intrinsics.from_fov(r.hfov_deg, *r.resolution)
     if resolution is not None and tuple(resolution) != (intr.width, intr.height):
+        if not all(isinstance(x, int) and 8 <= x <= 8192 for x in resolution):
+            raise DatagenError(f"--resolution {resolution[0]}x{resolution[1]}: width and height must be in 8..8192")
         intr = intr.scaled(*resolution)
+    where = r.camera_json or "the recipe's render section"
+    if not (8 <= intr.width <= 8192 and 8 <= intr.height <= 8192):
+        raise DatagenError(f"{where}: image size {intr.width}x{intr.height} must be in 8..8192 per side")
+    if not all(np.isfinite(x) for x in (intr.fx, intr.fy, intr.cx, intr.cy)) or intr.fx <= 0 or intr.fy <= 0:
+        raise DatagenError(f"{where}: intrinsics fx={intr.fx}, fy={intr.fy}, cx={intr.cx}, cy={intr.cy} must be "
+                           f"finite with fx, fy > 0")
     return intr
+
+
+def scene_complete(folder: Path) -> bool:
+    """A scene folder is complete when its timings, written last inside the temporary folder, are there."""
+    return (folder / "scene_timings.json").is_file()
 
 
 def _recipe_file(out: Path, split: str) -> Path:
@@ -91,7 +107,10 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     rfile = _recipe_file(out, split)
     body = recipe.model_dump(mode="json")
     body_cmp = {k: v for k, v in body.items() if k != "scenes"}  # more scenes may be added later
-    if rfile.is_file():
+    # files left by a run that failed before its first scene bind nothing: the corrected command may replace them
+    split_done = any(scene_complete(sd) for sd in (out / split).glob("*"))
+    any_done = split_done or any(scene_complete(sd) for sd in out.glob("*/*"))
+    if rfile.is_file() and split_done:
         old = yaml.safe_load(rfile.read_text()) or {}
         try:  # fields added to the recipe since that render read as their defaults
             old = type(recipe).model_validate(old).model_dump(mode="json")
@@ -102,11 +121,11 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
             diff = sorted(k for k in set(old) | set(body_cmp) if old.get(k) != body_cmp.get(k))
             raise DatagenError(f"{rfile}: {out} was rendered from a different recipe (sections differing: "
                                f"{', '.join(diff)}); use a new --out, or the same recipe and options to resume")
-    write_bytes_atomic(rfile, yaml.safe_dump(body, sort_keys=False).encode())
     cam = camera_json(intr, recipe.output.depth_scale)
     cfile = out / "camera.json"
-    if cfile.is_file() and read_json(cfile) != json_roundtrip(cam):
+    if any_done and cfile.is_file() and read_json(cfile) != json_roundtrip(cam):
         raise DatagenError(f"{cfile}: the folder holds another camera ({read_json(cfile)}); use a new --out")
+    write_bytes_atomic(rfile, yaml.safe_dump(body, sort_keys=False).encode())
     write_json_atomic(cfile, cam)
     write_models(library, target_ids, out / "models")
 
@@ -340,14 +359,16 @@ def _render_job(job: dict) -> dict:
                                          job["threads"])
     split_dir, s = Path(job["split_dir"]), job["scene_id"]
     final = split_dir / f"{s:06d}"
-    if final.is_dir():  # a retried task whose first try finished
+    if scene_complete(final):  # a retried task whose first try finished
         return {"scene_id": s, "timings": read_json(final / "scene_timings.json"), "pid": os.getpid()}
     tmp = split_dir / f".tmp_{s:06d}_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        timings = r.render(s, job["split"], job["seed"], tmp)
-        os.rename(tmp, final)
+        with interrupt.temporary(tmp):
+            timings = r.render(s, job["split"], job["seed"], tmp)
+            # an incomplete folder left by an older version or a manual copy is replaced
+            replace_dir(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -407,13 +428,19 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
              **({} if address else {"include_dashboard": False}))
     task = ray.remote(max_retries=retries, max_calls=max_scenes or 0)(_render_job)
     refs = [task.remote(j) for j in jobs]
-    while refs:
-        done, refs = ray.wait(refs, num_returns=1)
-        for d in done:
-            on_done(ray.get(d))
+    with interrupt.on_interrupt(lambda: [ray.cancel(r, force=True) for r in refs]):
+        while refs:
+            done, refs = ray.wait(refs, num_returns=1)
+            for d in done:
+                on_done(ray.get(d))
 
 
 def _dispatch(jobs, executor, workers, max_scenes, address, on_done) -> None:
+    with interrupt.rendering():  # Ctrl-C stops the render at once (Blender swallows KeyboardInterrupt)
+        _dispatch_now(jobs, executor, workers, max_scenes, address, on_done)
+
+
+def _dispatch_now(jobs, executor, workers, max_scenes, address, on_done) -> None:
     if executor == "ray":
         _run_ray(jobs, address, max_scenes, on_done)
     elif workers > 1 or max_scenes:
@@ -447,6 +474,11 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         raise DatagenError(f"--executor must be local or ray, got '{executor}'")
     if shard is not None and not (0 <= shard[0] < shard[1]):
         raise DatagenError(f"--shard I/N needs 0 <= I < N, got {shard[0]}/{shard[1]}")
+    if threads < 0:
+        raise DatagenError(f"--threads must be >= 0 (0: all cores), got {threads}")
+    if max_scenes_per_worker is not None and max_scenes_per_worker < 1:
+        raise DatagenError(f"--max-scenes-per-worker must be >= 1, got {max_scenes_per_worker}")
+    out = check_out(out, "--out")
     overrides = dict(overrides or {})
     if scenes is not None:
         overrides["scenes"] = scenes
@@ -458,20 +490,30 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         overrides["render.samples"] = samples
     recipe = load_recipe(recipe_path, overrides)
     intr = resolve_intrinsics(recipe, resolution)
-    if resolution is not None:
-        recipe = recipe.model_copy(update={"render": recipe.render.model_copy(update={"resolution": tuple(resolution)})})
+    if resolution is not None:  # validated like the recipe itself, before anything is written
+        body = recipe.model_dump(mode="json")
+        body["render"]["resolution"] = list(resolution)
+        try:
+            recipe = Recipe.model_validate(body)
+        except ValidationError as e:
+            raise DatagenError(format_errors(f"{recipe_path} with --resolution", e)) from None
     library = ObjectLibrary(recipe.objects.models_dir)
     target_ids = [library.resolve(t.object) for t in recipe.objects.targets]
     for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
         library.get(oid).mesh  # fail early on a missing or broken model file
-    out = Path(out)
+    with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
+        return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
+                              workers, max_scenes_per_worker, executor, address)
+
+
+def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet, workers,
+                   max_scenes_per_worker, executor, address) -> dict:
     _prepare_root(out, recipe, split, intr, library, target_ids)
     split_dir = out / split
     split_dir.mkdir(parents=True, exist_ok=True)
-    for stale in split_dir.glob(".tmp_*"):
-        shutil.rmtree(stale, ignore_errors=True)
+    clean_stale(out, (".*.tmp", "models/.*.tmp", f"{split}/.tmp_*", f"{split}/.*.old_*"))
     mine = [s for s in range(recipe.scenes) if shard is None or s % shard[1] == shard[0]]
-    todo = [s for s in mine if not (split_dir / f"{s:06d}").is_dir()]
+    todo = [s for s in mine if not scene_complete(split_dir / f"{s:06d}")]
     rj = recipe.model_dump_json()
     jobs = [{"key": recipe.hash() + str(intr), "recipe": rj, "intr": [intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
                                                                        intr.height],
@@ -495,7 +537,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
                                f"(free space, permissions) and rerun the same command to resume") from None
     finally:
         bar.close()
-    complete = all((split_dir / f"{s:06d}").is_dir() for s in range(recipe.scenes))
+    complete = all(scene_complete(split_dir / f"{s:06d}") for s in range(recipe.scenes))
     if split.startswith("test") and complete:
         write_json_atomic(targets_file(out, split), test_targets(split_dir), indent=None)
     summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo),

@@ -1,0 +1,210 @@
+"""What keeps outputs safe: argument rules, one writer per output folder, and stage records.
+
+- Names and output folders are checked before anything is written (`check_name`, `check_out`).
+- `output_lock(folder)` is an advisory file lock held for the whole run (released by the kernel
+  on exit or crash); a second writer gets a DatagenError naming the process that holds it.
+  Worker processes and Ray tasks run under their parent's lock and take none of their own.
+- Stale temporary folders of killed runs are removed only by the holder of the lock
+  (`clean_stale`).
+- Every folder a derived stage writes gets a record beside it (`.NAME.datagen.json`: stage,
+  options, input fingerprint), removed before the folder is replaced and written after it is in
+  place: a folder counts as done only with a record that names the options it was made with.
+"""
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import re
+import shutil
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+from .errors import DatagenError
+from .fileio import write_json_atomic
+
+RECORD = ".datagen.json"
+LOCK = ".datagen.lock"
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+_HELD: dict[str, int] = {}  # resolved lock path -> open fd (locks this process holds; re-entrant)
+
+
+def check_name(value: str, option: str, reserved: tuple[str, ...] = ()) -> str:
+    """A plain folder name: letters, digits, '_', '.', '-', not starting with '.' or '-', no '/'."""
+    if not isinstance(value, str) or not _NAME.fullmatch(value) or value in (".", ".."):
+        raise DatagenError(f"{option} '{value}': must be a plain folder name (letters, digits, '_', '.', '-'; "
+                           f"no '/', not starting with '.'), e.g. rgb_inpaint")
+    for r in reserved:
+        if value == r or (r.endswith("*") and value.startswith(r[:-1])):
+            raise DatagenError(f"{option} '{value}' names an input folder of the dataset; choose a new name "
+                               f"(e.g. rgb_inpaint)")
+    return value
+
+
+def check_out(out: str | Path, option: str, inputs: tuple = (), allow_existing: bool = True) -> Path:
+    """An output folder argument: not an existing file, not an input, not inside one, none inside it."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DatagenError(f"{option} {out}: is an existing file, not a folder; choose a folder path")
+    if not allow_existing and out.exists():
+        raise DatagenError(f"{option} {out}: exists; choose a new folder")
+    for src in inputs:
+        src = Path(src)
+        r_out, r_src = out.resolve(), src.resolve()
+        if r_out == r_src or r_src in r_out.parents:
+            raise DatagenError(f"{option} {out}: is inside the input {src}, which is never written; choose a "
+                               f"folder outside it")
+        if r_out in r_src.parents:
+            raise DatagenError(f"{option} {out}: contains the input {src}; choose a folder beside it, not above it")
+    return out
+
+
+def _holder(path: Path) -> str:
+    try:
+        return path.read_text().strip() or "another process"
+    except OSError:
+        return "another process"
+
+
+@contextmanager
+def output_lock(folder: str | Path, lock_file: str | Path | None = None):
+    """Hold the advisory lock of an output folder for the duration of the block (re-entrant).
+
+    The lock file is removed on release (while still locked), so outputs carry no lock files; a
+    process that locked a file just removed that way sees that it is no longer at `path`, and retries.
+    """
+    folder = Path(folder)
+    path = Path(lock_file) if lock_file else folder / LOCK
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DatagenError(f"{path.parent}: output directory is not writable ({e.strerror}); choose another "
+                           f"--out") from None
+    key = str(path.resolve())
+    if key in _HELD:
+        yield
+        return
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as e:
+            raise DatagenError(f"{path.parent}: output directory is not writable ({e.strerror}); choose another "
+                               f"--out") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise DatagenError(f"{folder}: is being written by {_holder(path)} (lock {path}); wait for it to "
+                               f"finish or stop it, then rerun") from None
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"process {os.getpid()} ({' '.join(sys.argv[:3])})\n".encode())
+    except OSError:
+        pass
+    _HELD[key] = fd
+    try:
+        yield
+    finally:
+        _HELD.pop(key, None)
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+        os.close(fd)  # releases the lock
+
+
+def holds_lock(folder: str | Path, lock_file: str | Path | None = None) -> bool:
+    return str(Path(lock_file or Path(folder) / LOCK).resolve()) in _HELD
+
+
+def clean_stale(root: Path, patterns: tuple[str, ...], lock_file: Path | None = None) -> list[Path]:
+    """Remove temporary leftovers of killed runs (glob patterns relative to `root`); only by the
+    holder of root's lock (or `lock_file`), so no other writer can be using them."""
+    if not holds_lock(root, lock_file):
+        raise RuntimeError(f"clean_stale({root}) without holding its lock")
+    removed = []
+    for pat in patterns:
+        for p in Path(root).glob(pat):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def fingerprint(*paths: Path) -> str:
+    """Identity of input files (name, size, mtime), cheap enough to check on every rerun. Folders are
+    walked; hidden names (records, locks, temporaries) are skipped; a missing path counts as such."""
+    h = hashlib.sha256()
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files = sorted(q.relative_to(p) for q in p.rglob("*") if q.is_file()
+                           and not any(s.startswith(".") for s in q.relative_to(p).parts))
+        else:
+            files = [Path()]
+        h.update(f"[{p.name}]\n".encode())
+        for rel in files:
+            try:
+                st = (p / rel).stat()
+                h.update(f"{rel}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+            except FileNotFoundError:
+                h.update(f"{rel}|missing\n".encode())
+    return h.hexdigest()[:20]
+
+
+def record_path(folder: Path) -> Path:
+    """A folder's record lies beside it (`.NAME.datagen.json`), so image folders hold only images."""
+    folder = Path(folder)
+    return folder.parent / f".{folder.name}{RECORD}"
+
+
+def read_record(folder: Path) -> dict | None:
+    try:
+        return json.loads(record_path(folder).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def publish_dir(tmp: Path, final: Path, record: dict) -> None:
+    """Move a finished folder into place with its record. The old record goes first and the new one
+    comes last, so a folder without a record (an interrupted move) counts as not done; the record
+    holds the folder's own fingerprint, so a folder changed or removed since counts as not done too."""
+    record_path(final).unlink(missing_ok=True)
+    replace_dir(tmp, final)
+    write_json_atomic(record_path(final), {**record, "output": fingerprint(final)})
+
+
+def is_current(folder: Path, stage: str, options: dict, inputs: str | None = None) -> bool:
+    """The folder is this stage's output, made with `options` (and these inputs), unchanged since."""
+    r = read_record(folder)
+    return (r is not None and r.get("stage") == stage and r.get("options") == options
+            and (inputs is None or r.get("inputs") == inputs) and Path(folder).is_dir()
+            and r.get("output") == fingerprint(folder))
+
+
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Move a finished temporary folder into place; the folder it replaces (checked by the caller to
+    be this stage's own earlier output) is moved aside first and removed after."""
+    old = None
+    if final.exists():
+        old = final.parent / f".{final.name}.old_{os.getpid()}"
+        os.rename(final, old)
+    os.rename(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def options_diff(old: dict, new: dict) -> str:
+    keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    return ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys) or "none"
