@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from contextlib import contextmanager
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "blender_scenes" / "tiny.yaml"
@@ -44,3 +45,16 @@ def tiny_dataset_320(tmp_path_factory) -> Path:
     datagen("render", TINY, "--out", out, "--resolution", "320x240", "--no-progress")
     datagen("masks", out, "--no-progress")
     return out
+
+
+@contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of `size` mounted at `path` for the block (skips the test where mounting needs root)."""
+    path.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                      capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", str(path)], check=False)

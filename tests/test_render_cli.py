@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import ROOT, TINY, TINY_ARGS, datagen
+from conftest import ROOT, TINY, TINY_ARGS, datagen, small_disk
 from helpers import labels
 
 pytestmark = pytest.mark.slow
@@ -233,11 +233,7 @@ def test_cheaper_twins_match_full_twins_inside_their_region(tiny_dataset, tmp_pa
 
 def test_full_disk_gives_a_clear_error_and_keeps_completed_scenes(tmp_path):
     from datagen.bop.validate import validate
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(mnt)], capture_output=True).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_disk(tmp_path / "small", "1500k") as mnt:
         out = mnt / "ds"
         p = datagen("render", TINY, "--out", out, "--scenes", "40", "--no-progress", check=False)
         _assert_fails(p, "No space left on device", "complete and intact", "rerun the same command")
@@ -246,8 +242,6 @@ def test_full_disk_gives_a_clear_error_and_keeps_completed_scenes(tmp_path):
         assert not list((out / "train_pbr").glob(".tmp_*")), "no half scene left behind"
         rep = validate(out)
         assert rep.ok, rep.problems[:5]
-    finally:
-        subprocess.run(["umount", str(mnt)], check=False)
 
 
 def test_a_folder_rendered_before_a_recipe_field_existed_resumes(tiny_dataset, tmp_path):

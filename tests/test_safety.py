@@ -25,7 +25,7 @@ from datagen import mask_stage
 from datagen.mask_stage import make_masks
 from datagen.variants import build_variants
 
-from conftest import ROOT, TINY, TINY_ARGS, datagen
+from conftest import ROOT, TINY, TINY_ARGS, datagen, small_disk
 from helpers import scenes
 
 pytestmark = pytest.mark.slow
@@ -353,11 +353,7 @@ def test_ctrl_c_during_training_stops_with_one_line_and_resumes(ds, tmp_path):
 # ----------------------------------------------------------------------------- the environment fails
 
 def test_full_disk_during_inpaint_is_a_message(ds, tmp_path):
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)], capture_output=True).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_disk(tmp_path / "small", "4m") as mnt:
         small = mnt / "ds"
         shutil.copytree(ds, small, ignore=shutil.ignore_patterns("rgb_markeraug", "depth_markeraug", "mask_markeraug*",
                                                                  "contact_sheet*", "models"))
@@ -371,5 +367,3 @@ def test_full_disk_during_inpaint_is_a_message(ds, tmp_path):
         assert not list(small.glob("train_pbr/*/.rgb_inpaint.tmp_*")), "no half folder left behind"
         datagen("inpaint", small, "--no-progress")
         assert all((sd / "rgb_inpaint" / "000001.png").is_file() for sd in scenes(small))
-    finally:
-        subprocess.run(["umount", str(mnt)], check=False)

@@ -65,10 +65,6 @@ def plan_inpaint(dataset: Path, split: str, variant: str):
     return rec, jobs
 
 
-def scene_inpaint_current(sd: Path, name: str, options: dict) -> bool:
-    return is_current(sd / name, STAGE, options, _inputs(sd, options))
-
-
 def _inputs(sd: Path, options: dict) -> str:
     """The identity of the scene's input images and of the two mask folders (rewritten masks change it)."""
     return fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]))
@@ -137,9 +133,9 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     made = 0
     for sd, sj in tqdm(by_scene.items(), desc=f"inpaint {backend}", unit="scene", disable=not progress,
                        file=sys.stderr):
-        if scene_inpaint_current(sd, name, options):
-            continue
         inputs = _inputs(sd, options)
+        if is_current(sd / name, STAGE, options, inputs):
+            continue
         tmp = sd / f".{name}.tmp_{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
