@@ -7,26 +7,45 @@ from .geometry import project
 
 
 def bbox_xywh(mask: np.ndarray) -> list[int]:
-    """Tight box of a boolean mask as [x, y, w, h]; [-1, -1, -1, -1] for an empty mask (BOP)."""
+    """Tight box of a boolean mask as the BOP toolkit computes it (misc.calc_2d_bbox):
+    [x_min, y_min, x_max - x_min, y_max - y_min]; [-1, -1, -1, -1] for an empty mask."""
     ys, xs = np.nonzero(mask)
+    return box_of(xs, ys)
+
+
+def box_of(xs: np.ndarray, ys: np.ndarray) -> list[int]:
     if len(xs) == 0:
         return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
 def bbox_projected(K, R, t, vertices: np.ndarray) -> list[int]:
-    """Box of the projected model, not clipped to the image (BOP's bbox_obj)."""
+    """Pixel box [x, y, w, h] (w, h in pixels covered) of the projected model, not clipped to the
+    image: what silhouette renders are grouped by."""
     uv = project(K, R, t, vertices)
     x0, y0 = np.floor(uv.min(0)).astype(int)
     x1, y1 = np.floor(uv.max(0)).astype(int)
     return [int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)]
 
 
-def gt_info(mask_full: np.ndarray, mask_visib: np.ndarray, depth_mm: np.ndarray, bbox_obj: list[int]) -> dict:
-    px_all = int(mask_full.sum())
+def amodal_canvas(width: int, height: int) -> tuple[int, int, int, int]:
+    """The canvas the BOP toolkit's calc_gt_info renders the whole silhouette on: three times the
+    image, centred on it (inclusive x0, y0, x1, y1 in image pixel coordinates)."""
+    return -width, -height, 2 * width - 1, 2 * height - 1
+
+
+def gt_info(mask_full: np.ndarray, mask_visib: np.ndarray, depth_mm: np.ndarray,
+            outside: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))) -> dict:
+    """scene_gt_info entry exactly as the toolkit's calc_gt_info computes it: the whole silhouette is
+    `mask_full` plus the pixels `outside` (xs, ys) the image on the toolkit's canvas; the boxes are
+    [-1, -1, -1, -1] when no pixel is visible."""
+    ys, xs = np.nonzero(mask_full)
+    px_all = int(len(xs) + len(outside[0]))
     px_visib = int(mask_visib.sum())
+    visible = px_visib > 0
     return {
-        "bbox_obj": bbox_obj,
+        "bbox_obj": box_of(np.concatenate([xs, outside[0]]), np.concatenate([ys, outside[1]])) if visible
+        else [-1, -1, -1, -1],
         "bbox_visib": bbox_xywh(mask_visib),
         "px_count_all": px_all,
         "px_count_valid": int((mask_full & (depth_mm > 0)).sum()),

@@ -23,7 +23,7 @@ import numpy as np
 
 from .bop.reader import list_scenes
 from .bop.validate import require_valid
-from .bop.writer import targets_file, test_targets
+from .bop.writer import targets_file, test_targets, write_models_eval
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
 from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock
@@ -151,6 +151,10 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
             for f in ("camera.json",):
                 link_or_copy(render_dir / f, tmp / f)
             link_tree(render_dir / "models", tmp / "models")
+            if (render_dir / "models_eval").is_dir():  # renders made before datagen wrote it get it linked here
+                link_tree(render_dir / "models_eval", tmp / "models_eval")
+            else:
+                write_models_eval(tmp / "models")
             images = instances = 0
             for sd in train:
                 rgb, depth = SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]

@@ -75,9 +75,57 @@ def test_mask_visib_inside_mask_and_info_consistent(tiny_dataset):
                 m = read_mask(sd / "mask" / f"{int(im):06d}_{g:06d}.png")
                 v = read_mask(sd / "mask_visib" / f"{int(im):06d}_{g:06d}.png")
                 assert not (v & ~m).any()
-                assert inf["px_count_all"] == m.sum() and inf["px_count_visib"] == v.sum()
+                assert inf["px_count_all"] >= m.sum() and inf["px_count_visib"] == v.sum()  # + beyond the image
                 if m.sum():
-                    assert inf["visib_fract"] == pytest.approx(v.sum() / m.sum())
+                    assert inf["visib_fract"] == pytest.approx(v.sum() / inf["px_count_all"])
+
+
+def test_gt_info_is_what_the_bop_toolkit_computes(tiny_dataset):
+    """The computation of the toolkit's scripts/calc_gt_info.py: the whole silhouette on a canvas three
+    times the image (centred), boxes by misc.calc_2d_bbox ([x_min, y_min, x_max - x_min, y_max - y_min],
+    [-1] * 4 when no pixel is visible), px_count_valid over the in-image silhouette. Inside the image
+    the silhouette is the rendered mask; beyond it, this test casts the pixel-centre rays itself with
+    trimesh's own (non-Embree) intersector."""
+    from trimesh.ray.ray_triangle import RayMeshIntersector
+
+    def calc_2d_bbox(xs, ys):
+        return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+
+    truncated = checked = 0
+    for sd, im, gts, cam in _views(tiny_dataset):
+        infos = json.loads((sd / "scene_gt_info.json").read_text())[str(im)]
+        K = np.array(cam["cam_K"]).reshape(3, 3)
+        depth = cv2.imread(str(sd / "depth" / f"{im:06d}.png"), cv2.IMREAD_UNCHANGED)
+        H, W = depth.shape
+        for g, gt in enumerate(gts):
+            mask = read_mask(sd / "mask" / f"{im:06d}_{g:06d}.png")
+            visib = read_mask(sd / "mask_visib" / f"{im:06d}_{g:06d}.png")
+            R, t = np.array(gt["cam_R_m2c"]).reshape(3, 3), np.array(gt["cam_t_m2c"], float)
+            tm = LIB.get(gt["obj_id"]).trimesh
+            assert ((tm.vertices @ R.T + t)[:, 2] > 1).all(), "models crossing the camera plane are not covered here"
+            uv = project(K, R, t, tm.vertices)
+            x0, y0 = np.maximum(np.floor(uv.min(0)).astype(int) - 1, (-W, -H))
+            x1, y1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 1, (2 * W - 1, 2 * H - 1))
+            xs, ys = (a.ravel() for a in np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1)))
+            out = (xs < 0) | (ys < 0) | (xs >= W) | (ys >= H)
+            xs, ys = xs[out], ys[out]
+            hit = np.zeros(0, bool)
+            if len(xs):
+                d = np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(K).T @ R  # model frame
+                hit = RayMeshIntersector(tm).intersects_any(np.broadcast_to(-R.T @ t, d.shape), d)
+            my, mx = np.nonzero(mask)
+            all_x, all_y = np.concatenate([mx, xs[hit]]), np.concatenate([my, ys[hit]])
+            n_all, n_visib = len(all_x), int(visib.sum())
+            want = {"px_count_all": n_all, "px_count_valid": int((mask & (depth > 0)).sum()),
+                    "px_count_visib": n_visib, "visib_fract": n_visib / n_all if n_all else 0.0,
+                    "bbox_obj": calc_2d_bbox(all_x, all_y) if n_visib else [-1, -1, -1, -1],
+                    "bbox_visib": calc_2d_bbox(*np.nonzero(visib)[::-1]) if n_visib else [-1, -1, -1, -1]}
+            got = infos[g]
+            assert got["visib_fract"] == pytest.approx(want.pop("visib_fract"), abs=1e-12), (sd, im, g)
+            assert {k: got[k] for k in want} == want, (sd, im, g)
+            truncated += int(hit.any())
+            checked += 1
+    assert checked and truncated, "some instance reaches beyond the image, so the amodal part is tested"
 
 
 def test_depth_lies_on_posed_model(tiny_dataset):

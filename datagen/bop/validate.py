@@ -237,13 +237,23 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
             if infos is not None and "mask_visib" in masks:
                 inf = infos[g]
                 wi = f"{sd / 'scene_gt_info.json'}: image {k} instance {g}"
-                if inf.get("px_count_visib") != int(masks["mask_visib"].sum()):
-                    rep.add(wi, f"px_count_visib {inf.get('px_count_visib')} but mask_visib has "
-                                f"{int(masks['mask_visib'].sum())} px")
-                if "mask" in masks and inf.get("px_count_all") != int(masks["mask"].sum()):
-                    rep.add(wi, f"px_count_all {inf.get('px_count_all')} but mask has {int(masks['mask'].sum())} px")
+                n_visib = int(masks["mask_visib"].sum())
+                if inf.get("px_count_visib") != n_visib:
+                    rep.add(wi, f"px_count_visib {inf.get('px_count_visib')} but mask_visib has {n_visib} px")
+                # as the toolkit's calc_gt_info: px_count_all counts the whole silhouette, beyond the image too
+                n_all = int(masks["mask"].sum()) if "mask" in masks else None
+                all_ = inf.get("px_count_all")
+                if n_all is not None and (not isinstance(all_, int) or all_ < n_all):
+                    rep.add(wi, f"px_count_all {all_} but mask has {n_all} px inside the image alone")
                 if inf.get("bbox_visib") != bbox_xywh(masks["mask_visib"]):
-                    rep.add(wi, f"bbox_visib {inf.get('bbox_visib')} but mask_visib gives {bbox_xywh(masks['mask_visib'])}")
+                    rep.add(wi, f"bbox_visib {inf.get('bbox_visib')} but mask_visib gives "
+                                f"{bbox_xywh(masks['mask_visib'])} ([x_min, y_min, x_max - x_min, y_max - y_min], "
+                                f"as the BOP toolkit computes it)")
+                if n_all is not None and all_ == n_all and n_visib > 0 and inf.get("bbox_obj") != bbox_xywh(masks["mask"]):
+                    rep.add(wi, f"bbox_obj {inf.get('bbox_obj')} but mask gives {bbox_xywh(masks['mask'])}")
+                if isinstance(all_, int) and all_ > 0 and abs(inf.get("visib_fract", -1) - n_visib / all_) > 1e-6:
+                    rep.add(wi, f"visib_fract {inf.get('visib_fract')} but px_count_visib / px_count_all is "
+                                f"{n_visib / all_:.6f}")
             # depth must agree with the pose: the visible surface lies within a diameter of the centre
             if depth is not None and ds and "mask_visib" in masks and masks["mask_visib"].sum() >= 20 and t[2] > 0:
                 z = depth[masks["mask_visib"]].astype(float) * ds

@@ -1,10 +1,12 @@
 """Writers for BOP dataset-level files (camera.json, models/) shared by every stage."""
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 from ..fileio import read_json, write_json_atomic
+from ..links import link_or_copy
 from .reader import list_scenes
 from ..geometry import Intrinsics
 from ..objects import ObjectLibrary
@@ -31,6 +33,23 @@ def write_models(library: ObjectLibrary, obj_ids: list[int], out_dir: Path) -> N
         info[str(oid)] = model.info
     write_json_atomic(out_dir / "models_info.json", info)
     write_json_atomic(out_dir / "names.json", names)  # ours, beside BOP's files: exporters name objects by it
+    write_models_eval(out_dir)
+
+
+def write_models_eval(models_dir: Path) -> Path:
+    """`models_eval/` beside `models/`, as BOP datasets ship it and the toolkit's evaluation scripts read
+    it: the same PLY files and models_info.json, hardlinked (copied where links are impossible)."""
+    eval_dir = Path(models_dir).parent / "models_eval"
+    eval_dir.mkdir(parents=True, exist_ok=True)
+    for src in sorted(Path(models_dir).iterdir()):
+        if src.suffix == ".ply" or src.name == "models_info.json":
+            dst = eval_dir / src.name
+            if not (dst.exists() and os.path.samefile(src, dst)):
+                tmp = dst.with_name(f".{dst.name}.tmp")
+                tmp.unlink(missing_ok=True)
+                link_or_copy(src, tmp)
+                tmp.replace(dst)
+    return eval_dir
 
 
 def test_targets(split_dir: Path, min_visib: float = 0.1) -> list[dict]:

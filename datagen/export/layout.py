@@ -30,7 +30,8 @@ from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atom
 from ..guard import check_out, fingerprint, output_lock
 from ..links import disk_usage, link_or_copy, link_tree
 from ..ply import MeshData, read_ply, write_ply
-from .coords import cast_object, xyz_crop
+from ..raycast import cast_object
+from .coords import xyz_crop
 from .surface import FPS_COUNTS, CodedModel, code_image, dense_vertices, fps_entry, surface_codes
 
 log = logging.getLogger(__name__)

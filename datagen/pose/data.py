@@ -48,7 +48,7 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
                 raise DatagenError(f"{sd / 'rgb'}: image {int(k):06d} missing; a training dataset needs its images")
             K = np.array(cams[k]["cam_K"], float).reshape(3, 3)
             for inst, inf in zip(gt[k], info[k]):
-                if inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 0:
+                if inf["visib_fract"] < min_visib or inf["bbox_visib"][2] < 0:
                     continue
                 if wanted is not None and (int(sd.name), int(k), inst["obj_id"]) not in wanted:
                     continue
@@ -61,9 +61,9 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
 
 
 def crop_box(box: np.ndarray, rng: np.random.Generator | None = None, shift: float = 0.1, scale: float = 0.15):
-    x, y, w, h = box
-    c = np.array([x + w / 2 - 0.5, y + h / 2 - 0.5])  # pixel-centre coordinates
-    s = max(w, h) * PAD
+    x, y, w, h = box  # BOP: w = x_max - x_min, so the box spans w + 1 pixels
+    c = np.array([x + w / 2, y + h / 2])  # pixel-centre coordinates
+    s = max(w + 1, h + 1) * PAD
     if rng is not None:
         c = c + rng.uniform(-shift, shift, 2) * np.array([w, h])
         s = s * rng.uniform(1 - scale, 1 + scale)

@@ -27,9 +27,10 @@ from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atom
     write_json_atomic
 from ..geometry import Intrinsics, invert_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir
-from ..labels import bbox_projected, depth_to_png, group_non_overlapping, gt_info
+from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
 from ..markers import Obstacle, sample_markers_on_host
 from ..objects import ObjectLibrary
+from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
 
@@ -298,8 +299,14 @@ class SceneRenderer:
                             "obj_id": int(o.obj_id)})
                 full = sil.get(o.name, np.zeros((H, W), bool))
                 vis = index == self.bs.pass_index[o.name]
-                bb = bbox_projected(K, Tc[:3, :3], Tc[:3, 3], meshes[o.name].vertices)
-                infos.append(gt_info(full, vis, depth, bb))
+                bb = boxes.get(o.name)  # the silhouette beyond the image, as the toolkit counts it
+                outside = (np.zeros(0, int), np.zeros(0, int))
+                crosses = bb == [0, 0, W, H]  # the marker of a model crossing the camera plane (above)
+                if bb is not None and (crosses or bb[0] < 0 or bb[1] < 0 or bb[0] + bb[2] > W or bb[1] + bb[3] > H):
+                    hits = cast_object(meshes[o.name], K, Tc[:3, :3], Tc[:3, 3], (H, W), amodal_canvas(W, H),
+                                       outside_only=True)
+                    outside = (hits.xs, hits.ys)
+                infos.append(gt_info(full, vis, depth, outside))
                 write_image_atomic(folder / "mask" / f"{im_id:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255)
                 write_image_atomic(folder / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png",
                                    vis.astype(np.uint8) * 255)
@@ -511,7 +518,7 @@ def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads
     _prepare_root(out, recipe, split, intr, library, target_ids)
     split_dir = out / split
     split_dir.mkdir(parents=True, exist_ok=True)
-    clean_stale(out, (".*.tmp", "models/.*.tmp", f"{split}/.tmp_*", f"{split}/.*.old_*"))
+    clean_stale(out, (".*.tmp", "models/.*.tmp", "models_eval/.*.tmp", f"{split}/.tmp_*", f"{split}/.*.old_*"))
     mine = [s for s in range(recipe.scenes) if shard is None or s % shard[1] == shard[0]]
     todo = [s for s in mine if not scene_complete(split_dir / f"{s:06d}")]
     rj = recipe.model_dump_json()
