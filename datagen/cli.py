@@ -197,157 +197,182 @@ def cmd_study(a) -> int:
     return 0
 
 
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Every option's default in --help (unless its help already says it), the example kept as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if "default" in text or d is None or d is False or d == argparse.SUPPRESS or d == [None] \
+                or not action.option_strings:
+            return text
+        shown = ",".join(map(str, d)) if isinstance(d, list) else d
+        return f"{text} (default: {shown})"
+
+
+def _command(sub, name: str, help: str, example: str, func) -> argparse.ArgumentParser:
+    c = sub.add_parser(name, help=help, description=help, formatter_class=_Help, epilog=f"example:\n  {example}")
+    c.set_defaults(func=func)
+    return c
+
+
+def _progress(c) -> None:
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="datagen", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="cmd", required=True)
 
-    r = sub.add_parser("render", help="render twin marker/markerless BOP scenes with Blender")
+    r = _command(sub, "render", "render twin marker/markerless BOP scenes with Blender",
+                 "datagen render blender_scenes/default.yaml --out output/default", cmd_render)
     r.add_argument("recipe", help="recipe YAML (blender_scenes/*.yaml)")
     r.add_argument("--out", required=True, help="dataset root")
-    r.add_argument("--split", default="train_pbr", help="train_pbr (default), test or val")
-    r.add_argument("--scenes", type=int, help="number of scenes (overrides the recipe)")
-    r.add_argument("--views", type=int, help="views per scene (overrides the recipe)")
-    r.add_argument("--seed", type=int, help="recipe seed (overrides render.seed)")
-    r.add_argument("--resolution", type=_resolution, help="WxH (overrides render.resolution; K is scaled)")
-    r.add_argument("--samples", type=int, help="Cycles samples (overrides render.samples)")
+    r.add_argument("--split", default="train_pbr", help="train_pbr, test or val")
+    r.add_argument("--scenes", type=int, help="number of scenes (default: the recipe's)")
+    r.add_argument("--views", type=int, help="views per scene (default: the recipe's)")
+    r.add_argument("--seed", type=int, help="recipe seed (default: render.seed)")
+    r.add_argument("--resolution", type=_resolution, help="WxH, K is scaled (default: render.resolution)")
+    r.add_argument("--samples", type=int, help="Cycles samples (default: render.samples)")
     r.add_argument("--threads", type=int, default=0, help="Cycles threads (0: all cores)")
     r.add_argument("--workers", type=int, default=1, help="scenes rendered in this many processes")
     r.add_argument("--max-scenes-per-worker", type=int, help="restart a worker after this many scenes (flat memory)")
-    r.add_argument("--executor", default="local", help="local (default) or ray")
+    r.add_argument("--executor", default="local", help="local or ray")
     r.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
     r.add_argument("--shard", type=_shard, help="I/N: render scenes with id %% N == I (job arrays, e.g. SLURM)")
-    r.add_argument("--no-progress", action="store_true", help="no progress bar")
-    r.set_defaults(func=cmd_render)
+    _progress(r)
 
-    m = sub.add_parser("masks", help="marker masks M0/M4/M8 from known 3D marker positions and depth")
+    m = _command(sub, "masks", "marker masks M0/M4/M8 from known 3D marker positions and depth",
+                 "datagen masks output/default --variant marker --dilations 4,8", cmd_masks)
     m.add_argument("dataset", help="BOP dataset root")
-    m.add_argument("--split", default="train_pbr")
+    m.add_argument("--split", default="train_pbr", help="split folder")
     m.add_argument("--variant", default="marker", help="marker (fixed layout) or markeraug; names the output")
-    m.add_argument("--dilations", type=_int_list, default=[4, 8], help="dilation counts (default 4,8)")
+    m.add_argument("--dilations", type=_int_list, default=[4, 8], help="dilation counts")
     m.add_argument("--element", default="cross", help="structuring element: cross (4-neighbour), square, disk")
     m.add_argument("--markers", type=Path, help="markers file for datasets not rendered by datagen (README)")
     m.add_argument("--depth-tol-rel", type=float, default=0.5,
                    help="visibility tolerance in marker radii (plus depth_scale)")
-    m.add_argument("--no-progress", action="store_true")
-    m.set_defaults(func=cmd_masks)
+    _progress(m)
 
     from .inpaint.backends import BACKENDS
     from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     from .inpaint.passes import MODES
-    i = sub.add_parser("inpaint", help="remove markers: pass 1 with M4, pass 2 with M8")
-    i.add_argument("dataset")
-    i.add_argument("--split", default="train_pbr")
-    i.add_argument("--variant", default="marker")
+    i = _command(sub, "inpaint", "remove markers: pass 1 with M4, pass 2 with M8",
+                 "datagen inpaint output/default --backend fsr --report output/fidelity", cmd_inpaint)
+    i.add_argument("dataset", help="BOP dataset root (masks made with `datagen masks`)")
+    i.add_argument("--split", default="train_pbr", help="split folder")
+    i.add_argument("--variant", default="marker", help="the marker images' variant (as given to `datagen masks`)")
     i.add_argument("--backend", default=DEFAULT_BACKEND, help=f"one of {sorted(BACKENDS)}")
     i.add_argument("--name", default="rgb_inpaint", help="output image folder per scene")
-    i.add_argument("--mode", default=DEFAULT_MODE, choices=MODES,
-                   help="paper (M4 then M8), ring, feather (default), 4x or 8x only")
+    i.add_argument("--mode", default=DEFAULT_MODE, choices=MODES, help="second pass: paper (M4 then M8), ring, "
+                   "feather, or 4x / 8x alone")
     i.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
     i.add_argument("--device", default="auto", help="torch device for lama: auto, cpu, cuda")
     i.add_argument("--report", help="also write the fidelity report to this folder")
-    i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report")
-    i.add_argument("--max-images", type=int, help="images measured in the report")
-    i.add_argument("--no-progress", action="store_true")
-    i.set_defaults(func=cmd_inpaint)
+    i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report "
+                   "(default: --backend)")
+    i.add_argument("--max-images", type=int, help="images measured in the report (default: all)")
+    _progress(i)
 
-    f = sub.add_parser("fidelity", help="inpainting fidelity against the markerless twin")
-    f.add_argument("dataset")
-    f.add_argument("--out", required=True)
-    f.add_argument("--split", default="train_pbr")
-    f.add_argument("--variant", default="marker")
-    f.add_argument("--backends", type=lambda s: s.split(","), default=["telea", "ns", "biharmonic", "fsr"])
-    f.add_argument("--max-images", type=int)
-    f.add_argument("--lama-weights")
-    f.add_argument("--device", default="auto")
-    f.set_defaults(func=cmd_fidelity)
+    f = _command(sub, "fidelity", "inpainting fidelity against the markerless twin",
+                 "datagen fidelity output/default --out output/fidelity --backends telea,fsr", cmd_fidelity)
+    f.add_argument("dataset", help="a datagen render with masks")
+    f.add_argument("--out", required=True, help="report folder (fidelity.json, .md, sheet)")
+    f.add_argument("--split", default="train_pbr", help="split folder")
+    f.add_argument("--variant", default="marker", help="marker twin measured")
+    f.add_argument("--backends", type=lambda s: s.split(","), default=["telea", "ns", "biharmonic", "fsr"],
+                   help="comma-separated backends")
+    f.add_argument("--max-images", type=int, help="images measured (default: all)")
+    f.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
+    f.add_argument("--device", default="auto", help="torch device for lama")
 
-    b = sub.add_parser("bench", help="per-stage speed on a rendered dataset (JSON + markdown)")
-    b.add_argument("dataset", nargs="?", default="output/default")
-    b.add_argument("--out", default="output/bench")
+    b = _command(sub, "bench", "per-stage speed on a rendered dataset (JSON + markdown)",
+                 "datagen bench output/default --out output/bench --quick", cmd_bench)
+    b.add_argument("dataset", nargs="?", default="output/default", help="a rendered dataset")
+    b.add_argument("--out", default="output/bench", help="report folder")
     b.add_argument("--quick", action="store_true", help="skip the measurements that render")
-    b.set_defaults(func=cmd_bench)
 
-    va = sub.add_parser("validate", help="check any BOP dataset; exit 1 with a report of every problem")
-    va.add_argument("dataset")
+    va = _command(sub, "validate", "check any BOP dataset; exit 1 with a report of every problem",
+                  "datagen validate output/default --split train_pbr", cmd_validate)
+    va.add_argument("dataset", help="BOP dataset root")
     va.add_argument("--split", action="append", help="split(s) to check (default: all)")
-    va.add_argument("--max-problems", type=int, default=200)
-    va.set_defaults(func=cmd_validate)
+    va.add_argument("--max-problems", type=int, default=200, help="problems printed")
 
-    ex = sub.add_parser("export", help="a dataset laid out for GDR-Net, GDRNPP or ZebraPose, with their targets")
-    ex.add_argument("dataset")
+    ex = _command(sub, "export", "a dataset laid out for GDR-Net, GDRNPP or ZebraPose, with their targets",
+                  "datagen export study/variants/III --for gdrnpp --out export/dgiii", cmd_export)
+    ex.add_argument("dataset", help="a datagen dataset (render, variant or perturbed)")
     ex.add_argument("--for", dest="trainer", required=True, help="gdrnet, gdrnpp or zebrapose")
-    ex.add_argument("--out", required=True)
+    ex.add_argument("--out", required=True, help="export folder (new)")
     ex.add_argument("--name", help="dataset name for the trainer (lowercase letters/digits; default dg<folder>)")
     ex.add_argument("--fps-count", type=int, default=64, help="farthest points per object (GDR-Net NUM_REGIONS)")
     ex.add_argument("--jpg-quality", type=int, default=95, help="JPEG quality of the re-encoded training rgb")
-    ex.add_argument("--no-progress", action="store_true")
-    ex.set_defaults(func=cmd_export)
+    _progress(ex)
 
-    vr = sub.add_parser("variants", help="training variants I-V as BOP datasets")
-    vr.add_argument("render_dir")
-    vr.add_argument("--out", required=True)
+    vr = _command(sub, "variants", "training variants I-V as BOP datasets",
+                  "datagen variants output/default --out output/variants --mix 0.5", cmd_variants)
+    vr.add_argument("render_dir", help="a datagen render (train_pbr/, optional test/)")
+    vr.add_argument("--out", required=True, help="folder of the variants I..V")
     vr.add_argument("--mix", type=float, default=0.5, help="fraction of V's scenes taken from II (rest from IV)")
     vr.add_argument("--inpaint-backend", help="backend for III (default: the inpaint default)")
     vr.add_argument("--inpaint-mode", help="second-pass mode for III (default: the inpaint default)")
     vr.add_argument("--seed", type=int, default=0, help="seed of V's scene choice")
-    vr.add_argument("--variants", type=lambda s: s.split(","), help="subset, e.g. I,II,III")
-    vr.add_argument("--no-progress", action="store_true")
-    vr.set_defaults(func=cmd_variants)
+    vr.add_argument("--variants", type=lambda s: s.split(","), help="subset, e.g. I,II,III (default: all)")
+    _progress(vr)
 
-    pe = sub.add_parser("perturb", help="Gaussian label noise (one dataset, or a sigma_R x sigma_t grid)")
-    pe.add_argument("dataset")
-    pe.add_argument("--out", required=True)
+    pe = _command(sub, "perturb", "Gaussian label noise (one dataset, or a sigma_R x sigma_t grid)",
+                  "datagen perturb output/variants/I --out output/noise --grid", cmd_perturb)
+    pe.add_argument("dataset", help="a BOP dataset (e.g. variant I)")
+    pe.add_argument("--out", required=True, help="noisy dataset folder (a grid: folder of datasets)")
     pe.add_argument("--sigma-r", type=_float_list, default=[None], help="deg; a list makes a grid")
     pe.add_argument("--sigma-t", type=_float_list, default=[None], help="mm; a list makes a grid")
     pe.add_argument("--grid", action="store_true", help="the paper's grid: sigma_R 0,2.5,5 x sigma_t 0,2,4,8")
-    pe.add_argument("--seed", type=int, default=0)
-    pe.add_argument("--model", default="axis", help="axis (default), euler or annotation")
-    pe.set_defaults(func=cmd_perturb)
+    pe.add_argument("--seed", type=int, default=0, help="noise seed")
+    pe.add_argument("--model", default="axis", help="axis, euler or annotation")
 
-    tr = sub.add_parser("train", help="train the compact RGB pose estimator on a BOP dataset")
-    tr.add_argument("dataset")
+    tr = _command(sub, "train", "train the compact RGB pose estimator on a BOP dataset",
+                  "datagen train output/variants/I --out runs/I --epochs 150", cmd_train)
+    tr.add_argument("dataset", help="a BOP dataset with train_pbr/")
     tr.add_argument("--out", required=True, help="run folder (checkpoints, model.pt, run.json)")
-    tr.add_argument("--epochs", type=int, default=30)
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--epochs", type=int, default=30, help="training epochs")
+    tr.add_argument("--seed", type=int, default=0, help="training seed")
     tr.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
-    tr.add_argument("--batch", type=int, default=32)
-    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--batch", type=int, default=32, help="batch size")
+    tr.add_argument("--lr", type=float, default=1e-3, help="learning rate")
     tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
-    tr.add_argument("--no-progress", action="store_true")
-    tr.set_defaults(func=cmd_train)
+    _progress(tr)
 
-    pr = sub.add_parser("predict", help="poses for a split's targets as a BOP results CSV")
-    pr.add_argument("run")
-    pr.add_argument("--dataset", required=True)
-    pr.add_argument("--split", default="test")
+    pr = _command(sub, "predict", "poses for a split's targets as a BOP results CSV",
+                  "datagen predict runs/I --dataset output/variants/I --split test --out results/I.csv", cmd_predict)
+    pr.add_argument("run", help="a finished `datagen train` run folder")
+    pr.add_argument("--dataset", required=True, help="BOP dataset to predict on")
+    pr.add_argument("--split", default="test", help="split folder")
     pr.add_argument("--out", required=True, help="results CSV")
-    pr.add_argument("--device", default="auto")
+    pr.add_argument("--device", default="auto", help="auto, cpu, cuda")
     pr.add_argument("--baseline", choices=["mean"], help="mean: the training set's mean pose (a floor)")
-    pr.set_defaults(func=cmd_predict)
 
-    ev = sub.add_parser("evaluate", help="ADD / ADD-S / ADD-(S) / AUC of a BOP results CSV")
-    ev.add_argument("--dataset", required=True)
-    ev.add_argument("--split", default="test")
+    ev = _command(sub, "evaluate", "ADD / ADD-S / ADD-(S) / AUC of a BOP results CSV",
+                  "datagen evaluate --dataset output/variants/I --split test --results results/I.csv", cmd_evaluate)
+    ev.add_argument("--dataset", required=True, help="BOP dataset with the ground truth")
+    ev.add_argument("--split", default="test", help="split folder")
     ev.add_argument("--results", required=True, help="BOP results CSV (ours, GDR-Net's, ZebraPose's)")
     ev.add_argument("--out", help="write OUT.json and OUT.md")
     ev.add_argument("--symmetric", type=int, action="append", help="treat this obj_id as symmetric (override)")
-    ev.set_defaults(func=cmd_evaluate)
 
-    st = sub.add_parser("study", help="the whole marker study: render, variants, noise, train, evaluate, report")
-    st.add_argument("recipe")
-    st.add_argument("--out", required=True)
+    st = _command(sub, "study", "the whole marker study: render, variants, noise, train, evaluate, report",
+                  "datagen study blender_scenes/default.yaml --out study --scale small", cmd_study)
+    st.add_argument("recipe", help="recipe YAML")
+    st.add_argument("--out", required=True, help="study folder (render/, variants/, runs/, report.md)")
     st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), paper (GPU)")
-    st.add_argument("--seeds", type=int, default=1)
-    st.add_argument("--device", default="auto")
+    st.add_argument("--seeds", type=int, default=1, help="training seeds per dataset")
+    st.add_argument("--device", default="auto", help="torch device")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
-    st.add_argument("--no-progress", action="store_true")
-    st.set_defaults(func=cmd_study)
+    _progress(st)
 
-    o = sub.add_parser("objects", help="rebuild the shipped procedural objects (bit-identical)")
-    o.add_argument("--out", default="objects", help="folder holding models/ (default: objects)")
-    o.set_defaults(func=cmd_objects)
+    o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
+                 "datagen objects --out objects", cmd_objects)
+    o.add_argument("--out", default="objects", help="folder holding models/")
     return p
 
 
