@@ -182,6 +182,11 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+def cmd_bop_toolkit(a) -> int:
+    from .bop.toolkit import run_toolkit
+    return run_toolkit(a.dataset, a.toolkit, a.name, a.script, a.args, a.python)
+
+
 def cmd_study(a) -> int:
     from .study import run_study
     external = []
@@ -369,6 +374,19 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)
+
+    bt = _command(sub, "bop-toolkit", "run a BOP toolkit script, unchanged, on a datagen dataset registered by name",
+                  "datagen bop-toolkit output/variants/I --toolkit ~/bop_toolkit --name dgi check_results_bop19.py "
+                  "--result_filenames=datagenposeS0_dgi-test.csv", cmd_bop_toolkit)
+    bt.add_argument("dataset", help="BOP dataset root (render, variant, export)")
+    bt.add_argument("--toolkit", required=True, help="folder of a bop_toolkit checkout")
+    bt.add_argument("--name", required=True, help="the dataset's name for the toolkit (as in METHOD_NAME-test.csv)")
+    bt.add_argument("--python", help="Python that has the toolkit's requirements (default: this one)")
+    bt.add_argument("script", help="a script path, or a name in TOOLKIT/scripts")
+    bt.add_argument("args", nargs=argparse.REMAINDER, help="the script's own arguments")
+
+    from .capture import add_parser as add_capture
+    add_capture(sub, _command)
 
     o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
                  "datagen objects --out objects", cmd_objects)

@@ -55,8 +55,9 @@ def camera_K(scene_camera: dict, im_key: str, file: Path) -> tuple[np.ndarray, f
     dist = cam.get("cam_dist") or cam.get("dist")
     if dist is not None and np.any(np.abs(np.asarray(dist, float)) > 0):
         raise DatagenError(f"{file}: image {im_key} has lens distortion {list(dist)}; datagen assumes undistorted "
-                           f"pinhole images: undistort images and depth first (cv2.undistort with the same "
-                           f"coefficients, or pycolmap) and remove the distortion field")
+                           f"pinhole images: undistort images and depth first (`datagen capture` does it for a "
+                           f"COLMAP reconstruction, or cv2.undistort with the same coefficients) and remove the "
+                           f"distortion field")
     return K, float(cam.get("depth_scale", 1.0))
 
 
@@ -67,4 +68,5 @@ def check_dataset_camera(root: Path) -> None:
         dist = cam.get("dist") or cam.get("cam_dist")
         if dist is not None and np.any(np.abs(np.asarray(dist, float)) > 0):
             raise DatagenError(f"{cfile}: lens distortion {list(dist)} is not supported; undistort images and depth "
-                               f"first (cv2.undistort or pycolmap) and remove the distortion field")
+                               f"first (`datagen capture` for a COLMAP reconstruction, or cv2.undistort) and remove "
+                               f"the distortion field")

@@ -256,5 +256,10 @@ def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: st
         R, t = decode(it.K, R_allo, p[6:8].astype(float), float(p[8]), c, s, tables.diameter[it.obj_id])
         rows.append({"scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id, "score": 1.0, "R": R, "t": t,
                      "time": time.perf_counter() - t0})
+    per_image: dict[tuple[int, int], float] = {}
+    for r in rows:  # BOP19: `time` is the time for the whole image, the same on all its rows
+        per_image[r["scene_id"], r["im_id"]] = per_image.get((r["scene_id"], r["im_id"]), 0.0) + r["time"]
+    for r in rows:
+        r["time"] = per_image[r["scene_id"], r["im_id"]]
     write_results_csv(Path(out_csv), rows)
     return len(rows)
