@@ -15,8 +15,8 @@ from .fileio import read_image, read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out
 from .inpaint.backends import get_backend
 from .inpaint.passes import run_passes
-from .mask_stage import depth_folder, image_folder
-from .masking import dilate, project_markers
+from .markers.stage import depth_folder, image_folder
+from .markers.masks import dilate, project_markers
 
 
 def bench_render(dataset: Path, split: str = "train_pbr") -> dict:

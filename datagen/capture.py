@@ -47,7 +47,7 @@ import numpy as np
 from .errors import DatagenError
 from .fileio import image_size, read_image, write_image_atomic, write_json_atomic
 from .guard import LOCK, check_out, clean_stale, fingerprint, output_lock, replace_dir
-from .markerfile import MarkerFile, load_marker_file
+from .markers.positions import MarkerFile, load_marker_file
 
 STAGE = "capture"
 RECORD = "capture.json"

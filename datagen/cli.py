@@ -56,7 +56,7 @@ def _int_list(s: str) -> list[int]:
 
 
 def cmd_masks(a) -> int:
-    from .mask_stage import make_masks
+    from .markers.stage import make_masks
     rec = make_masks(a.dataset, a.split, a.variant, a.dilations, a.element, a.markers, a.depth_tol_rel,
                      progress=not a.no_progress)
     print(f"masks: {rec['images']} images, {rec['markers']} markers -> {', '.join(rec['folders'])} "

@@ -75,7 +75,7 @@ def _inpaint_for_iii(render_dir: Path, backend: str, mode: str, progress: bool) 
     """Masks and inpainting for III, each resumed or redone scene by scene as their records say, so III
     is never built from a mix of old and new images. Masks made earlier keep their settings."""
     from .inpaint.driver import inpaint_dataset
-    from .mask_stage import make_masks
+    from .markers.stage import make_masks
     mpath = render_dir / "masks.json"
     prev = (read_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
     o = prev.get("options") if prev.get("complete") else None

@@ -31,7 +31,7 @@ from datagen.capture import capture_dataset
 from datagen.cli import build_parser
 from datagen.errors import DatagenError
 from datagen.geometry import invert_pose, make_pose
-from datagen.mask_stage import make_masks
+from datagen.markers.stage import make_masks
 
 from helpers import read_mask
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from datagen.masking import dilate, project_markers, sphere_hits
+from datagen.markers.masks import dilate, project_markers, sphere_hits
 
 K = np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
 SHAPE = (240, 320)

@@ -21,8 +21,8 @@ from datagen.errors import DatagenError
 from datagen.guard import read_record
 from datagen.inpaint import driver
 from datagen.inpaint.driver import inpaint_dataset
-from datagen import mask_stage
-from datagen.mask_stage import make_masks
+from datagen.markers import stage as mask_stage
+from datagen.markers.stage import make_masks
 from datagen.variants import build_variants
 
 from conftest import ROOT, TINY, TINY_ARGS, datagen, small_disk

@@ -17,7 +17,7 @@ from ..bop.reader import find_image, list_scenes
 from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
-from ..mask_stage import image_folder, load_masks_record, scene_masks_current
+from ..markers.stage import image_folder, load_masks_record, scene_masks_current
 from .backends import get_backend
 from .passes import MODES, run_passes
 

@@ -22,8 +22,8 @@ from ..bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from ..errors import DatagenError
 from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
 from ..guard import check_out
-from ..mask_stage import depth_folder, load_masks_record
-from ..masking import project_markers
+from ..markers.stage import depth_folder, load_masks_record
+from ..markers.masks import project_markers
 from .backends import get_backend
 from .driver import DEFAULT_BACKEND, DEFAULT_MODE, mask_pair
 from .passes import feather

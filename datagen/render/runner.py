@@ -28,7 +28,7 @@ from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atom
 from ..geometry import Intrinsics, invert_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
-from ..markers import Obstacle, sample_markers_on_host
+from ..markers.placement import Obstacle, sample_markers_on_host
 from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .bop.reader import camera_K, check_dataset_camera, find_image, list_scenes, read_depth_mm
-from .errors import DatagenError
-from .fileio import image_size, read_json, write_image_atomic, write_json_atomic
-from .guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
-from .markerfile import load_marker_file
-from .masking import ELEMENTS, dilate, project_markers
+from ..bop.reader import camera_K, check_dataset_camera, find_image, list_scenes, read_depth_mm
+from ..errors import DatagenError
+from ..fileio import image_size, read_json, write_image_atomic, write_json_atomic
+from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
+from .positions import load_marker_file
+from .masks import ELEMENTS, dilate, project_markers
 
 
 @dataclass

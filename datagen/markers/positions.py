@@ -20,7 +20,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from .errors import DatagenError
+from ..errors import DatagenError
 
 Point = tuple[float, float, float]
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from .geometry import invert_pose, transform
+from ..geometry import invert_pose, transform
 
 
 @dataclass
