@@ -23,7 +23,7 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
     rows = [read_json(sd / "scene_timings.json") for sd in list_scenes(dataset / split)
             if (sd / "scene_timings.json").is_file()]
     views = sum(r["views"] for r in rows)
-    per_view = {k: sum(r[k] for r in rows) / views for k in rows[0] if k != "views"} if rows else {}
+    per_view = {k: sum(r[k] for r in rows) / views for k in rows[0] if k not in ("views", "device")} if rows else {}
     per_view["total"] = sum(per_view.values())
     beauty = sum(v for k, v in per_view.items() if k.startswith("render_rgb"))
     cycles = beauty + per_view.get("labels", 0.0)  # the label renders (masks, depth) are Cycles renders too

@@ -31,7 +31,9 @@ def cmd_render(a) -> int:
                              resolution=a.resolution, samples=a.samples, threads=a.threads,
                              progress=not a.no_progress, workers=a.workers,
                              max_scenes_per_worker=a.max_scenes_per_worker, executor=a.executor,
-                             address=a.address, shard=a.shard)
+                             address=a.address, shard=a.shard, device=a.device, gpus=a.gpus)
+    d = summary["device"]
+    print(f"device: {d['type']} ({', '.join(d['names']) or 'CPU'})")
     spv = summary.get("seconds_per_view")
     if spv:
         print("seconds per view: " + ", ".join(f"{k} {v:.2f}" for k, v in spv.items()))
@@ -246,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--executor", default="local", help="local or ray")
     r.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
     r.add_argument("--shard", type=_shard, help="I/N: render scenes with id %% N == I (job arrays, e.g. SLURM)")
+    r.add_argument("--device", help="Cycles device: auto (OptiX, CUDA, HIP, oneAPI, Metal, then CPU), cpu, cuda, "
+                   "optix, hip, oneapi, metal (default: render.device, auto)")
+    r.add_argument("--gpus", type=_int_list, help="GPUs of that type to use, e.g. 0,1 (default: all; with "
+                   "--workers, one per worker)")
     _progress(r)
 
     m = _command(sub, "masks", "marker masks M0/M4/M8 from known 3D marker positions and depth",
@@ -370,7 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", required=True, help="study folder (render/, variants/, runs/, report.md)")
     st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), paper (GPU)")
     st.add_argument("--seeds", type=int, default=1, help="training seeds per dataset")
-    st.add_argument("--device", default="auto", help="torch device")
+    st.add_argument("--device", default="auto", help="auto, cpu, cuda (rendering and training), or a Cycles GPU "
+                    "type (optix, hip, oneapi, metal) for rendering with training on auto")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)

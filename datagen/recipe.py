@@ -184,6 +184,9 @@ class RenderCfg(Strict):
         "cheaper twins: render a marker twin only inside its markers' box grown by this margin and "
         "composite it into the markerless render; unset renders every twin in full (see README)"))
     seed: int = Field(0, ge=0)
+    device: Literal["auto", "cpu", "cuda", "optix", "hip", "oneapi", "metal"] = Field("auto", description=(
+        "Cycles device: auto takes OptiX, then CUDA, HIP, oneAPI, Metal, then the CPU; a run option, "
+        "not part of the dataset's identity (a render may resume on another device)"))
 
     @field_validator("resolution")
     @classmethod

@@ -45,7 +45,9 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     sc = SCALES[scale]
     out = check_out(out, "--out")
     render_dir = out / "render"
-    common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False)
+    common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False,
+                  device=device)
+    device = device if device in ("auto", "cpu", "cuda") else "auto"  # torch's device for training
     render_dataset(recipe, render_dir, scenes=sc["scenes"], views=sc["views"], **common)
     from .recipe import load_recipe
     base_seed = load_recipe(recipe).render.seed

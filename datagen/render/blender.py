@@ -76,10 +76,11 @@ def mesh_from_data(name: str, md: MeshData) -> bpy.types.Mesh:
 class BlenderScene:
     """One scene in Blender. Rebuilt from factory settings per scene so nothing leaks between scenes."""
 
-    def __init__(self, library: ObjectLibrary, intr: Intrinsics, threads: int = 0):
+    def __init__(self, library: ObjectLibrary, intr: Intrinsics, threads: int = 0, device=None):
         self.library = library
         self.intr = intr
         self.threads = threads
+        self.device = device  # devices.Device; None: the CPU
         self.objects: dict[str, bpy.types.Object] = {}
         self.markers: dict[str, list[bpy.types.Object]] = {}
         self.pass_index: dict[str, int] = {}
@@ -96,7 +97,10 @@ class BlenderScene:
         self.sc = sc
         sc.unit_settings.system = "METRIC"
         sc.render.engine = "CYCLES"
-        sc.cycles.device = "CPU"
+        if self.device is not None:
+            self.device.apply(sc)
+        else:
+            sc.cycles.device = "CPU"
         if self.threads:
             sc.render.threads_mode = "FIXED"
             sc.render.threads = self.threads

@@ -108,6 +108,7 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     rfile = _recipe_file(out, split)
     body = recipe.model_dump(mode="json")
     body_cmp = {k: v for k, v in body.items() if k != "scenes"}  # more scenes may be added later
+    body_cmp["render"] = {k: v for k, v in body_cmp["render"].items() if k != "device"}  # a run option
     # files left by a run that failed before its first scene bind nothing: the corrected command may replace them
     split_done = any(scene_complete(sd) for sd in (out / split).glob("*"))
     any_done = split_done or any(scene_complete(sd) for sd in out.glob("*/*"))
@@ -118,6 +119,7 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
         except Exception:
             pass  # compared as written: any difference is reported below
         old.pop("scenes", None)
+        old.get("render", {}).pop("device", None)
         if old != body_cmp:
             diff = sorted(k for k in set(old) | set(body_cmp) if old.get(k) != body_cmp.get(k))
             raise DatagenError(f"{rfile}: {out} was rendered from a different recipe (sections differing: "
@@ -138,10 +140,10 @@ def json_roundtrip(obj):
 class SceneRenderer:
     """Renders one scene's views (three twins each) into a folder."""
 
-    def __init__(self, recipe: Recipe, library: ObjectLibrary, intr: Intrinsics, threads: int = 0):
+    def __init__(self, recipe: Recipe, library: ObjectLibrary, intr: Intrinsics, threads: int = 0, device=None):
         from .blender import BlenderScene  # bpy only when rendering
-        self.recipe, self.library, self.intr = recipe, library, intr
-        self.bs = BlenderScene(library, intr, threads or recipe.render.threads)
+        self.recipe, self.library, self.intr, self.device = recipe, library, intr, device
+        self.bs = BlenderScene(library, intr, threads or recipe.render.threads, device)
 
     def render(self, scene_id: int, split: str, seed: int, folder: Path) -> dict:
         from .blender import MARKER_BASE
@@ -348,6 +350,7 @@ class SceneRenderer:
         write_json_atomic(folder / "scene_world.json", world)
         t["write"] += time.perf_counter() - t0
         t["views"] = C.views_per_scene
+        t["device"] = self.device.record() if self.device is not None else {"type": "CPU", "names": []}
         write_json_atomic(folder / "scene_timings.json", t)
         return t
 
@@ -363,7 +366,7 @@ def _render_job(job: dict) -> dict:
         recipe = Recipe.model_validate_json(job["recipe"])
         _WORKER.clear()
         r = _WORKER[key] = SceneRenderer(recipe, ObjectLibrary(recipe.objects.models_dir), Intrinsics(*job["intr"]),
-                                         job["threads"])
+                                         job["threads"], _worker_device(job["device"], job["gpus"]))
     split_dir, s = Path(job["split_dir"]), job["scene_id"]
     final = split_dir / f"{s:06d}"
     if scene_complete(final):  # a retried task whose first try finished
@@ -385,8 +388,26 @@ def _render_job(job: dict) -> dict:
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def _worker_init(sys_path: list[str]) -> None:
+_SLOT: list = [None]  # this worker's number in a local pool: which GPU it takes
+
+
+def _worker_device(kind: str, gpus: list[int] | None):
+    """The device of this process: in a local pool one GPU per worker (worker k takes the k-th, modulo),
+    under Ray the GPUs Ray gave the task (it sets CUDA_VISIBLE_DEVICES), otherwise all of them."""
+    from .devices import Device, choose
+    dev = choose(kind, gpus)
+    if _SLOT[0] is not None and dev.type != "CPU" and len(dev.ids) > 1:
+        k = _SLOT[0] % len(dev.ids)
+        dev = Device(dev.type, [dev.names[k]], [dev.ids[k]])
+    return dev
+
+
+def _worker_init(sys_path: list[str], counter=None) -> None:
     sys.path[:] = sys_path
+    if counter is not None:
+        with counter.get_lock():
+            _SLOT[0] = counter.value
+            counter.value += 1
 
 
 def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
@@ -401,11 +422,12 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     from .. import SYS_PATH_BEFORE_BPY
     pending = {j["scene_id"]: j for j in jobs}
     tries = 0
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("i", 0)
     while pending:
         broken = False
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 max_tasks_per_child=max_scenes, initializer=_worker_init,
-                                 initargs=(SYS_PATH_BEFORE_BPY,)) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=max_scenes,
+                                 initializer=_worker_init, initargs=(SYS_PATH_BEFORE_BPY, counter)) as pool:
             futs = {pool.submit(_render_job, j): sid for sid, j in pending.items()}
             for f in as_completed(futs):
                 sid = futs[f]
@@ -433,7 +455,8 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
                            "pip install -e '.[ray]')") from None
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
              **({} if address else {"include_dashboard": False}))
-    task = ray.remote(max_retries=retries, max_calls=max_scenes or 0)(_render_job)
+    gpu = bool(jobs) and jobs[0]["device"] != "cpu"
+    task = ray.remote(max_retries=retries, max_calls=max_scenes or 0, num_gpus=1 if gpu else 0)(_render_job)
     refs = [task.remote(j) for j in jobs]
     with interrupt.on_interrupt(lambda: [ray.cancel(r, force=True) for r in refs]):
         while refs:
@@ -467,7 +490,8 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
                    samples: int | None = None, threads: int = 0, progress: bool = True, sheet: bool = True,
                    workers: int = 1, max_scenes_per_worker: int | None = None, executor: str = "local",
                    address: str | None = None, shard: tuple[int, int] | None = None,
-                   overrides: dict | None = None) -> dict:
+                   overrides: dict | None = None, device: str | None = None,
+                   gpus: list[int] | None = None) -> dict:
     """Render (or resume) a dataset; returns a summary with per-stage seconds per view.
 
     Scenes are independent (seeded by recipe seed, split and scene id), so one worker, K workers,
@@ -495,6 +519,8 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         overrides["render.seed"] = seed
     if samples is not None:
         overrides["render.samples"] = samples
+    if device is not None:
+        overrides["render.device"] = device
     recipe = load_recipe(recipe_path, overrides)
     intr = resolve_intrinsics(recipe, resolution)
     if resolution is not None:  # validated like the recipe itself, before anything is written
@@ -508,13 +534,15 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     target_ids = [library.resolve(t.object) for t in recipe.objects.targets]
     for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
         library.get(oid).mesh  # fail early on a missing or broken model file
+    from .devices import choose  # bpy: the device is checked before anything is written
+    dev = choose(recipe.render.device, gpus)
     with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
         return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
-                              workers, max_scenes_per_worker, executor, address)
+                              workers, max_scenes_per_worker, executor, address, dev, gpus)
 
 
 def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet, workers,
-                   max_scenes_per_worker, executor, address) -> dict:
+                   max_scenes_per_worker, executor, address, dev, gpus) -> dict:
     _prepare_root(out, recipe, split, intr, library, target_ids)
     split_dir = out / split
     split_dir.mkdir(parents=True, exist_ok=True)
@@ -525,7 +553,7 @@ def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads
     jobs = [{"key": recipe.hash() + str(intr), "recipe": rj, "intr": [intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
                                                                        intr.height],
              "threads": threads, "split": split, "seed": recipe.render.seed, "split_dir": str(split_dir),
-             "scene_id": s} for s in todo]
+             "scene_id": s, "device": dev.type.lower(), "gpus": gpus} for s in todo]
     from tqdm import tqdm
     bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"render {split}", unit="scene",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -547,12 +575,12 @@ def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads
     complete = all(scene_complete(split_dir / f"{s:06d}") for s in range(recipe.scenes))
     if split.startswith("test") and complete:
         write_json_atomic(targets_file(out, split), test_targets(split_dir), indent=None)
-    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo),
+    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo), "device": dev.record(),
                "workers": {str(r["pid"]): sum(1 for x in done if x["pid"] == r["pid"]) for r in done}}
     timings = [r["timings"] for r in sorted(done, key=lambda r: r["scene_id"])]
     if timings:
         n_views = sum(t["views"] for t in timings)
-        keys = [k for k in timings[0] if k != "views"]
+        keys = [k for k in timings[0] if k not in ("views", "device")]
         summary["seconds_per_view"] = {k: sum(t[k] for t in timings) / n_views for k in keys}
         summary["seconds_per_view"]["total"] = sum(summary["seconds_per_view"].values())
     summary["rss_mb_per_scene"] = [r.get("rss_mb") for r in sorted(done, key=lambda r: r["scene_id"])]
