@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from .errors import DatagenError
-from .fileio import image_size, read_image, write_image_atomic, write_json_atomic
+from .fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from .guard import LOCK, check_out, clean_stale, fingerprint, output_lock, replace_dir
 from .markers.positions import MarkerFile, load_marker_file
 
@@ -99,7 +99,7 @@ def load_similarity(path: Path) -> Similarity:
     """A transform file: {"scale": s, "rotation": 3x3 (nested or 9 numbers, row-major), "translation": [x, y, z]}
     mapping motion-capture mm to COLMAP's world: x_colmap = s * R @ x_mm + t."""
     path = Path(path)
-    data = _read_json(path, "--transform")
+    data = read_json(path, "--transform")
     if not isinstance(data, dict):
         raise DatagenError(f"{path}: must be a JSON object with 'scale', 'rotation' and 'translation'")
     for k in ("scale", "rotation", "translation"):
@@ -264,18 +264,6 @@ def undistortion_maps(cam, new: NewCamera, rows_per_chunk: int = 256) -> tuple[n
     return mx, my
 
 
-def _read_json(path: Path, option: str):
-    path = Path(path)
-    if not path.is_file():
-        raise DatagenError(f"{path}: {option} file not found")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DatagenError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DatagenError(f"{path}: unreadable ({e})") from None
-
-
 def _bin_depth_size(path: Path) -> tuple[int, int]:
     """(width, height) from a COLMAP depth map's text header 'W&H&C&'."""
     try:
@@ -352,7 +340,7 @@ def _image_key(key: str, by_name: dict[str, CaptureImage], by_id: dict[int, Capt
 
 def _read_observations(path: Path, by_name: dict[str, CaptureImage], n_markers: int, markers_file: Path
                        ) -> dict[int, list[tuple[CaptureImage, np.ndarray]]]:
-    data = _read_json(path, "--observations")
+    data = read_json(path, "--observations")
     if not isinstance(data, dict) or not isinstance(data.get("images"), dict) or not data["images"]:
         raise DatagenError(f"{path}: field 'images' missing or empty; observations are {{\"images\": {{\"<image "
                            f"name>\": {{\"<marker index>\": [u, v], ...}}}}}} (pixels of the input images, OpenCV "

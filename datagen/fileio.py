@@ -64,14 +64,17 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2)
     write_bytes_atomic(path, (dumps_json(obj, indent) + "\n").encode())
 
 
-def read_json(path: str | os.PathLike) -> Any:
+def read_json(path: str | os.PathLike, what: str = "") -> Any:
+    """A JSON file, or a DatagenError naming it (`what`: the option it came from, for the message)."""
     path = Path(path)
     if not path.is_file():
-        raise DatagenError(f"{path}: file not found")
+        raise DatagenError(f"{path}: {what + ' ' if what else ''}file not found")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise DatagenError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatagenError(f"{path}: unreadable ({e})") from None
 
 
 def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: int = 95) -> None:
