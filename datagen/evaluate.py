@@ -37,7 +37,7 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
     if not path.is_file():
         raise DatagenError(f"{path}: results file not found")
     rows = []
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8-sig") as f:  # a BOM (their merge_csv.py writes one) is not a header
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None or [h.strip() for h in header] != CSV_FIELDS:

@@ -65,6 +65,9 @@ def test_results_csv_round_trip_and_errors(tmp_path):
     assert np.allclose(rows[0]["R"], R0, atol=1e-7) and np.allclose(rows[0]["t"], T0)
     with pytest.raises(DatagenError, match="obj_id 1 is not in"):
         read_results_csv(p, {2})
+    bom = tmp_path / "bom.csv"  # as ZebraPose's merge_csv.py writes it
+    bom.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    assert np.allclose(read_results_csv(bom, {1})[0]["t"], T0)
     bad = tmp_path / "bad.csv"
     bad.write_text(p.read_text() + "0,4,1,0.5,1 0 0 0 1 0 0 0,1 2 3,-1\n")
     with pytest.raises(DatagenError, match=r"line 3: malformed row \(R needs 9 numbers"):
