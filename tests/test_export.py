@@ -234,6 +234,94 @@ def test_gdrnet_layout_reads_like_its_loaders(exports, src):
         assert {"register_with_name_cfg", "get_available_datasets", "PBRDataset", "TestDataset"} <= names
 
 
+def _patch_sections(text: str) -> dict[str, list[tuple[int, list[str]]]]:
+    """{path: [(old start, hunk lines)]} of a unified diff, each hunk's counts checked against its header."""
+    files: dict[str, list] = {}
+    path, lines = None, text.splitlines()
+    i = 0
+    while i < len(lines):
+        ln = lines[i]
+        if ln.startswith("diff --git a/"):
+            path = ln.split(" b/", 1)[1]
+            files[path] = []
+        elif ln.startswith("@@ "):
+            old, new = ln.split(" ")[1:3]
+            o_start, o_n = map(int, old[1:].split(","))
+            n_n = int(new[1:].split(",")[1])
+            body = []
+            while len([b for b in body if b[0] in " -"]) < o_n or len([b for b in body if b[0] in " +"]) < n_n:
+                i += 1
+                body.append(lines[i])
+            assert all(b and b[0] in " +" for b in body), f"{path}: only insertions and context expected"
+            assert len([b for b in body if b[0] == " "]) == o_n and len(body) == n_n, f"{path}: hunk counts"
+            files[path].append((o_start, body))
+        i += 1
+    return files
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_gdrn_patch_is_well_formed_applies_stacks_and_reverts(exports, tmp_path):
+    """Their files are not here: the files the patch edits are stood in by their anchor lines (the hunks'
+    context) between filler lines, which is all `git apply` matches."""
+    import subprocess
+
+    def git_apply(tree, patch, *opts):
+        return subprocess.run(["git", "apply", *opts, str(patch)], cwd=tree, capture_output=True, text=True)
+
+    for trainer in ("gdrnet", "gdrnpp"):
+        ds = exports[trainer]
+        patch = ds / trainer / "dgtiny.patch"
+        text = patch.read_text()
+        howto = (ds / "TRAINING.md").read_text()
+        assert f"git apply --verbose $EXPORT/{trainer}/dgtiny.patch" in howto
+        assert "NUM_CLASSES=2" in howto and 'VAL.DATASET_NAME="dgtiny"' in howto and ".cache" in howto
+        sections = _patch_sections(text)
+        new = {p: h for p, h in sections.items() if h and h[0][0] == 0}
+        assert set(new) == {"ref/dgtiny.py", "core/gdrn_modeling/datasets/dgtiny_datagen.py",
+                            "configs/gdrn/dgtiny/dgtiny.py"}
+        for p, src in [("ref/dgtiny.py", "ref_dgtiny.py"), ("core/gdrn_modeling/datasets/dgtiny_datagen.py",
+                                                             "dgtiny_datagen.py"), ("configs/gdrn/dgtiny/dgtiny.py",
+                                                                                    "config_dgtiny.py")]:
+            assert "\n".join(b[1:] for b in new[p][0][1]) + "\n" == (ds / trainer / src).read_text()
+            ast.parse((ds / trainer / src).read_text())
+        cfg: dict = {}
+        exec((ds / trainer / "config_dgtiny.py").read_text(), cfg)  # mmcv reads a config file by running it
+        heads = cfg["MODEL"]["POSE_NET"] if trainer == "gdrnpp" else cfg["MODEL"]["CDPN"]["ROT_HEAD"]
+        assert heads["NUM_CLASSES"] == 2 and cfg["VAL"]["DATASET_NAME"] == "dgtiny"
+        assert cfg["DATASETS"]["TRAIN"] == ("dgtiny_train_pbr",) and cfg["DATASETS"]["TEST"] == ("dgtiny_bop_test",)
+        # a stand-in tree: each edited file = filler, anchor, filler, anchor, ...
+        tree = tmp_path / trainer
+        originals = {}
+        for p, hunks in sections.items():
+            if p in new:
+                continue
+            body = []
+            for k, (_, h) in enumerate(hunks):
+                body += [f"# filler {k}.{j}" for j in range(3)] + [b[1:] for b in h if b[0] == " "]
+            originals[p] = "\n".join(body + ["# end"]) + "\n"
+            (tree / p).parent.mkdir(parents=True, exist_ok=True)
+            (tree / p).write_text(originals[p])
+        assert "lib/pysixd/dataset_params.py" in originals
+        r = git_apply(tree, patch)
+        assert r.returncode == 0, r.stderr
+        for p, hunks in sections.items():  # every added line is in place, right above its anchor
+            got = (tree / p).read_text()
+            for _, h in hunks:
+                assert "\n".join(b[1:] for b in h) in got
+        # another datagen dataset's patch stacks on top; both come out again, last applied first
+        other = tmp_path / f"{trainer}_other.patch"
+        other.write_text(text.replace("dgtiny", "dgother"))
+        assert git_apply(tree, other).returncode == 0
+        assert '"dgtiny": [1, 2]' in (tree / "lib/pysixd/dataset_params.py").read_text()
+        assert git_apply(tree, patch).returncode != 0  # applied twice: refused, nothing changed
+        for pt in (other, patch):
+            r = git_apply(tree, pt, "-R")
+            assert r.returncode == 0, r.stderr
+        for p, text0 in originals.items():
+            assert (tree / p).read_text() == text0
+        assert not (tree / "ref" / "dgtiny.py").exists()
+
+
 def test_zebrapose_layout_reads_like_its_loaders(exports):
     ds = exports["zebrapose"]
     assert "OK" in datagen("validate", ds).stdout
@@ -254,6 +342,98 @@ def test_zebrapose_layout_reads_like_its_loaders(exports):
     assert cfg["dataset_name"] == "dgtiny" and int(cfg["divide_number_each_itration"]) ** int(
         cfg["number_of_itration"]) == 65536
     assert (ds / "models_eval" / "models_info.json").is_file()
+
+
+# lines of ZebraPose 1cb0a1c that its patches anchor to (the real files were checked by hand, see TRAINING.md)
+_ZP_INFO_END = ['def get_obj_info(dataset_name):', "    if dataset_name not in ['lmo', 'ycbv', 'tless', 'tudl', "
+                "'hb', 'icbin', 'itodd']:", '        raise AssertionError("dataset name unknow")',
+                '    return eval("{}_obj_name_obj_id".format(dataset_name)), eval("{}_symmetry_obj".format(dataset_name))']
+_ZP_TEST = {60: ["    if len(ids) == 0 or ids.sum() == 0:", "        return np.nan", "    rec = d"],
+            282: ["            if success:     ", "                # add icp refinement and replace R_predict, t_predict",
+                  "                depth_image = read_depth(test_depth_files[obj_id][batch_idx])",
+                  "                if dataset_name == 'ycbv' or dataset_name == 'tless':",
+                  "                    depth_image = depth_image * 0.1",
+                  "                full_mask = compute_original_mask(Bbox, test_img.shape[0], test_img.shape[1], "
+                  "pred_masks[counter])",
+                  "                R_refined, t_refined = icp_refiner.refine_poses(t_predict*0.1, R_predict, full_mask, "
+                  "depth_image, cam_K.cpu().detach().numpy())",
+                  "                R_predict = R_refined", "                t_predict = t_refined*10.",
+                  "                t_predict = t_predict.reshape((3,1))", "", "                estimated_Rs.append(R_predict)"]}
+_ZP_VIVO = {139: ["    for scene_id in os.listdir(bop_test_folder):", '        current_dir = bop_test_folder+"/"+scene_id']}
+
+
+def _zp_file(at: dict[int, list[str]], n: int) -> str:
+    lines = [f"# line {i}" for i in range(1, n + 1)]
+    for start, block in at.items():
+        lines[start - 1:start - 1 + len(block)] = block
+    return "\n".join(lines) + "\n"
+
+
+def test_zebrapose_config_and_patches_work_their_way(exports, tmp_path):
+    """The keys train.py / test.py read without a default are all set (efficientnet_key, detector: the
+    UnboundLocalError and KeyError of a bare config), the paths resolve from their zebrapose/ folder, and the
+    patches `git apply` to ZebraPose's lines, stack with another export's, and register the dataset."""
+    import subprocess
+    ds = exports["zebrapose"]
+    text = (ds / "zebrapose" / "exp_dgtiny_BOP.txt").read_text()
+    cfg = {}
+    for line in text.splitlines():  # their parse_cfg: `key,value = line.split('=')` on every other line
+        if line.strip() and not line.startswith("#"):
+            k, v = line.split("=")
+            cfg[k.strip()] = v.strip()
+    needed = ("bop_challange bop_path dataset_name training_data_folder training_data_folder_2 val_folder test_folder "
+              "second_dataset_ratio num_workers train_obj_visible_theshold BoundingBox_CropSize_image "
+              "BoundingBox_CropSize_GT BinaryCode_Loss_Type mask_binary_code_loss use_histgramm_weighted_binary_loss "
+              "output_kernel_size resnet_layer concat_encoder_decoder predict_entire_mask efficientnet_key "
+              "load_checkpoint tensorboard_path check_point_path total_iteration optimizer_type batch_size "
+              "learning_rate binary_loss_weight Detection_reaults padding_ratio resize_method use_peper_salt "
+              "use_motion_blur divide_number_each_itration number_of_itration detector").split()
+    assert not [k for k in needed if k not in cfg]
+    assert cfg["efficientnet_key"] in ("b4", "b5") and cfg["detector"] == "FCOS" and cfg["bop_challange"] == "True"
+    zp = tmp_path / "ZebraPose"
+    (zp / "datasets" / "BOP_DATASETS").mkdir(parents=True)
+    (zp / "datasets" / "BOP_DATASETS" / "dgtiny").symlink_to(ds)
+    here = zp / "zebrapose"  # their cwd and dirname(__file__)
+    (here / "tools_for_BOP").mkdir(parents=True)
+    det = json.loads((here / cfg["Detection_reaults"]).read_text())
+    assert det == json.loads((ds / "test" / "test_bboxes" / "oracle_dgtiny_test.json").read_text())
+    assert (here / cfg["bop_path"] / "dgtiny" / cfg["training_data_folder"]).is_dir()
+    n_train = {}
+    for sd in scenes(ds, "train_pbr"):
+        gt, _, info = _gt(sd)
+        for k in gt:
+            for g, inf in zip(gt[k], info[k]):
+                n_train[g["obj_id"]] = n_train.get(g["obj_id"], 0) + (inf["visib_fract"] > 0.2)
+    assert int(cfg["batch_size"]) == min(32, *n_train.values())  # drop_last=True: a batch must fit
+    info_py = here / "tools_for_BOP" / "common_dataset_info.py"
+    info_py.write_text(_zp_file({1: ["lmo_obj_name_obj_id = {'ape': 1}", "lmo_symmetry_obj = {'eggbox'}"],
+                                 194: _ZP_INFO_END}, 197)[:-1])  # no newline at the end, as theirs
+    (here / "test.py").write_text(_zp_file(_ZP_TEST, 424))
+    (here / "test_vivo.py").write_text(_zp_file(_ZP_VIVO, 240))
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run(git + ["init", "-q", str(zp)], check=True)
+    fixes = ds / "zebrapose" / "zebrapose_1cb0a1c_fixes.patch"
+    patch = (ds / "zebrapose" / "dgtiny.patch").read_text()
+    other = tmp_path / "dgother.patch"
+    other.write_text(patch.replace("dgtiny", "dgother").replace("'teabox'", "'box'"))
+    for p in (fixes, ds / "zebrapose" / "dgtiny.patch", other):
+        subprocess.run(git + ["apply", str(p)], cwd=zp, check=True)
+    subprocess.run(git + ["apply", "-R", "--check", str(fixes)], cwd=zp, check=True)  # TRAINING.md's skip test
+    ns: dict = {}
+    exec(info_py.read_text(), ns)
+    assert ns["get_obj_info"]("dgtiny") == ({"teabox": 1, "can": 2}, ["can"])
+    assert ns["get_obj_info"]("dgother")[0] == {"box": 1, "can": 2} and ns["get_obj_info"]("lmo")[0] == {"ape": 1}
+    with pytest.raises(AssertionError):
+        ns["get_obj_info"]("nope")
+    assert (here / "config" / "config_BOP" / "dgtiny" / "exp_dgtiny_BOP.txt").read_text() == text
+    t = (here / "test.py").read_text()
+    assert "                if configs['use_icp']:" in t and "return np.float64(np.nan)" in t
+    assert 'scene_id, "scene_camera.json")):' in (here / "test_vivo.py").read_text()
+    md = (ds / "TRAINING.md").read_text()
+    for must in ("git apply $EXPORT/zebrapose/dgtiny.patch", "ln -s $EXPORT datasets/BOP_DATASETS/dgtiny",
+                 "--obj_name teabox", "--obj_name can", "--sym_aware_training", "train_pbr_GT_v2", "Re-exporting",
+                 "datagen evaluate --dataset $EXPORT --split test"):
+        assert must in md, must
 
 
 def test_export_renumbers_objects_contiguously(src, tmp_path):
