@@ -178,7 +178,7 @@ def cmd_predict(a) -> int:
 
 
 def cmd_evaluate(a) -> int:
-    from .evaluate import evaluate_files, markdown
+    from .pose.evaluate import evaluate_files, markdown
     res = evaluate_files(a.dataset, a.split, a.results, Path(a.out) if a.out else None, a.symmetric)
     print(markdown(res, f"Evaluation of {a.results}"))
     return 0

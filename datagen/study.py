@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DatagenError
-from .evaluate import evaluate_files
+from .pose.evaluate import evaluate_files
 from .fileio import write_bytes_atomic, write_json_atomic
 from .guard import check_out
 from .perturb import PAPER_GRID, noise_name, perturb_grid

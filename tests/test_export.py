@@ -20,7 +20,7 @@ from conftest import TINY, datagen
 from helpers import read_mask, scenes
 
 from datagen.errors import DatagenError
-from datagen.evaluate import evaluate_files
+from datagen.pose.evaluate import evaluate_files
 from datagen.export.layout import export_dataset
 from datagen.export.surface import farthest_points, fps_entry, dense_vertices, surface_codes
 

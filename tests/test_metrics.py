@@ -4,8 +4,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from datagen.errors import DatagenError
-from datagen.evaluate import read_results_csv, write_results_csv
-from datagen.metrics import add, adds, auc, recall, rotation_error_deg, symmetry_rotations, translation_error_mm
+from datagen.pose.evaluate import read_results_csv, write_results_csv
+from datagen.pose.metrics import add, adds, auc, recall, rotation_error_deg, symmetry_rotations, translation_error_mm
 from datagen.objects import ObjectLibrary
 
 PTS = np.random.default_rng(0).normal(0, 50, (500, 3))

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from datagen.evaluate import evaluate_files
+from datagen.pose.evaluate import evaluate_files
 from datagen.pose.train import predict, train
 
 from conftest import ROOT, TINY, datagen

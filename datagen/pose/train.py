@@ -22,9 +22,9 @@ import torch
 from ..bop.validate import require_valid
 from ..errors import DatagenError
 from ..guard import check_out, fingerprint, output_lock
-from ..evaluate import write_results_csv
+from .evaluate import write_results_csv
 from ..fileio import read_json, write_json_atomic
-from ..metrics import model_points, symmetry_rotations
+from .metrics import model_points, symmetry_rotations
 from ..ply import read_ply
 from .data import ImageCache, load_items, make_sample
 from .geometry import decode, rot6d_to_matrix

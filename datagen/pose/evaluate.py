@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .bop.reader import list_scenes
-from .bop.writer import targets_file
-from .errors import DatagenError
-from .fileio import read_json, write_bytes_atomic, write_json_atomic
+from ..bop.reader import list_scenes
+from ..bop.writer import targets_file
+from ..errors import DatagenError
+from ..fileio import read_json, write_bytes_atomic, write_json_atomic
 from .metrics import (add, add_or_adds, adds, auc, is_symmetric, model_points, recall, rotation_error_deg,
                       translation_error_mm)
-from .ply import read_ply
+from ..ply import read_ply
 
 CSV_FIELDS = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 
