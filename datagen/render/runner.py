@@ -457,7 +457,7 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
              **({} if address else {"include_dashboard": False}))
     gpu = bool(jobs) and jobs[0]["device"] != "cpu"
     task = ray.remote(max_retries=retries, max_calls=max_scenes or 0, num_gpus=1 if gpu else 0)(_render_job)
-    refs = [task.remote(j) for j in jobs]
+    refs = [task.remote(dict(j, gpus=None)) for j in jobs]  # Ray picks each task's GPU (CUDA_VISIBLE_DEVICES)
     with interrupt.on_interrupt(lambda: [ray.cancel(r, force=True) for r in refs]):
         while refs:
             done, refs = ray.wait(refs, num_returns=1)
