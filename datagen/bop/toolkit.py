@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -109,4 +110,6 @@ def run_toolkit(dataset: str | Path, toolkit: str | Path, name: str, script: str
         env.setdefault("BOP_RESULTS_PATH", str(Path.cwd()))
         env.setdefault("BOP_EVAL_PATH", str(Path.cwd() / "bop_eval"))
         env.setdefault("BOP_OUTPUT_PATH", str(Path.cwd() / "bop_output"))
-        return subprocess.call([python or sys.executable, "-c", BOOTSTRAP, str(path), *args], env=env)
+        # the script takes Ctrl-C itself: datagen's CLI blocks SIGINT in its threads, and children inherit that
+        return subprocess.call([python or sys.executable, "-c", BOOTSTRAP, str(path), *args], env=env,
+                               preexec_fn=lambda: signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT}))
