@@ -59,11 +59,16 @@ def mix_choice(scene_ids: list[int], mix: float, seed: int) -> set[int]:
     return {scene_ids[i] for i in order[:k]}
 
 
+def _sources(v: str, sd: Path, from_ii: set[int]) -> tuple[str, str]:
+    """The rgb and depth folders a variant takes from a scene (V: II's or IV's, by the seeded choice)."""
+    return SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
+
+
 def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[int]) -> str:
     """Identity of every source file a variant links (name, size, mtime), checked on each rerun."""
     paths = []
     for sd in train:
-        rgb, depth = SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
+        rgb, depth = _sources(v, sd, from_ii)
         paths += [sd / rgb, sd / depth, *(sd / d for d in SHARED_DIRS), *(sd / f for f in SHARED)]
     for sd in tests:
         paths += [sd / "rgb", sd / "depth", sd / "rgb_marker", sd / "depth_marker",
@@ -157,7 +162,7 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
                 write_models_eval(tmp / "models")
             images = instances = 0
             for sd in train:
-                rgb, depth = SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
+                rgb, depth = _sources(v, sd, from_ii)
                 _link_scene(sd, tmp / "train_pbr" / sd.name, rgb, depth)
                 gt = read_json(sd / "scene_gt.json")
                 images += len(gt)

@@ -21,7 +21,7 @@ import torch
 
 from ..bop.validate import require_valid
 from ..errors import DatagenError
-from ..guard import check_out, fingerprint, output_lock
+from ..guard import check_out, fingerprint, options_diff, output_lock
 from .evaluate import write_results_csv
 from ..fileio import read_json, write_json_atomic
 from .metrics import model_points, symmetry_rotations
@@ -196,9 +196,14 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
 
 
 def _why(old: dict, new: dict) -> str:
-    keys = sorted(k for k in set(old) | set(new) if k != "obj_ids" and old.get(k) != new.get(k))
-    return "; ".join("the dataset's files changed since" if k == "data" else f"{k}: {old.get(k)!r} -> {new.get(k)!r}"
-                     for k in keys) or "unknown settings"
+    """What differs between two run configs (obj_ids follow from the data; `data` is a fingerprint)."""
+    strip = ("obj_ids", "data")
+    parts = [options_diff({k: v for k, v in old.items() if k not in strip},
+                          {k: v for k, v in new.items() if k not in strip})]
+    parts = [p for p in parts if p != "none"]
+    if old.get("data") != new.get("data"):
+        parts.append("the dataset's files changed since")
+    return "; ".join(parts) or "unknown settings"
 
 
 def _check_run_matches(run: Path, dataset: Path) -> dict:
