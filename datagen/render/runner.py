@@ -220,13 +220,15 @@ class SceneRenderer:
                     depth, index, dt = self.bs.render_labels(view_seed)
                 lab_time += dt
                 poses_c = {o.name: Tcw @ T_world[o.name] for o in targets}
-                boxes = {}
+                boxes, crossing = {}, set()  # crossing: models through the camera plane (unbounded projection)
                 for o in targets:
                     Tc = poses_c[o.name]
                     vc = meshes[o.name].vertices @ Tc[:3, :3].T + Tc[:3, 3]
                     if (vc[:, 2] <= 1.0).all():
                         continue
-                    boxes[o.name] = [0, 0, W, H] if (vc[:, 2] <= 1.0).any() else \
+                    if (vc[:, 2] <= 1.0).any():
+                        crossing.add(o.name)
+                    boxes[o.name] = [0, 0, W, H] if o.name in crossing else \
                         bbox_projected(K, Tc[:3, :3], Tc[:3, 3], meshes[o.name].vertices)
                 with quiet_stdout():
                     sil, dt = self.bs.render_silhouettes(group_non_overlapping(boxes), view_seed)
@@ -235,7 +237,7 @@ class SceneRenderer:
                 visib = index == self.bs.pass_index[look.name]
                 frac = visib.sum() / full.sum() if full is not None and full.sum() > 0 else 0.0
                 if frac >= C.min_visib_fract and visib.sum() > 0:
-                    accepted = (Twc, Tcw, depth, index, sil, poses_c)
+                    accepted = (Twc, Tcw, depth, index, sil, poses_c, boxes, crossing)
                     break
             t["labels"] += lab_time
             t["camera_sampling"] += time.perf_counter() - t0 - lab_time
@@ -244,7 +246,7 @@ class SceneRenderer:
                     f"scene {scene_id} view {im_id}: no camera met the constraints in cameras.max_tries="
                     f"{C.max_tries} tries (cameras.min_visib_fract={C.min_visib_fract}, cameras.distance_mm="
                     f"{list(C.distance_mm)}, cameras.elevation_deg={list(C.elevation_deg)}); relax them")
-            Twc, Tcw, depth, index, sil, poses_c = accepted
+            Twc, Tcw, depth, index, sil, poses_c, boxes, crossing = accepted
 
             # ---- random markers for this view
             t0 = time.perf_counter()
@@ -303,8 +305,7 @@ class SceneRenderer:
                 vis = index == self.bs.pass_index[o.name]
                 bb = boxes.get(o.name)  # the silhouette beyond the image, as the toolkit counts it
                 outside = (np.zeros(0, int), np.zeros(0, int))
-                crosses = bb == [0, 0, W, H]  # the marker of a model crossing the camera plane (above)
-                if bb is not None and (crosses or bb[0] < 0 or bb[1] < 0 or bb[0] + bb[2] > W or bb[1] + bb[3] > H):
+                if bb is not None and (o.name in crossing or bb[0] < 0 or bb[1] < 0 or bb[0] + bb[2] > W or bb[1] + bb[3] > H):
                     hits = cast_object(meshes[o.name], K, Tc[:3, :3], Tc[:3, 3], (H, W), amodal_canvas(W, H),
                                        outside_only=True)
                     outside = (hits.xs, hits.ys)
