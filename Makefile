@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 RECIPE ?= blender_scenes/default.yaml
 OUT    ?= output/default
 
-.PHONY: render test bench objects clean
+.PHONY: render test bench bench-pose objects clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,11 @@ test: $(STAMP)
 bench: $(STAMP)
 	test -d $(OUT)/train_pbr || $(BIN)/datagen render $(RECIPE) --out $(OUT)
 	$(BIN)/datagen bench $(OUT) --out output/bench
+
+# the estimators' accuracy on the small study's variant I (render + variants ~20 min, training ~30 min)
+bench-pose: $(STAMP)
+	$(BIN)/datagen study $(RECIPE) --out output/study_small --scale small --prepare-only
+	$(BIN)/datagen bench-pose output/study_small/variants/I --out output/bench_pose --epochs 180 --regress-epochs 300
 
 objects: $(STAMP)
 	$(BIN)/datagen objects --out objects

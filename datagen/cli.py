@@ -93,6 +93,13 @@ def cmd_fidelity(a) -> int:
     return 0
 
 
+def cmd_bench_pose(a) -> int:
+    from .pose.bench import run_pose_bench
+    run_pose_bench(a.dataset, a.out, a.epochs, a.regress_epochs, a.seed, a.device, progress=not a.no_progress)
+    print((Path(a.out) / "bench_pose.md").read_text())
+    return 0
+
+
 def cmd_bench(a) -> int:
     from .bench import run_bench
     run_bench(Path(a.dataset), Path(a.out), quick=a.quick)
@@ -164,7 +171,8 @@ def cmd_perturb(a) -> int:
 
 def cmd_train(a) -> int:
     from .pose.train import train
-    rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress)
+    rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress,
+                estimator=a.estimator, coords_cache=a.coords_cache)
     print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
           f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
     return 0
@@ -172,7 +180,8 @@ def cmd_train(a) -> int:
 
 def cmd_predict(a) -> int:
     from .pose.train import predict
-    n = predict(a.run, a.dataset, a.out, a.split, a.device, a.baseline)
+    n = predict(a.run, a.dataset, a.out, a.split, a.device, a.baseline, solver=a.solver,
+                tta=False if a.no_tta else None)
     print(f"{n} poses -> {a.out}")
     return 0
 
@@ -198,7 +207,8 @@ def cmd_study(a) -> int:
         if not (sep and sep2 and label and variant and csv):
             raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
         external.append((label, variant, csv))
-    run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external)
+    run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
+              estimator=a.estimator, prepare_only=a.prepare_only)
     print((Path(a.out) / "report.md").read_text())
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
@@ -298,6 +308,16 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
     f.add_argument("--device", default="auto", help="torch device for lama")
 
+    bp = _command(sub, "bench-pose", "accuracy of the built-in estimators (gdr, regress, mean pose) on one variant",
+                  "datagen bench-pose study/variants/I --out output/bench_pose --epochs 40", cmd_bench_pose)
+    bp.add_argument("dataset", help="a BOP dataset with train_pbr/ and test/ (e.g. a study's variant I)")
+    bp.add_argument("--out", required=True, help="report folder (runs, CSVs, bench_pose.md)")
+    bp.add_argument("--epochs", type=int, default=40, help="gdr training epochs")
+    bp.add_argument("--regress-epochs", type=int, help="regress training epochs (default: --epochs)")
+    bp.add_argument("--seed", type=int, default=0, help="training seed")
+    bp.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    _progress(bp)
+
     b = _command(sub, "bench", "per-stage speed on a rendered dataset (JSON + markdown)",
                  "datagen bench output/default --out output/bench --quick", cmd_bench)
     b.add_argument("dataset", nargs="?", default="output/default", help="a rendered dataset")
@@ -351,6 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--batch", type=int, default=32, help="batch size")
     tr.add_argument("--lr", type=float, default=1e-3, help="learning rate")
     tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
+    tr.add_argument("--estimator", default="gdr", choices=["gdr", "regress"],
+                    help="gdr: dense coordinates + mask, then PnP (GDR-Net family); regress: direct pose regression")
+    tr.add_argument("--coords-cache", help="folder for gdr's ray-cast coordinate targets, shareable between "
+                    "variants with the same labels (default RUN/coords)")
     _progress(tr)
 
     pr = _command(sub, "predict", "poses for a split's targets as a BOP results CSV",
@@ -361,6 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", required=True, help="results CSV")
     pr.add_argument("--device", default="auto", help="auto, cpu, cuda")
     pr.add_argument("--baseline", choices=["mean"], help="mean: the training set's mean pose (a floor)")
+    pr.add_argument("--solver", choices=["ransac", "head", "hybrid"],
+                    help="gdr runs: pose from the maps by RANSAC-PnP, the learned Patch-PnP head, or PnP rotation "
+                         "with the head's translation (default: the measured best, see README)")
+    pr.add_argument("--no-tta", action="store_true",
+                    help="gdr runs: one crop per box (default: the head's pose averaged over 9 shifted/scaled crops)")
 
     ev = _command(sub, "evaluate", "ADD / ADD-S / ADD-(S) / AUC of a BOP results CSV",
                   "datagen evaluate --dataset output/variants/I --split test --results results/I.csv", cmd_evaluate)
@@ -375,7 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("recipe", help="recipe YAML")
     st.add_argument("--out", required=True, help="study folder (render/, variants/, runs/, report.md)")
     st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), paper (GPU)")
-    st.add_argument("--seeds", type=int, default=1, help="training seeds per dataset")
+    st.add_argument("--seeds", type=int, help="training seeds per dataset (default: tiny 1, small 3, paper 3)")
+    st.add_argument("--estimator", default="gdr", choices=["gdr", "regress"], help="the built-in estimator to train")
+    st.add_argument("--prepare-only", action="store_true",
+                    help="render, build the variants and the noise grid, then stop (no training)")
     st.add_argument("--device", default="auto", help="auto, cpu, cuda (rendering and training), or a Cycles GPU "
                     "type (optix, hip, oneapi, metal) for rendering with training on auto")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",

@@ -149,9 +149,11 @@ def _perturb_into(dataset: Path, out: Path, scenes: list[Path], options: dict, i
     return record
 
 
-def perturb_grid(dataset, out, sigmas_r, sigmas_t, seed=0, model="axis", split="train_pbr") -> list[dict]:
+def perturb_grid(dataset, out, sigmas_r, sigmas_t, seed=0, model="axis", split="train_pbr",
+                 points: list[tuple[float, float]] | None = None) -> list[dict]:
+    """Every (sigma_R, sigma_t) of the grid, or only `points` of it (a thinned grid)."""
     out = check_out(out, "--out", inputs=(dataset,))
     if any(s < 0 for s in list(sigmas_r) + list(sigmas_t)):
         raise DatagenError(f"sigmas must be >= 0 (got sigma_R {list(sigmas_r)}, sigma_t {list(sigmas_t)})")
-    return [perturb_dataset(dataset, out / noise_name(r, t), r, t, seed, model, split)
-            for r in sigmas_r for t in sigmas_t]
+    points = points if points is not None else [(r, t) for r in sigmas_r for t in sigmas_t]
+    return [perturb_dataset(dataset, out / noise_name(r, t), r, t, seed, model, split) for r, t in points]

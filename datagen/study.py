@@ -6,6 +6,7 @@ evaluate -> STUDY/report.md with tables, plots and a reading of the paper's orde
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,81 +16,132 @@ from .pose.evaluate import evaluate_files
 from .fileio import write_bytes_atomic, write_json_atomic
 from .guard import check_out
 from .perturb import PAPER_GRID, noise_name, perturb_grid
+from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
 from .pose.train import predict, train
 from .render.runner import render_dataset
 from .variants import VARIANTS, build_variants
 
 SCALES = {
-    "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4),
-    "small": dict(scenes=50, views=10, test_scenes=25, test_views=2, resolution=(256, 192), samples=4, epochs=150),
-    "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40),
+    "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4, seeds=1,
+                 grid="full"),
+    # one CPU afternoon on 2 cores: 500 training images from 100 scenes, 200 markerless test instances
+    # (one instance = 0.5 %); 180 gdr epochs (~14 min per model): I-IV with 3 seeds, V and the noise grid
+    # (thinned to the paper's thresholds) with one, 15 models in ~3.5 h
+    "small": dict(scenes=100, views=5, test_scenes=100, test_views=2, resolution=(256, 192), samples=4, epochs=180,
+                  seeds=3, grid="thresholds", one_seed=("V",)),
+    "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40,
+                  seeds=3, grid="full"),
 }
 # The paper's Tables 2 and 3 (teabox, GDR-Net): AUC of ADD-S, AUC of ADD-(S), ADD-(S)
 PAPER_T2 = {"I": (97.1, 90.0, 84.8), "II": (96.2, 87.8, 76.6), "III": (97.0, 90.0, 84.8), "IV": (97.0, 89.8, 84.2),
             "V": (96.7, 88.8, 80.0)}
 PAPER_T3 = {"VI": (96.4, 88.3, 77.7), "VII": (97.5, 91.0, 87.1)}
 KEYS = ("auc_adds", "auc_add_s", "add_s", "rot_err_deg", "trans_err_mm")
+# the thinned grid: sigma 0 (variant I) and the paper's thresholds, one seed each
+THRESHOLD_GRID = [(2.5, 0.0), (0.0, 4.0)]
 
 
 def _csv_name(dataset: str, seed: int, split: str) -> str:
     return f"datagenposeS{seed}_{dataset.replace('.', 'p')}-{split}.csv"
 
 
-def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int = 1, device: str = "auto",
-              progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None) -> dict:
+class _Steps:
+    """Wall time per study step (reused steps take ~0 s), for the report."""
+
+    def __init__(self):
+        self.times: dict[str, float] = {}
+
+    def __call__(self, name):
+        steps = self
+
+        class _T:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                steps.times[name] = steps.times.get(name, 0.0) + time.perf_counter() - self.t0
+        return _T()
+
+
+def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
+              progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
+              estimator: str = "gdr", prepare_only: bool = False) -> dict:
     """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
     trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
     test split; its numbers go in the report beside the built-in estimator's."""
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
+    seeds = sc["seeds"] if seeds is None else seeds
+    if seeds < 1:
+        raise DatagenError(f"--seeds must be >= 1, got {seeds}")
     out = check_out(out, "--out")
+    steps = _Steps()
     render_dir = out / "render"
     common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False,
                   device=device)
     device = device if device in ("auto", "cpu", "cuda") else "auto"  # torch's device for training
-    render_dataset(recipe, render_dir, scenes=sc["scenes"], views=sc["views"], **common)
+    with steps("render train"):
+        render_dataset(recipe, render_dir, scenes=sc["scenes"], views=sc["views"], **common)
     from .recipe import load_recipe
     base_seed = load_recipe(recipe).render.seed
-    render_dataset(recipe, render_dir, split="test", scenes=sc["test_scenes"], views=sc["test_views"],
-                   seed=base_seed + 1000, **common)
+    with steps("render test"):
+        render_dataset(recipe, render_dir, split="test", scenes=sc["test_scenes"], views=sc["test_views"],
+                       seed=base_seed + 1000, **common)
     vdir = out / "variants"
-    build_variants(render_dir, vdir, progress=progress)
+    with steps("variants (masks, inpainting, I-V)"):
+        build_variants(render_dir, vdir, progress=progress)
     datasets = {v: vdir / v for v in VARIANTS}
+    n_seeds = {v: 1 if v in sc.get("one_seed", ()) else seeds for v in VARIANTS}
     grid = []
     if noise:
         ndir = out / "noise"
-        perturb_grid(vdir / "I", ndir, PAPER_GRID["sigma_r"], PAPER_GRID["sigma_t"], seed=base_seed)
-        for r in PAPER_GRID["sigma_r"]:
-            for t in PAPER_GRID["sigma_t"]:
-                name = noise_name(r, t)
-                grid.append((r, t, name))
-                if (r, t) != (0.0, 0.0):  # sigma 0 is exactly variant I
-                    datasets[name] = ndir / name
+        if sc["grid"] == "full":
+            points = [(r, t) for r in PAPER_GRID["sigma_r"] for t in PAPER_GRID["sigma_t"]]
+        else:
+            points = [(0.0, 0.0)] + THRESHOLD_GRID
+        with steps("noise"):
+            perturb_grid(vdir / "I", ndir, sorted({r for r, _ in points}), sorted({t for _, t in points}),
+                         seed=base_seed, points=points)
+        for r, t in points:
+            name = noise_name(r, t)
+            grid.append((r, t, name))
+            if (r, t) != (0.0, 0.0):  # sigma 0 is exactly variant I
+                datasets[name] = ndir / name
+                n_seeds[name] = 1 if sc["grid"] == "thresholds" else seeds
+    if prepare_only:  # the data of the study, for `datagen bench-pose` or training elsewhere
+        return {"datasets": {k: str(v) for k, v in datasets.items()}, "step_seconds": steps.times}
     results: dict = {}
     rdir, cdir = out / "runs", out / "results"
     cdir.mkdir(parents=True, exist_ok=True)
+    cache = out / "cache" / "coords"  # the ray-cast targets: I-V and the noise grid share most labels
+    train_s: dict[str, list[float]] = {}
     for name, ds in datasets.items():
-        for s in range(seeds):
+        for s in range(n_seeds[name]):
             run = rdir / name / f"seed{s}"
-            train(ds, run, epochs=sc["epochs"], seed=s, device=device, progress=progress)
+            with steps("train"):
+                rec = train(ds, run, epochs=sc["epochs"], seed=s, device=device, progress=progress,
+                            estimator=estimator, coords_cache=cache)
+            train_s.setdefault(name, []).append(rec.get("seconds", 0.0))
             evals = [("test", name)]
             if name in ("I", "II"):
                 evals.append(("test_marker", {"I": "VI", "II": "VII"}[name]))
             for split, label in evals:
                 csv = cdir / _csv_name(name, s, split)
-                if not csv.is_file() or csv.stat().st_mtime < (run / "model.pt").stat().st_mtime:
-                    predict(run, ds, csv, split=split, device=device)
-                res = evaluate_files(ds, split, csv)
+                with steps("predict"):
+                    if not csv.is_file() or csv.stat().st_mtime < (run / "model.pt").stat().st_mtime:
+                        predict(run, ds, csv, split=split, device=device)
+                with steps("evaluate"):
+                    res = evaluate_files(ds, split, csv)
                 results.setdefault(label, []).append({k: res["overall"][k] for k in KEYS} |
-                                                     {"csv": str(csv), "dataset": str(ds), "split": split})
+                                                     {"csv": str(csv), "dataset": str(ds), "split": split, "seed": s})
     # the floor: the training set's mean pose, from variant I's first run
     csv = cdir / _csv_name("meanpose", 0, "test")
     if not csv.is_file() or csv.stat().st_mtime < (rdir / "I" / "seed0" / "model.pt").stat().st_mtime:
         predict(rdir / "I" / "seed0", datasets["I"], csv, split="test", baseline="mean")
     res = evaluate_files(datasets["I"], "test", csv)
     results["mean pose"] = [{k: res["overall"][k] for k in KEYS} |
-                            {"csv": str(csv), "dataset": str(datasets["I"]), "split": "test"}]
+                            {"csv": str(csv), "dataset": str(datasets["I"]), "split": "test", "seed": 0}]
     for r, t, name in grid:
         if (r, t) == (0.0, 0.0):
             results[name] = results["I"]
@@ -101,11 +153,68 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         res = evaluate_files(datasets[variant], "test", csv)
         ext.append({"trainer": label, "variant": variant, "csv": str(csv), "dataset": str(datasets[variant]),
                     "split": "test"} | {k: res["overall"][k] for k in KEYS})
-    summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds, "settings": sc,
-               "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext}
+    with steps("statistics and report"):
+        comparisons = compare_orderings(results, grid)
+    from .pose.gdr import DEFAULT_SOLVER
+    summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds,
+               "estimator": estimator + (f", solver {DEFAULT_SOLVER}" if estimator == "gdr" else ""), "settings": sc,
+               "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext,
+               "comparisons": comparisons, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
+               "train_seconds": train_s, "step_seconds": {k: round(v, 1) for k, v in steps.times.items()}}
     write_json_atomic(out / "study.json", summary)
     write_report(out, summary)
     return summary
+
+
+def _per_instance(rows: list[dict]):
+    return per_instance_errors([(r["dataset"], r["split"], r["csv"]) for r in rows])
+
+
+# The paper's orderings: (A, relation, B, what), compared on the same markerless (or marker) test instances
+ORDERINGS = [("I", ">", "II", "Table 2: markerless training beats fixed markers"),
+             ("III", ">", "II", "Table 2: inpainting recovers from the markers"),
+             ("IV", ">", "II", "Table 2: random markers beat fixed ones"),
+             ("V", ">", "II", "Table 2: V lies between II and IV (above II)"),
+             ("IV", ">", "V", "Table 2: V lies between II and IV (below IV)"),
+             ("III", "~", "I", "Table 2: inpainting is as good as no markers"),
+             ("VII", ">", "VI", "Table 3: on marker test images, the marker-trained model wins")]
+
+
+def compare_orderings(results: dict, grid) -> list[dict]:
+    """Paired differences (A - B) with 95 % bootstrap CIs, McNemar and a verdict, for each ordering."""
+    todo = list(ORDERINGS)
+    for r, t, name in grid:
+        if (r, t) != (0.0, 0.0) and (r >= 2.5 or t >= 4.0):
+            todo.append(("I", ">", name, f"Figures 5/6: label noise sigma_R {r:g} deg, sigma_t {t:g} mm falls below "
+                                         f"sigma 0"))
+    cache: dict[str, tuple] = {}
+    out = []
+    for a, rel, b, what in todo:
+        if a not in results or b not in results:
+            continue
+        for n in (a, b):
+            if n not in cache:
+                cache[n] = _per_instance(results[n])
+        (ka, ea, da), (kb, eb, _) = cache[a], cache[b]
+        if ka != kb:
+            raise DatagenError(f"{a} and {b} were tested on different instances; rerun the study")
+        row = {"a": a, "relation": rel, "b": b, "what": what, "instances": len(ka), "seeds": [len(ea), len(eb)]}
+        for metric in ("add_s", "auc_add_s"):
+            c = compare(instance_values(ea, da, metric), instance_values(eb, da, metric),
+                        success_a=ea < 0.1 * da, success_b=eb < 0.1 * da)
+            row[metric] = {"diff": c.diff, "lo": c.lo, "hi": c.hi}
+            if metric == "add_s":
+                row["mcnemar_p"], row["discordant"] = c.mcnemar_p, [c.a_only, c.b_only]
+                row["verdict"] = verdict(c, rel)
+                if not (ea < 0.1 * da).any() and not (eb < 0.1 * da).any():  # 0 = 0 says nothing
+                    row["verdict"] = "not separable at this scale"
+        out.append(row)
+    chain = [r for r in out if r["what"].startswith("Table 2: V lies between")]
+    if len(chain) == 2:
+        v = combine([r["verdict"] for r in chain])
+        for r in chain:
+            r["chain_verdict"] = v
+    return out
 
 
 def _stat(rows, key):
@@ -150,37 +259,60 @@ def _plots(out: Path, summary: dict) -> list[str]:
     return paths
 
 
-def _orderings(res: dict) -> list[str]:
-    # ADD-(S) separates the variants best (the paper's choice); when it is 0 everywhere (a model too
-    # weak for the 0.1 d threshold), the AUC of ADD-(S) is compared instead
-    primary = "add_s" if any((_stat(r, "add_s")[0] or 0) > 0 for r in res.values()) else "auc_add_s"
-    label = {"add_s": "ADD-(S)", "auc_add_s": "AUC of ADD-(S)"}[primary]
-
-    def m(name, key=primary):
-        return _stat(res[name], key)[0] if name in res else None
-    checks = [("I", "II", "markerless training beats training with fixed markers"),
-              ("III", "II", "inpainting recovers from the markers"),
-              ("IV", "II", "random markers are better than fixed ones"),
-              ("V", "II", "half random markers still beat all fixed markers"),
-              ("I", "V", "markerless beats the half/half mix"),
-              ("VII", "VI", "on marker test images, the marker-trained model wins")]
-    lines = []
-    for a, b, what in checks:
-        ma, mb = m(a), m(b)
-        if ma is None or mb is None:
+def _curves(out: Path, summary: dict) -> list[str]:
+    """ADD-(S) accuracy vs threshold (mm) per training variant, mean over seeds: one figure per test split."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    res = summary["results"]
+    thr = np.linspace(0, 100, 201)
+    paths = []
+    for fig, labels, title in (("curves_markerless_test.png", ["I", "II", "III", "IV", "V", "mean pose"],
+                                "markerless test images"),
+                               ("curves_marker_test.png", ["VI", "VII"], "test images with markers")):
+        labels = [v for v in labels if v in res]
+        if not labels:
             continue
-        held = "held" if ma > mb else ("tied" if ma == mb else "did not hold")
-        lines.append(f"- {a} > {b} ({what}; the paper: yes): {held} here ({label} {ma:.1f} vs {mb:.1f}).")
+        plt.figure(figsize=(5.2, 3.8))
+        for v in labels:
+            _, errs, _ = _per_instance(res[v])
+            acc = [(errs < t).mean(axis=1).mean() * 100 for t in thr]
+            plt.plot(thr, acc, label=v, lw=1.4, ls="--" if v == "mean pose" else "-")
+        plt.xlabel("ADD-(S) threshold (mm)")
+        plt.ylabel("accuracy (%)")
+        plt.title(f"Trained on each variant, {title}", fontsize=9)
+        plt.legend(fontsize=8)
+        plt.grid(alpha=0.3)
+        plt.tight_layout()
+        plt.savefig(out / fig, dpi=120)
+        plt.close()
+        paths.append(fig)
+    return paths
+
+
+def _ci(d: dict) -> str:
+    return f"{d['diff']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
+
+
+def _orderings(summary: dict) -> list[str]:
+    res = summary["results"]
+    lines = ["| ordering | the paper's claim | ΔADD-(S) [95 % CI] | ΔAUC of ADD-(S) [95 % CI] | McNemar p "
+             "(A only / B only) | verdict |", "|---|---|---|---|---|---|"]
+    for c in summary.get("comparisons", []):
+        v = c["verdict"] + (f" (chain II < V < IV: {c['chain_verdict']})" if "chain_verdict" in c else "")
+        lines.append(f"| {c['a']} {c['relation']} {c['b']} | {c['what']} | {_ci(c['add_s'])} | {_ci(c['auc_add_s'])} | "
+                     f"{c['mcnemar_p']:.3g} ({c['discordant'][0]} / {c['discordant'][1]}) | {v} |")
+    lines += ["", f"Differences are A - B in points on the same {summary['comparisons'][0]['instances'] if summary.get('comparisons') else 0} "
+              f"test instances, averaged over seeds; the CI resamples test instances (paired) and each variant's "
+              f"seeds (10,000 bootstrap draws). `holds`: the whole CI is on the paper's side of 0; `reversed`: the "
+              f"whole CI is on the other side; `~` holds when the CI lies within ±5 points. McNemar's exact test "
+              f"pairs seed s of A with seed s of B on each instance."]
     if "mean pose" in res and "I" in res:
-        a, b = m("I", "auc_add_s"), m("mean pose", "auc_add_s")
-        lines.append(f"- The estimator trained on I {'beats' if a > b else 'does not beat'} the training set's mean "
-                     f"pose: AUC of ADD-(S) {a:.1f} vs {b:.1f}, ADD-(S) {m('I', 'add_s'):.1f} vs {m('mean pose', 'add_s'):.1f}"
-                     + ("" if a > b else " (too little data or training for this scale)") + ".")
-    grid = [n for n in res if n.startswith("noise")]
-    if len(grid) > 1:
-        vals = [m(n) for n in grid]
-        lines.append(f"- Across the noise grid {label} spans {min(vals):.1f}-{max(vals):.1f}; with one seed, differences "
-                     f"of that size between variants are not meaningful: use --seeds 3 or more.")
+        a, b = _stat(res["I"], "auc_add_s")[0], _stat(res["mean pose"], "auc_add_s")[0]
+        lines += ["", f"The estimator trained on I {'beats' if a > b else 'does not beat'} the training set's mean "
+                      f"pose: AUC of ADD-(S) {a:.1f} vs {b:.1f}, ADD-(S) {_stat(res['I'], 'add_s')[0]:.1f} vs "
+                      f"{_stat(res['mean pose'], 'add_s')[0]:.1f}" + ("" if a > b else " (too little data or training "
+                                                                       "for this scale)") + "."]
     return lines
 
 
@@ -190,8 +322,12 @@ def write_report(out: Path, summary: dict) -> None:
     lines = [f"# Marker study ({summary['scale']} scale)", "",
              f"Recipe {summary['recipe']}; {sc['scenes'] or 'recipe'} scenes x {sc['views'] or 'recipe'} views for "
              f"training, {sc['test_scenes']} x {sc['test_views']} markerless test views; {summary['seeds']} seed(s); "
-             f"{sc['epochs']} epochs of the built-in estimator. Numbers are mean ± std over seeds; the paper's "
-             f"(GDR-Net on 20k teabox images) are beside them.", "",
+             f"{sc['epochs']} epochs of the built-in estimator (`{summary.get('estimator', 'gdr')}`). Numbers are mean ± "
+             f"std over seeds; the paper's (GDR-Net on 20k teabox images) are beside them."
+             + (f" The noise grid is thinned to sigma 0 and the paper's thresholds, {summary.get('grid_seeds', 1)} "
+                f"seed each, to fit the scale." if sc.get("grid") == "thresholds" else "")
+             + (f" {', '.join(sc['one_seed'])} with one seed only, to fit the scale."
+                if sc.get("one_seed") and summary["seeds"] > 1 else ""), "",
              "## Table 2: trained on each variant, tested without markers", "",
              "| | dataset | AUC of ADD-S | AUC of ADD-(S) | ADD-(S) | rot err (deg) | trans err (mm) | paper AUC ADD-S / AUC ADD-(S) / ADD-(S) |",
              "|---|---|---|---|---|---|---|---|"]
@@ -221,13 +357,24 @@ def write_report(out: Path, summary: dict) -> None:
         lines += ["", "## Label noise (Figures 5 and 6): AUC of ADD-(S) / ADD-(S)", "",
                   "| σR \\ σt (mm) | " + " | ".join(f"{t:g}" for t in sorted({g[1] for g in summary["grid"]})) + " |",
                   "|---|" + "---|" * len({g[1] for g in summary["grid"]})]
+        names = {(r, t): n for r, t, n in summary["grid"]}
         for sr in sorted({g[0] for g in summary["grid"]}):
-            cells = [f"{_cell(res[n], 'auc_add_s')} / {_cell(res[n], 'add_s')}"
-                     for r, t, n in sorted(summary["grid"], key=lambda g: g[1]) if r == sr]
+            cells = [f"{_cell(res[names[sr, t]], 'auc_add_s')} / {_cell(res[names[sr, t]], 'add_s')}"
+                     if (sr, t) in names else "-" for t in sorted({g[1] for g in summary["grid"]})]
             lines.append(f"| {sr:g}° | " + " | ".join(cells) + " |")
         for p in _plots(out, summary):
             lines += ["", f"![{p}]({p})"]
-    lines += ["", "## Reading", ""] + _orderings(res)
+    lines += ["", "## Do the paper's orderings hold? (ADD-(S) success, paired on the same test instances)", ""]
+    lines += _orderings(summary)
+    curves = _curves(out, summary)
+    if curves:
+        lines += ["", "## Accuracy vs threshold", ""] + [f"![{p}]({p})" for p in curves]
+    if summary.get("step_seconds"):
+        lines += ["", "## Time per step (this run; reused steps take ~0 s)", "", "| step | seconds |", "|---|---|"]
+        lines += [f"| {k} | {v:.0f} |" for k, v in summary["step_seconds"].items()]
+        ts = [x for v in summary.get("train_seconds", {}).values() for x in v if x]
+        if ts:
+            lines.append(f"| training, per model (mean of {len(ts)}) | {np.mean(ts):.0f} |")
     lines += ["", "Every number above is reproduced by `datagen evaluate --dataset D --split test --results CSV` "
               "on the CSVs in `results/` (the paths are in study.json)."]
     write_bytes_atomic(out / "report.md", ("\n".join(lines) + "\n").encode())

@@ -19,11 +19,12 @@ from conftest import ROOT, TINY, datagen
 pytestmark = pytest.mark.slow
 
 
-def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path):
+@pytest.mark.parametrize("estimator,epochs", [("gdr", 400), ("regress", 150)])
+def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path, estimator, epochs):
     """Fitting its training images well above the mean-pose floor shows the whole chain is right
-    (crops, targets, loss, decoding). Generalisation figures come from the small study."""
+    (crops, targets, loss, decoding). Generalisation figures come from `datagen bench-pose`."""
     run = tmp_path / "run"
-    train(tiny_dataset_320, run, epochs=150, seed=0, device="cpu", progress=False)
+    train(tiny_dataset_320, run, epochs=epochs, seed=0, device="cpu", progress=False, estimator=estimator)
     predict(run, tiny_dataset_320, tmp_path / "fit.csv", split="train_pbr", device="cpu")
     predict(run, tiny_dataset_320, tmp_path / "mean.csv", split="train_pbr", device="cpu", baseline="mean")
     fit = evaluate_files(tiny_dataset_320, "train_pbr", tmp_path / "fit.csv")
@@ -81,6 +82,17 @@ def test_tiny_study_end_to_end(tmp_path):
         cells = [c.strip() for c in row[0].split("|")[3:6]]
         assert all(c != "-" and float(c.split()[0]) >= 0 for c in cells), row
     assert (out / "figure5_auc_adds_vs_sigma_t.png").is_file() and (out / "figure6_adds_vs_sigma_t.png").is_file()
+    assert (out / "curves_markerless_test.png").is_file() and (out / "curves_marker_test.png").is_file()
+    # every ordering of the paper with a paired CI and a verdict
+    orderings = {(c["a"], c["relation"], c["b"]): c for c in summary["comparisons"]}
+    for key in [("I", ">", "II"), ("III", ">", "II"), ("IV", ">", "II"), ("V", ">", "II"), ("IV", ">", "V"),
+                ("III", "~", "I"), ("VII", ">", "VI"), ("I", ">", "noiseR2.5t0"), ("I", ">", "noiseR0t4")]:
+        c = orderings[key]
+        assert c["add_s"]["lo"] <= c["add_s"]["diff"] <= c["add_s"]["hi"] and 0 <= c["mcnemar_p"] <= 1
+        assert c["verdict"] in ("holds", "reversed", "not separable at this scale", "differs") or \
+            c["verdict"].startswith("holds (within"), c
+        row = [ln for ln in report.splitlines() if ln.startswith(f"| {key[0]} {key[1]} {key[2]} |")]
+        assert row and c["verdict"] in row[0], key
     # every number is reproduced by `datagen evaluate` from the saved CSV
     for label, rows in summary["results"].items():
         for r in rows:

@@ -31,6 +31,7 @@ class Item:
     box: np.ndarray           # x, y, w, h
     R: np.ndarray | None
     t: np.ndarray | None
+    inst: int = 0             # index in scene_gt.json (mask_visib/{im}_{inst}.png)
 
 
 def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool = True,
@@ -47,14 +48,18 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
             if img is None:
                 raise DatagenError(f"{sd / 'rgb'}: image {int(k):06d} missing; a training dataset needs its images")
             K = np.array(cams[k]["cam_K"], float).reshape(3, 3)
-            for inst, inf in zip(gt[k], info[k]):
+            for n, (inst, inf) in enumerate(zip(gt[k], info[k])):
                 if inf["visib_fract"] < min_visib or inf["bbox_visib"][2] < 0:
                     continue
                 if wanted is not None and (int(sd.name), int(k), inst["obj_id"]) not in wanted:
                     continue
+                R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
+                t = np.array(inst["cam_t_m2c"], float)
+                if need_gt and not (np.isfinite(R).all() and np.isfinite(t).all()):
+                    raise DatagenError(f"{sd / 'scene_gt.json'}: image {k}, instance {n}: non-finite pose label "
+                                       f"(cam_R_m2c / cam_t_m2c); fix or drop the label (`datagen validate` checks)")
                 items.append(Item(img, int(sd.name), int(k), inst["obj_id"], K, np.array(inf["bbox_visib"], float),
-                                  np.array(inst["cam_R_m2c"], float).reshape(3, 3),
-                                  np.array(inst["cam_t_m2c"], float)))
+                                  R, t, n))
     if not items and need_gt:
         raise DatagenError(f"{dataset / split}: no instance with visib_fract >= {min_visib} to train on")
     return items
@@ -75,12 +80,18 @@ def rot2(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def crop(image: np.ndarray, center: np.ndarray, size: float, out: int, theta: float = 0.0) -> np.ndarray:
-    """Square crop of side `size` px around `center`, turned by `theta` (image plane), resized to out x out."""
+def crop_affine(center: np.ndarray, size: float, out: int, theta: float = 0.0) -> np.ndarray:
+    """The 2x3 affine from image pixels to an out x out crop of side `size` px around `center`,
+    turned by `theta`: the crop's centre (out/2 - 0.5, pixel centres at integers) is `center`."""
     M = (out / size) * rot2(theta)
     o = np.array([out / 2 - 0.5, out / 2 - 0.5])
-    A = np.concatenate([M, (o - M @ center)[:, None]], axis=1)
-    return cv2.warpAffine(image, A, (out, out), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.concatenate([M, (o - M @ center)[:, None]], axis=1)
+
+
+def crop(image: np.ndarray, center: np.ndarray, size: float, out: int, theta: float = 0.0) -> np.ndarray:
+    """Square crop of side `size` px around `center`, turned by `theta` (image plane), resized to out x out."""
+    return cv2.warpAffine(image, crop_affine(center, size, out, theta), (out, out), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 class ImageCache:
@@ -97,6 +108,23 @@ class ImageCache:
                 self.data[path] = img
                 self.used += img.nbytes
         return img
+
+    def mask(self, item: "Item") -> np.ndarray:
+        """The instance's visible mask (BOP mask_visib) as float32 0/1."""
+        path = item.image.parent.parent / "mask_visib" / f"{item.im_id:06d}_{item.inst:06d}.png"
+        m = self.data.get(path)
+        if m is None:
+            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if raw is None:
+                raise DatagenError(f"{path}: missing or unreadable; the GDR estimator trains on the visible masks "
+                                   f"(mask_visib) a BOP training split has")
+            m = (raw > 0).astype(np.float32)
+            if m.ndim == 3:
+                m = m[..., 0]
+            if self.used + m.nbytes <= self.limit:
+                self.data[path] = m
+                self.used += m.nbytes
+        return m
 
 
 def make_sample(item: Item, cache: ImageCache, size: int, diameter: float, rng: np.random.Generator | None):

@@ -82,15 +82,28 @@ class GroundTruth:
         if tfile.is_file():
             wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in read_json(tfile)}
         self.instances = []  # (scene, im, obj, R, t)
+        self.images: set[tuple[int, int]] = set()
         for sd in list_scenes(self.dataset / split):
             gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
             for k in sorted(gt, key=int):
+                self.images.add((int(sd.name), int(k)))
                 for inst, inf in zip(gt[k], info[k]):
                     key = (int(sd.name), int(k), inst["obj_id"])
                     if (wanted is not None and key not in wanted) or inf["visib_fract"] < 0.1:
                         continue
                     self.instances.append((*key, np.array(inst["cam_R_m2c"]).reshape(3, 3),
                                            np.array(inst["cam_t_m2c"], float)))
+
+
+def check_images(gt: GroundTruth, results: list[dict], source: str) -> None:
+    """Every result row must name an image of the split: a CSV made for another dataset or split is an
+    error, not a page of misses."""
+    images = gt.images
+    for n, r in enumerate(results):
+        if (r["scene_id"], r["im_id"]) not in images:
+            raise DatagenError(f"{source}: row {n + 1} (scene_id {r['scene_id']}, im_id {r['im_id']}) is not an image of "
+                               f"{gt.dataset / gt.split}; the results were made for another dataset or split: evaluate "
+                               f"them against the dataset they were predicted on")
 
 
 def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
@@ -115,13 +128,15 @@ def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
             matched[j] = e
         for i, g in enumerate(insts):
             e = matched.get(i)
+            key_i = {"scene_id": key[0], "im_id": key[1], "k": i}
             if e is None:
-                per.append({"obj_id": obj, "add": np.inf, "adds": np.inf, "add_s": np.inf, "re": np.inf, "te": np.inf})
+                per.append({"obj_id": obj, "add": np.inf, "adds": np.inf, "add_s": np.inf, "re": np.inf, "te": np.inf}
+                           | key_i)
                 continue
             a = add(e["R"], e["t"], g[3], g[4], pts)
             s = adds(e["R"], e["t"], g[3], g[4], pts)
             per.append({"obj_id": obj, "add": a, "adds": s, "add_s": s if sym else a,
-                        "re": rotation_error_deg(e["R"], g[3]), "te": translation_error_mm(e["t"], g[4])})
+                        "re": rotation_error_deg(e["R"], g[3]), "te": translation_error_mm(e["t"], g[4])} | key_i)
 
     def table(rows):
         if not rows:
@@ -136,8 +151,15 @@ def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
                 "rot_err_deg": float(np.mean([r["re"] for r in found])) if found else None,
                 "trans_err_mm": float(np.mean([r["te"] for r in found])) if found else None}
     objs = sorted({r["obj_id"] for r in per})
+
+    def fin(x):
+        return float(x) if np.isfinite(x) else None
+    instances = [{"scene_id": r["scene_id"], "im_id": r["im_id"], "obj_id": r["obj_id"], "k": r["k"],
+                  "diameter": float(gt.models_info[r["obj_id"]]["diameter"]), "add_s": fin(r["add_s"]),
+                  "adds": fin(r["adds"]), "re": fin(r["re"]), "te": fin(r["te"])} for r in per]
     return {"dataset": str(gt.dataset), "split": gt.split, "overall": table(per),
-            "per_object": {str(o): table([r for r in per if r["obj_id"] == o]) for o in objs}}
+            "per_object": {str(o): table([r for r in per if r["obj_id"] == o]) for o in objs},
+            "instances": instances}
 
 
 def _f(x, nd=1):
@@ -158,7 +180,9 @@ def markdown(res: dict, title: str = "Evaluation") -> str:
 
 def evaluate_files(dataset, split, results_csv, out: Path | None = None, symmetric_override=None) -> dict:
     gt = GroundTruth(dataset, split, symmetric_override=symmetric_override)
-    res = evaluate(gt, read_results_csv(results_csv, set(gt.models_info)))
+    rows = read_results_csv(results_csv, set(gt.models_info))
+    check_images(gt, rows, str(results_csv))
+    res = evaluate(gt, rows)
     res["results"] = str(results_csv)
     if out is not None:
         out = Path(out)

@@ -1,11 +1,16 @@
-"""`datagen train` and `datagen predict`.
+"""`datagen train` and `datagen predict`, for both estimators:
+- `gdr` (default): dense model coordinates + visible mask on the zoomed crop, pose by RANSAC-PnP or
+  the learned Patch-PnP head (datagen.pose.gdr);
+- `regress`: a CNN that regresses the allocentric rotation and scale-invariant translation directly.
 
 Training is seeded and deterministic on the CPU (fixed seeds, deterministic algorithms, no data
 loader workers); a checkpoint is written after every epoch and a rerun resumes from it; `--init RUN`
 starts from another run's weights (fine-tuning, as the paper did on 200 real images).
-Loss: a point-matching loss on the allocentric rotation (mean distance of 256 model points,
-in diameters, minimised over the object's symmetries: symmetry-aware) plus L1 on the centre
-offset and relative depth.
+Pose loss (the regression net and the gdr Patch-PnP head): a point-matching loss on the allocentric
+rotation (mean distance of 256 model points, in diameters, minimised over the object's symmetries:
+symmetry-aware) plus L1 on the centre offset and relative depth. gdr adds L1 on the coordinates
+(visible pixels, symmetric objects against their closest symmetric target), BCE on the visible mask
+and cross-entropy on the 64 surface regions.
 """
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from ..bop.validate import require_valid
 from ..errors import DatagenError
@@ -27,10 +33,14 @@ from ..fileio import read_json, write_json_atomic
 from .metrics import model_points, symmetry_rotations
 from ..ply import read_ply
 from .data import ImageCache, load_items, make_sample
-from .geometry import decode, rot6d_to_matrix
+from .coords import CoordCache, load_models
+from .gdr import (DEFAULT_SOLVER, DEFAULT_TTA, SOLVERS, TTA_VIEWS, GDRNet, gdr_sample, head_pose, map_pixels,
+                  mean_pose, solve_pnp)
+from .geometry import rot6d_to_matrix
 from .model import PoseNet
 
 CROP = 64
+ESTIMATORS = ("gdr", "regress")
 
 
 def dataset_fingerprint(dataset: Path) -> dict:
@@ -90,24 +100,34 @@ def load_weights(path: Path, dev) -> dict:
 
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
           batch: int = 32, lr: float = 1e-3, init: str | Path | None = None, progress: bool = True,
-          split: str = "train_pbr") -> dict:
+          split: str = "train_pbr", estimator: str = "gdr", coords_cache: str | Path | None = None) -> dict:
     """Train (or resume, or find finished) a run. A run folder holding a run or checkpoint made with other
-    settings or from a dataset that changed since is never overwritten: the command stops and says so."""
+    settings or from a dataset that changed since is never overwritten: the command stops and says so.
+    `coords_cache`: where gdr's ray-cast coordinate targets are kept (default RUN/coords); variants that
+    share labels can share one folder."""
     dataset = Path(dataset)
     if not (dataset / "models" / "models_info.json").is_file():
-        raise DatagenError(f"{dataset}: models/models_info.json not found; not a BOP dataset root")
+        raise DatagenError(f"{dataset}: models/models_info.json not found; not a BOP dataset root (the estimator "
+                           f"needs the models)")
+    if estimator not in ESTIMATORS:
+        raise DatagenError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got '{estimator}'")
     if epochs < 1 or batch < 1 or not (np.isfinite(lr) and lr > 0):
         raise DatagenError(f"--epochs and --batch must be >= 1 and --lr > 0 (got {epochs}, {batch}, {lr})")
     run = check_out(run, "--out", inputs=(dataset,))
+    if coords_cache is not None:
+        coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))
     with output_lock(run):
-        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split)
+        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator,
+                             Path(coords_cache) if coords_cache else run / "coords")
 
 
-def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split) -> dict:
+def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator, coords_dir) -> dict:
     fp = dataset_fingerprint(dataset)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
            "crop": CROP, "fingerprint": fp, "init": str(init) if init else None,
            "data": fingerprint(dataset / split, dataset / "models")}
+    if estimator != "regress":  # runs made before gdr existed have no such key and stay valid
+        cfg["estimator"] = estimator
     done = run / "run.json"
     ckpt = run / "checkpoint.pt"
     if done.is_file():
@@ -131,7 +151,13 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     tables = ObjectTables(dataset, obj_ids, dev)
-    model = PoseNet(len(obj_ids)).to(dev)
+    gdr = estimator == "gdr"
+    if gdr:
+        models = load_models(dataset, obj_ids)
+        coords = CoordCache(models, coords_dir)
+        model = GDRNet(len(obj_ids)).to(dev)
+    else:
+        model = PoseNet(len(obj_ids)).to(dev)
     if init:
         src = Path(init) / "model.pt"
         if not src.is_file():
@@ -139,6 +165,9 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         state = load_weights(src, dev)
         if state.get("obj_ids") != obj_ids:
             raise DatagenError(f"{src}: trained for objects {state.get('obj_ids')}, this dataset has {obj_ids}")
+        if (state.get("config") or {}).get("estimator", "regress") != estimator:
+            raise DatagenError(f"{src}: a '{(state.get('config') or {}).get('estimator', 'regress')}' model; --init "
+                               f"needs a run of the same --estimator ({estimator})")
         model.load_state_dict(state["model"])
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
@@ -161,17 +190,29 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
                    file=sys.stderr, leave=False)
         for b0 in bar:
             idx = order[b0:b0 + batch]
-            xs, ys, oi = [], [], []
-            for i in idx:
-                it = items[i]
-                x, y, _, _ = make_sample(it, cache, CROP, tables.diameter[it.obj_id], rng)
-                xs.append(x)
-                ys.append(y)
-                oi.append(tables.index[it.obj_id])
-            x = torch.from_numpy(np.stack(xs)).to(dev)
-            y = torch.from_numpy(np.stack(ys)).to(dev)
-            o = torch.tensor(oi, device=dev)
-            loss = pose_loss(model(x, o), y, o, tables)
+            if len(idx) < 2 and len(order) > 1:  # batch norm needs two samples; the last one rejoins next epoch
+                continue
+            o = torch.tensor([tables.index[items[i].obj_id] for i in idx], device=dev)
+            if gdr:
+                xs, tgs = [], []
+                for i in idx:
+                    it = items[i]
+                    x, tg, *_ = gdr_sample(it, cache, coords, models[it.obj_id], tables.diameter[it.obj_id], rng)
+                    xs.append(x)
+                    tgs.append(tg)
+                x = torch.from_numpy(np.stack(xs)).to(dev)
+                tg = [torch.from_numpy(np.stack([t[k] for t in tgs])).to(dev) for k in range(4)]
+                loss = gdr_loss(model(x, o), tg, o, tables)
+            else:
+                xs, ys = [], []
+                for i in idx:
+                    it = items[i]
+                    x, y, _, _ = make_sample(it, cache, CROP, tables.diameter[it.obj_id], rng)
+                    xs.append(x)
+                    ys.append(y)
+                x = torch.from_numpy(np.stack(xs)).to(dev)
+                y = torch.from_numpy(np.stack(ys)).to(dev)
+                loss = pose_loss(model(x, o), y, o, tables)
             if not torch.isfinite(loss):
                 raise DatagenError(f"training {dataset}: the loss is {float(loss.detach())} at epoch {epoch + 1}, batch "
                                    f"{b0 // batch + 1}; no model is written (check the labels with `datagen "
@@ -182,7 +223,7 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
         sched.step()
-        history.append(float(np.mean(losses)))
+        history.append(float(np.mean(losses)) if losses else float("nan"))
         torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                     "epoch": epoch + 1, "history": history, "config": cfg, "torch_rng": torch.get_rng_state()},
                    run / "checkpoint.pt.tmp")
@@ -193,6 +234,18 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
            "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
     write_json_atomic(done, rec)
     return rec
+
+
+def gdr_loss(pred, target, oi, tables) -> torch.Tensor:
+    """L1 on the coordinates of visible pixels + BCE on the visible mask + cross-entropy on the surface
+    regions of visible pixels + the Patch-PnP head's pose loss."""
+    p_xyz, p_logit, p_region, p_pose = pred
+    xyz, vis, pose, region = target
+    w = vis[:, None]
+    l_xyz = ((p_xyz - xyz).abs() * w).sum((1, 2, 3)) / (3 * w.sum((1, 2, 3)).clamp(min=1.0))
+    l_mask = nn.functional.binary_cross_entropy_with_logits(p_logit, vis, reduction="none").mean((1, 2))
+    l_region = nn.functional.cross_entropy(p_region, region, ignore_index=-1) if (region >= 0).any() else 0.0
+    return (l_xyz + l_mask).mean() + l_region + pose_loss(p_pose, pose, oi, tables)
 
 
 def _why(old: dict, new: dict) -> str:
@@ -220,20 +273,27 @@ def _check_run_matches(run: Path, dataset: Path) -> dict:
 
 
 def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: str = "test", device: str = "auto",
-            baseline: str | None = None) -> int:
+            baseline: str | None = None, solver: str | None = None, batch: int = 64, tta: bool | None = None) -> int:
     """Poses for every target instance of the split (boxes from gt_info), written as a BOP results CSV.
 
     baseline='mean': no network; the training set's mean allocentric rotation, centre offset and
     relative depth for every crop (the floor a learned estimator must clear).
+    solver (gdr runs): ransac | head | hybrid (datagen.pose.gdr); default DEFAULT_SOLVER.
+    tta (gdr runs): average the head's pose over TTA_VIEWS crops of each box; default DEFAULT_TTA.
     """
+    tta = DEFAULT_TTA if tta is None else tta
     run, dataset = Path(run), Path(dataset)
     rec = _check_run_matches(run, dataset)
+    estimator = rec["config"].get("estimator", "regress")
+    solver = solver or DEFAULT_SOLVER
+    if solver not in SOLVERS:
+        raise DatagenError(f"--solver must be one of {', '.join(SOLVERS)}, got '{solver}'")
     dev = pick_device(device)
     obj_ids = rec["config"]["obj_ids"]
     tables = ObjectTables(dataset, obj_ids, dev)
-    items = load_items(dataset, split, targets_only=True, need_gt=False)
+    items = [it for it in load_items(dataset, split, targets_only=True, need_gt=False) if it.obj_id in tables.index]
     cache = ImageCache()
-    mean = None
+    mean = model = None
     if baseline == "mean":
         train_items = load_items(Path(rec["config"]["dataset"]), rec["config"]["split"])
         per_obj: dict[int, list] = {}
@@ -242,25 +302,53 @@ def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: st
         mean = {o: np.mean(v, axis=0) for o, v in per_obj.items()}
     else:
         state = load_weights(run / "model.pt", dev)
-        model = PoseNet(len(obj_ids)).to(dev)
+        model = (GDRNet if estimator == "gdr" else PoseNet)(len(obj_ids)).to(dev)
         model.load_state_dict(state["model"])
         model.eval()
+    models = load_models(dataset, obj_ids) if estimator == "gdr" and mean is None else None
     rows = []
-    for it in items:
-        if it.obj_id not in tables.index:
-            continue
+    views = TTA_VIEWS if (tta and models is not None) else [None]
+    for b0 in range(0, len(items), batch):
+        chunk = items[b0:b0 + batch]
         t0 = time.perf_counter()
-        x, _, c, s = make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)
-        if mean is not None:
-            p = mean[it.obj_id]
-        else:
-            with torch.inference_mode():
-                p = model(torch.from_numpy(x[None]).to(dev), torch.tensor([tables.index[it.obj_id]], device=dev))[0]
-            p = p.cpu().numpy()
-        R_allo = rot6d_to_matrix(torch.from_numpy(np.asarray(p[:6], np.float32))).numpy().astype(float)
-        R, t = decode(it.K, R_allo, p[6:8].astype(float), float(p[8]), c, s, tables.diameter[it.obj_id])
-        rows.append({"scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id, "score": 1.0, "R": R, "t": t,
-                     "time": time.perf_counter() - t0})
+        o = torch.tensor([tables.index[it.obj_id] for it in chunk], device=dev)
+        heads = [[] for _ in chunk]  # the head's (R, t) from every view
+        first = None
+        for view in views:
+            if models is not None:
+                samples = [gdr_sample(it, cache, None, models[it.obj_id], tables.diameter[it.obj_id], None, view)
+                           for it in chunk]
+            else:
+                samples = [make_sample(it, cache, CROP, tables.diameter[it.obj_id], None) for it in chunk]
+            pose = xyz = logit = None
+            if model is not None:
+                x = torch.from_numpy(np.stack([smp[0] for smp in samples])).to(dev)
+                with torch.inference_mode():
+                    out = model(x, o)
+                if models is not None:
+                    xyz, logit, _, pose = (v.cpu().numpy() for v in out)
+                else:
+                    pose = out.cpu().numpy()
+            for j, it in enumerate(chunk):
+                c, s = samples[j][2], samples[j][3]
+                p = mean[it.obj_id] if mean is not None else pose[j]
+                heads[j].append(head_pose(p, it, c, s, tables.diameter[it.obj_id]))
+            if first is None:
+                first = (samples, xyz, logit)
+        each = (time.perf_counter() - t0) / len(chunk)
+        samples, xyz, logit = first
+        for j, it in enumerate(chunk):
+            t1 = time.perf_counter()
+            R, t = mean_pose([h[0] for h in heads[j]], [h[1] for h in heads[j]]) if len(heads[j]) > 1 else heads[j][0]
+            if models is not None and solver != "head":
+                c, s = samples[j][2], samples[j][3]
+                got = solve_pnp(xyz[j], logit[j] > 0, map_pixels(c, s), it.K, models[it.obj_id])
+                if got is not None:  # too few visible pixels: the head's pose stands
+                    R = got[0]
+                    if solver == "ransac":
+                        t = got[1]
+            rows.append({"scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id, "score": 1.0, "R": R,
+                         "t": t, "time": each + time.perf_counter() - t1})
     per_image: dict[tuple[int, int], float] = {}
     for r in rows:  # BOP19: `time` is the time for the whole image, the same on all its rows
         per_image[r["scene_id"], r["im_id"]] = per_image.get((r["scene_id"], r["im_id"]), 0.0) + r["time"]
