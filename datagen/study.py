@@ -6,6 +6,7 @@ evaluate -> STUDY/report.md with tables, plots and a reading of the paper's orde
 """
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -167,7 +168,13 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
 
 
 def _per_instance(rows: list[dict]):
-    return per_instance_errors([(r["dataset"], r["split"], r["csv"]) for r in rows])
+    """Per-instance errors of a variant's runs; the orderings and the curves both read them."""
+    return _errors(tuple((r["dataset"], r["split"], r["csv"], Path(r["csv"]).stat().st_mtime_ns) for r in rows))
+
+
+@functools.lru_cache(maxsize=64)
+def _errors(runs: tuple):
+    return per_instance_errors([r[:3] for r in runs])
 
 
 # The paper's orderings: (A, relation, B, what), compared on the same markerless (or marker) test instances
@@ -187,15 +194,11 @@ def compare_orderings(results: dict, grid) -> list[dict]:
         if (r, t) != (0.0, 0.0) and (r >= 2.5 or t >= 4.0):
             todo.append(("I", ">", name, f"Figures 5/6: label noise sigma_R {r:g} deg, sigma_t {t:g} mm falls below "
                                          f"sigma 0"))
-    cache: dict[str, tuple] = {}
     out = []
     for a, rel, b, what in todo:
         if a not in results or b not in results:
             continue
-        for n in (a, b):
-            if n not in cache:
-                cache[n] = _per_instance(results[n])
-        (ka, ea, da), (kb, eb, _) = cache[a], cache[b]
+        (ka, ea, da), (kb, eb, _) = _per_instance(results[a]), _per_instance(results[b])
         if ka != kb:
             raise DatagenError(f"{a} and {b} were tested on different instances; rerun the study")
         row = {"a": a, "relation": rel, "b": b, "what": what, "instances": len(ka), "seeds": [len(ea), len(eb)]}
@@ -231,6 +234,14 @@ def _cell(rows, key, nd=1):
     return f"{m:.{nd}f}" + (f" ± {s:.{nd}f}" if s is not None else "")
 
 
+def _finish(plt, path: Path) -> None:
+    plt.legend(fontsize=8)
+    plt.grid(alpha=0.3)
+    plt.tight_layout()
+    plt.savefig(path, dpi=120)
+    plt.close()
+
+
 def _plots(out: Path, summary: dict) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
@@ -250,11 +261,7 @@ def _plots(out: Path, summary: dict) -> list[str]:
             plt.axhline(ii, color="k", lw=1.2, label="II (fixed markers)")
         plt.xlabel("σt (mm)")
         plt.ylabel(label)
-        plt.legend(fontsize=8)
-        plt.grid(alpha=0.3)
-        plt.tight_layout()
-        plt.savefig(out / fig, dpi=120)
-        plt.close()
+        _finish(plt, out / fig)
         paths.append(fig)
     return paths
 
@@ -281,11 +288,7 @@ def _curves(out: Path, summary: dict) -> list[str]:
         plt.xlabel("ADD-(S) threshold (mm)")
         plt.ylabel("accuracy (%)")
         plt.title(f"Trained on each variant, {title}", fontsize=9)
-        plt.legend(fontsize=8)
-        plt.grid(alpha=0.3)
-        plt.tight_layout()
-        plt.savefig(out / fig, dpi=120)
-        plt.close()
+        _finish(plt, out / fig)
         paths.append(fig)
     return paths
 

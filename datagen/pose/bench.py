@@ -17,7 +17,7 @@ import numpy as np
 from ..fileio import write_bytes_atomic, write_json_atomic
 from ..guard import check_out
 from .evaluate import GroundTruth, evaluate, read_results_csv
-from .metrics import add_or_adds
+from .metrics import add_or_adds, rotation_error_deg, translation_error_mm
 from .train import predict, train
 
 
@@ -40,9 +40,8 @@ def breakdown(dataset: Path, split: str, csv: Path) -> dict:
         dt = e["t"] - tg
         lat.append(float(np.linalg.norm(dt[:2])))
         dep.append(float(abs(dt[2])))
-        cos = (np.trace(e["R"].T @ Rg) - 1) / 2
-        rot.append(float(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
-        tra.append(float(np.linalg.norm(dt)))
+        rot.append(rotation_error_deg(e["R"], Rg))
+        tra.append(translation_error_mm(e["t"], tg))
     med = (lambda v: float(np.median(v)) if v else None)
     return {"instances": res["instances"], "add_s": res["add_s"], "auc_add_s": res["auc_add_s"],
             "auc_adds": res["auc_adds"], "median_rot_deg": med(rot), "median_trans_mm": med(tra),

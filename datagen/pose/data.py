@@ -138,12 +138,16 @@ def make_sample(item: Item, cache: ImageCache, size: int, diameter: float, rng: 
     if rng is not None:  # photometric jitter only: geometry must stay true to the labels
         x = np.clip(x * rng.uniform(0.8, 1.2) + rng.uniform(-0.08, 0.08) + rng.normal(0, 0.01, x.shape), 0, 1)
     x = (x - 0.5).transpose(2, 0, 1).astype(np.float32)
-    target = None
-    if item.R is not None:
-        R_allo, off, zn = encode(item.K, item.R, item.t, c, s, diameter)
-        if theta:
-            Rz = np.eye(3)
-            Rz[:2, :2] = rot2(theta)
-            R_allo, off = Rz @ R_allo, rot2(theta) @ off
-        target = np.concatenate([matrix_to_rot6d(R_allo), off, [zn]]).astype(np.float32)
+    target = pose_target(item, c, s, diameter, theta) if item.R is not None else None
     return x, target, c, s
+
+
+def pose_target(item: Item, c: np.ndarray, s: float, diameter: float, theta: float = 0.0) -> np.ndarray:
+    """(9,) regression target of a crop: 6D allocentric rotation, centre offset, relative depth; a crop
+    turned by theta turns the allocentric pose about the viewing ray by the same angle."""
+    R_allo, off, zn = encode(item.K, item.R, item.t, c, s, diameter)
+    if theta:
+        Rz = np.eye(3)
+        Rz[:2, :2] = rot2(theta)
+        R_allo, off = Rz @ R_allo, rot2(theta) @ off
+    return np.concatenate([matrix_to_rot6d(R_allo), off, [zn]]).astype(np.float32)

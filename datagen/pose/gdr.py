@@ -19,8 +19,8 @@ from torch import nn
 
 from .augment import augment
 from .coords import CoordCache, ObjectModel, region_labels, warp_targets
-from .data import ImageCache, Item, crop_affine, crop_box, rot2
-from .geometry import decode, encode, matrix_to_rot6d
+from .data import ImageCache, Item, crop_affine, crop_box, pose_target
+from .geometry import decode
 
 CROP, MAP = 64, 32
 REGIONS = 64  # GDR-Net's surface regions (a classification target beside the coordinates)
@@ -107,12 +107,7 @@ def gdr_sample(item: Item, images: ImageCache, coords: CoordCache | None, model:
     xyz, full = warp_targets(tg, Am, MAP)
     visib = images.mask(item)
     vis = cv2.warpAffine(visib, Am, (MAP, MAP), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) * full
-    R_allo, off, zn = encode(item.K, item.R, item.t, c, s, diameter)
-    if theta:
-        Rz = np.eye(3)
-        Rz[:2, :2] = rot2(theta)
-        R_allo, off = Rz @ R_allo, rot2(theta) @ off
-    pose = np.concatenate([matrix_to_rot6d(R_allo), off, [zn]]).astype(np.float32)
+    pose = pose_target(item, c, s, diameter, theta)
     region = region_labels(xyz, vis, model.regions(REGIONS))
     return x, (xyz, vis.astype(np.float32), pose, region), c, s, theta
 
