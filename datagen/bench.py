@@ -68,40 +68,156 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
             "resolution": list(img.shape[1::-1]) if n else None}
 
 
-def bench_twins(recipe: Path, out: Path, margin: int = 32, scenes: int = 1, views: int = 3) -> dict:
-    """Cheaper twins against full twin renders of the same views: error outside and inside the
-    composited region, and the time saved."""
-    from .render.runner import render_dataset, twin_region
-    full, cheap = out / "twins_full", out / f"twins_margin{margin}"
-    kw = dict(scenes=scenes, views=views, progress=False, sheet=False)
-    render_dataset(recipe, full, **kw)
-    render_dataset(recipe, cheap, overrides={"render.twin_margin_px": margin}, **kw)
-    outside, inside, worst_out = [], [], 0.0
-    for sd in list_scenes(full / "train_pbr"):
-        sc = cheap / "train_pbr" / sd.name
-        for im_key in sorted(read_json(sd / "scene_gt.json"), key=int):
-            im = int(im_key)
-            for v in ("marker", "markeraug"):
-                a = read_image(find_image(sd, f"rgb_{v}", im)).astype(float)
-                b = read_image(find_image(sc, f"rgb_{v}", im)).astype(float)
-                mk = read_image(sd / f"mask_{v}" / f"{im:06d}.png", unchanged=True) > 0
-                reg = np.zeros(mk.shape, bool)
-                box = twin_region(mk, margin)
-                if box:
-                    reg[box[1]:box[3], box[0]:box[2]] = True
+def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
+    """The influence twins against full twins of the same seed: outside the rendered borders the mean
+    and 99.99th percentile of |diff| (of 255) and the largest connected blob above 8/255 (a cut-off
+    shadow would be one); inside, the largest difference (0: identical)."""
+    import cv2
+
+    from .markers.influence import boxes_mask
+    out_d, worst_in, blob, n = [], 0, 0, 0
+    for sd in list_scenes(influence / split):
+        twins = read_json(sd / "scene_twins.json")["boxes"]
+        for im_key, per_variant in twins.items():
+            for v, boxes in per_variant.items():
+                im = int(im_key)
+                a = read_image(find_image(sd, f"rgb_{v}", im)).astype(np.int16)
+                b = read_image(find_image(full / split / sd.name, f"rgb_{v}", im)).astype(np.int16)
                 d = np.abs(a - b).max(-1)
-                if (~reg).any():
-                    outside.append(float(d[~reg].mean()))
-                    worst_out = max(worst_out, float(d[~reg].max()))
-                if reg.any():
-                    inside.append(float(d[reg].mean()))
-    tf, tc = bench_render(full), bench_render(cheap)
-    return {"margin_px": margin, "views": tf["views"],
-            "mean_abs_diff_outside": float(np.mean(outside)) if outside else 0.0, "max_abs_diff_outside": worst_out,
-            "mean_abs_diff_inside": float(np.mean(inside)) if inside else 0.0,
-            "twin_cost_ratio_full": tf["twin_cost_ratio"], "twin_cost_ratio_cheap": tc["twin_cost_ratio"],
-            "seconds_per_view_full": tf["seconds_per_view"]["total"],
-            "seconds_per_view_cheap": tc["seconds_per_view"]["total"]}
+                inside = boxes_mask(boxes, d.shape)
+                worst_in = max(worst_in, int(d[inside].max()) if inside.any() else 0)
+                out_d.append(d[~inside])
+                k, _, st, _ = cv2.connectedComponentsWithStats(((d > 8) & ~inside).astype(np.uint8), connectivity=8)
+                blob = max(blob, int(st[1:, 4].max()) if k > 1 else 0)
+                n += 1
+    o = np.concatenate(out_d) if out_d else np.zeros(0)
+    return {"twins": n, "mean_abs_diff_outside": float(o.mean()) if o.size else 0.0,
+            "p9999_abs_diff_outside": float(np.percentile(o, 99.99)) if o.size else 0.0,
+            "max_abs_diff_outside": int(o.max()) if o.size else 0, "largest_blob_above_8": blob,
+            "pixels_above_8_outside": int((o > 8).sum()), "max_abs_diff_inside": worst_in,
+            "meets_bound": bool(o.size == 0 or (o.mean() <= 0.1 and np.percentile(o, 99.99) <= 4 and blob <= 4))
+            and worst_in == 0}
+
+
+def bench_twins(recipe: Path, out: Path, scenes: int = 1, views: int = 3) -> dict:
+    """`render.twins: full` and `influence` on the same views: seconds per view, twin cost ratio
+    (three twins / one render, Cycles time), and the influence twins' bound against the full ones."""
+    from .render.runner import render_dataset
+    kw = dict(scenes=scenes, views=views, progress=False, sheet=False)
+    res = {}
+    for mode in ("full", "influence"):
+        render_dataset(recipe, out / f"twins_{mode}", twins=mode, **kw)
+        r = bench_render(out / f"twins_{mode}")
+        res[mode] = {"twin_cost_ratio": r["twin_cost_ratio"], "seconds_per_view": r["seconds_per_view"]["total"],
+                     "stages": r["seconds_per_view"]}
+    res["views"] = scenes * views
+    res["bound"] = twin_bound(out / "twins_influence", out / "twins_full")
+    return res
+
+
+def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 32), reference: int = 1024) -> dict:
+    """Image noise: PSNR of one view (markerless and fixed-marker twin) against a `reference`-sample
+    render of the same view, with and without the denoiser, and the beauty seconds; then the
+    influence twins of a denoised render against denoised full twins."""
+    from skimage.metrics import peak_signal_noise_ratio as psnr
+
+    from .render.runner import render_dataset
+    kw = dict(scenes=1, views=1, progress=False, sheet=False, resolution=tuple(resolution))
+
+    def render(name, spp, den, twins="influence"):
+        d = out / name
+        render_dataset(recipe, d, samples=spp, overrides={"render.denoiser": den}, twins=twins, **kw)
+        sd = list_scenes(d / "train_pbr")[0]
+        return sd, read_json(sd / "scene_timings.json")
+
+    ref_sd, ref_t = render(f"denoise_ref{reference}", reference, "none")
+    rows = []
+    for spp in samples:
+        for den in ("none", "oidn"):
+            sd, t = render(f"denoise_{spp}_{den}", spp, den)
+            row = {"samples": spp, "denoiser": den, "seconds_render_rgb": t["render_rgb"]}
+            for folder in ("rgb", "rgb_marker"):
+                a = read_image(find_image(ref_sd, folder, 0))
+                b = read_image(find_image(sd, folder, 0))
+                row[f"psnr_{folder}"] = float(psnr(a, b, data_range=255))
+            rows.append(row)
+    spp = samples[0]
+    render(f"denoise_{spp}_oidn_full", spp, "oidn", twins="full")
+    return {"resolution": list(resolution), "reference_samples": reference,
+            "reference_seconds": ref_t["render_rgb"], "rows": rows,
+            "twins_denoised": twin_bound(out / f"denoise_{spp}_oidn", out / f"denoise_{spp}_oidn_full")}
+
+
+def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int = 6) -> dict:
+    """The labels by casting pixel-centre rays at the scene's meshes (Embree through trimesh) against
+    the dataset's Cycles label renders: pixels that differ in mask, mask_visib, marker masks and depth,
+    and the seconds per view of both (the cast does what the renders do for an accepted view: the
+    markerless labels, each target alone, the two twins' labels)."""
+    import trimesh
+
+    from .objects import ObjectLibrary
+    from .procedural import primitive_mesh
+    from .raycast import cast_scene
+    from .recipe import load_recipe
+    from .scene import scene_lights
+    recipe = load_recipe(dataset / ("recipe.yaml" if split == "train_pbr" else f"recipe_{split}.yaml"))
+    library = ObjectLibrary(recipe.objects.models_dir)
+    diff = {"mask": 0, "mask_visib": 0, "mask_marker": 0, "depth": 0}
+    pixels = views = 0
+    t_cast, t_render = 0.0, []
+    for sd in list_scenes(dataset / split):
+        world, cams = read_json(sd / "scene_world.json"), read_json(sd / "scene_camera.json")
+        marks, timing = read_json(sd / "scene_markers.json"), read_json(sd / "scene_timings.json")
+        sx, sy, sz = world["room_size"]
+        room = trimesh.creation.box(extents=(sx, sy, sz))  # the inside faces are the room's floor, walls, ceiling
+        room.apply_translation((0, 0, sz / 2))
+        panel = scene_lights(world["room_size"], world["point_location"], world["point_radius"])[0]
+        lamp = trimesh.creation.box(extents=(2 * panel["half_size"][0], 2 * panel["half_size"][1], 1e-3))
+        lamp.apply_translation(panel["center"])  # the emitting ceiling panel, seen by camera rays
+        objs = [o for o in world["objects"] if o["in_room"]]
+        meshes = []
+        for o in objs:
+            md = library.get(o["obj_id"]).mesh if o["obj_id"] is not None else \
+                primitive_mesh(o["primitive"]["kind"], o["primitive"]["dims"])
+            m = md.trimesh()
+            m.apply_transform(np.asarray(o["pose"], float))
+            meshes.append(m)
+        targets = [k for k, o in enumerate(objs) if o["role"] == "target"]
+        for im_key in sorted(cams, key=int):
+            if views >= max_views:
+                break
+            im = int(im_key)
+            K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
+            T = np.eye(4)
+            T[:3, :3] = np.reshape(cams[im_key]["cam_R_w2c"], (3, 3))
+            T[:3, 3] = cams[im_key]["cam_t_w2c"]
+            depth_png = read_depth_mm(find_image(sd, "depth", im), ds)
+            shape = depth_png.shape
+            t0 = time.perf_counter()
+            parts = [m.copy().apply_transform(T) for m in meshes] + [room.copy().apply_transform(T),
+                                                                      lamp.copy().apply_transform(T)]
+            depth, index = cast_scene(parts, K, shape)
+            full = {k: cast_scene([parts[k]], K, shape)[1] == 0 for k in targets}
+            twins = {}
+            for v in ("marker", "markeraug"):
+                spheres = [trimesh.creation.icosphere(subdivisions=4, radius=m["radius"]).apply_translation(m["center_cam"])
+                           for m in marks[im_key][v]]
+                twins[v] = cast_scene(parts + spheres, K, shape)[1] >= len(parts)
+            t_cast += time.perf_counter() - t0
+            for gt_id, k in enumerate(targets):
+                diff["mask_visib"] += int(((index == k) != (read_image(sd / "mask_visib" / f"{im:06d}_{gt_id:06d}.png",
+                                                                        unchanged=True) > 0)).sum())
+                diff["mask"] += int((full[k] != (read_image(sd / "mask" / f"{im:06d}_{gt_id:06d}.png",
+                                                            unchanged=True) > 0)).sum())
+            for v, m in twins.items():
+                diff["mask_marker"] += int((m != (read_image(sd / f"mask_{v}" / f"{im:06d}.png", unchanged=True) > 0)).sum())
+            diff["depth"] += int((np.abs(np.round(depth / ds) * ds - depth_png) > ds + 1e-9).sum())
+            pixels += shape[0] * shape[1]
+            views += 1
+            t_render.append(timing["labels"] / timing["views"])
+    return {"views": views, "pixels": pixels, "pixels_differing": diff,
+            "seconds_per_view_cast": t_cast / max(views, 1),
+            "seconds_per_view_cycles_labels": float(np.mean(t_render)) if t_render else None}
 
 
 def bench_persistent(recipe: Path, out: Path, scenes: int = 1, views: int = 4) -> dict:
@@ -167,9 +283,11 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
     root = Path(__file__).resolve().parent.parent / "blender_scenes"
     recipe = recipe or root / "default.yaml"
     tiny = tiny or root / "tiny.yaml"
-    res = {"dataset": str(dataset), "render": bench_render(dataset), "masks_inpaint": bench_masks_inpaint(dataset)}
+    res = {"dataset": str(dataset), "render": bench_render(dataset), "masks_inpaint": bench_masks_inpaint(dataset),
+           "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
         res["twins"] = bench_twins(recipe, out)
+        res["denoise"] = bench_denoise(recipe, out)
         res["persistent_data"] = bench_persistent(recipe, out)
         res["memory"] = bench_memory(tiny, out)
         res["scaling"] = bench_scaling(tiny, out)
@@ -191,13 +309,39 @@ def markdown(res: dict) -> str:
               f"masks + double-pass {m['backend']} at {m['resolution']}, {m['markers_per_image']:.1f} markers/image: "
               f"{m['masks_ms_per_image']:.1f} ms masks + {m['inpaint_ms_per_image']:.1f} ms inpaint = "
               f"{m['images_per_second']:.1f} images/s"]
+    if "raycast_labels" in res:
+        rl = res["raycast_labels"]
+        d = rl["pixels_differing"]
+        lines += ["", f"labels by ray casting (Embree) against the Cycles label renders, {rl['views']} views: pixels differing "
+                      f"mask {d['mask']}, mask_visib {d['mask_visib']}, marker masks {d['mask_marker']}, depth beyond "
+                      f"depth_scale {d['depth']} of {rl['pixels']}; seconds per view {rl['seconds_per_view_cast']:.2f} "
+                      f"cast vs {rl['seconds_per_view_cycles_labels']:.2f} Cycles (which includes rejected camera tries)"]
     if "twins" in res:
-        t = res["twins"]
-        lines += ["", f"cheaper twins (margin {t['margin_px']} px, {t['views']} views): twin cost ratio "
-                      f"{t['twin_cost_ratio_full']:.2f} -> {t['twin_cost_ratio_cheap']:.2f}, seconds per view "
-                      f"{t['seconds_per_view_full']:.2f} -> {t['seconds_per_view_cheap']:.2f}; difference from the "
-                      f"full twin outside the region: mean {t['mean_abs_diff_outside']:.3f}, max "
-                      f"{t['max_abs_diff_outside']:.0f} (of 255); inside: mean {t['mean_abs_diff_inside']:.3f}"]
+        t, bd = res["twins"], res["twins"]["bound"]
+        lines += ["", f"marker twins ({t['views']} views of `default.yaml`): full vs influence", "",
+                  "| twins | twin cost ratio | seconds per view | labels | twin regions |", "|---|---|---|---|---|"]
+        for mode in ("full", "influence"):
+            m = t[mode]
+            lines.append(f"| {mode} | {m['twin_cost_ratio']:.2f} | {m['seconds_per_view']:.2f} | "
+                         f"{m['stages']['labels']:.2f} | {m['stages'].get('twin_regions', 0.0):.2f} |")
+        lines += ["", f"influence against full (same seed), {bd['twins']} twins: outside the rendered borders mean "
+                      f"|diff| {bd['mean_abs_diff_outside']:.3f}/255 (bound 0.1), 99.99th percentile "
+                      f"{bd['p9999_abs_diff_outside']:.1f} (bound 4), largest blob above 8/255 "
+                      f"{bd['largest_blob_above_8']} px (bound 4), {bd['pixels_above_8_outside']} pixels above 8; "
+                      f"inside max {bd['max_abs_diff_inside']} (bound 0); meets the bound: {bd['meets_bound']}"]
+    if "denoise" in res:
+        dn = res["denoise"]
+        lines += ["", f"image noise, one view of `default.yaml` at {dn['resolution'][0]}x{dn['resolution'][1]}, against "
+                      f"{dn['reference_samples']} samples ({dn['reference_seconds']:.0f} s):", "",
+                  "| samples | denoiser | beauty seconds | PSNR markerless (dB) | PSNR fixed-marker twin (dB) |",
+                  "|---|---|---|---|---|"]
+        for r in dn["rows"]:
+            lines.append(f"| {r['samples']} | {r['denoiser']} | {r['seconds_render_rgb']:.2f} | {r['psnr_rgb']:.2f} | "
+                         f"{r['psnr_rgb_marker']:.2f} |")
+        bd = dn["twins_denoised"]
+        lines += ["", f"denoised influence twins against denoised full twins: outside mean {bd['mean_abs_diff_outside']:.3f}, "
+                      f"99.99th percentile {bd['p9999_abs_diff_outside']:.1f}; inside max {bd['max_abs_diff_inside']} "
+                      f"(the denoiser sees the border, not the frame); meets the bound: {bd['meets_bound']}"]
     if "persistent_data" in res:
         p = res["persistent_data"]
         lines += ["", f"Cycles persistent data ({p['views']} views of one scene): {p['seconds_per_view_off']:.2f} -> "

@@ -31,7 +31,7 @@ def cmd_render(a) -> int:
                              resolution=a.resolution, samples=a.samples, threads=a.threads,
                              progress=not a.no_progress, workers=a.workers,
                              max_scenes_per_worker=a.max_scenes_per_worker, executor=a.executor,
-                             address=a.address, shard=a.shard, device=a.device, gpus=a.gpus)
+                             address=a.address, shard=a.shard, device=a.device, gpus=a.gpus, twins=a.twins)
     d = summary["device"]
     print(f"device: {d['type']} ({', '.join(d['names']) or 'CPU'})")
     spv = summary.get("seconds_per_view")
@@ -208,7 +208,7 @@ def cmd_study(a) -> int:
             raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
         external.append((label, variant, csv))
     run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
-              estimator=a.estimator, prepare_only=a.prepare_only)
+              estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins)
     print((Path(a.out) / "report.md").read_text())
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
@@ -262,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "optix, hip, oneapi, metal (default: render.device, auto)")
     r.add_argument("--gpus", type=_int_list, help="GPUs of that type to use, e.g. 0,1 (default: all; with "
                    "--workers, one per worker)")
+    r.add_argument("--twins", choices=["influence", "full"], help="marker twins rendered only where their markers "
+                   "can change the image, or in full (default: render.twins, influence)")
     _progress(r)
 
     m = _command(sub, "masks", "marker masks M0/M4/M8 from known 3D marker positions and depth",
@@ -410,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="render, build the variants and the noise grid, then stop (no training)")
     st.add_argument("--device", default="auto", help="auto, cpu, cuda (rendering and training), or a Cycles GPU "
                     "type (optix, hip, oneapi, metal) for rendering with training on auto")
+    st.add_argument("--twins", choices=["influence", "full"], help="marker twins rendered only where their markers "
+                   "can change the image, or in full (default: render.twins, influence)")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)

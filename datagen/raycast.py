@@ -68,3 +68,20 @@ def cast_object(tm: trimesh.Trimesh, K: np.ndarray, R: np.ndarray, t: np.ndarray
     order = np.argsort(ray_idx)
     ray_idx, loc = ray_idx[order], loc[order]
     return Hits(ys[ray_idx], xs[ray_idx], np.asarray(loc, float))
+
+
+def cast_scene(parts: list[trimesh.Trimesh], K: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Z-depth (mm, 0 = nothing) and part index (-1 = nothing) of every pixel-centre ray against
+    meshes already in the camera frame: the labels a one-sample label render gives, by Embree."""
+    H, W = shape
+    sizes = [len(p.faces) for p in parts]
+    scene = trimesh.util.concatenate(parts)
+    owner = np.repeat(np.arange(len(parts)), sizes)
+    xs, ys = np.meshgrid(np.arange(W), np.arange(H))
+    dirs = np.stack([xs.ravel(), ys.ravel(), np.ones(H * W)], 1) @ np.linalg.inv(np.asarray(K, float)).T
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    tri, ray, loc = scene.ray.intersects_id(np.zeros_like(dirs), dirs, multiple_hits=False, return_locations=True)
+    depth, index = np.zeros(H * W), np.full(H * W, -1)
+    depth[ray] = loc[:, 2]
+    index[ray] = owner[tri]
+    return depth.reshape(H, W), index.reshape(H, W)

@@ -173,16 +173,19 @@ class RenderCfg(Strict):
     camera_json: Optional[Path] = Field(None, description="a BOP camera.json to take K and resolution from")
     samples: int = Field(8, ge=1)
     adaptive_threshold: float = Field(0.0, ge=0, description="Cycles noise threshold; 0 disables adaptive sampling")
-    denoiser: Literal["none", "oidn"] = "none"
+    denoiser: Literal["none", "oidn", "optix"] = Field("none", description=(
+        "Cycles denoiser with albedo and normal guides, the same for the three twins: oidn "
+        "(OpenImageDenoise, CPU, or the GPU when rendering on one that supports it) or optix (--device optix)"))
     max_bounces: int = Field(2, ge=0)
     light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
     threads: int = Field(0, ge=0, description="0: all cores")
     persistent_data: bool = Field(True, description=(
         "Cycles persistent data: keep the scene's BVH and images between the renders of a scene (see "
         "`make bench`: 5 % faster, identical output; off re-syncs the scene for every render)"))
-    twin_margin_px: Optional[int] = Field(None, ge=0, description=(
-        "cheaper twins: render a marker twin only inside its markers' box grown by this margin and "
-        "composite it into the markerless render; unset renders every twin in full (see README)"))
+    twins: Literal["influence", "full"] = Field("influence", description=(
+        "influence: render each marker twin only inside the pixels its markers can change (silhouette, "
+        "shadows from every light, a neighbourhood of a few radii) and composite it onto the markerless "
+        "render; full: render every twin in full (see README, `make bench`)"))
     seed: int = Field(0, ge=0)
     device: Literal["auto", "cpu", "cuda", "optix", "hip", "oneapi", "metal"] = Field("auto", description=(
         "Cycles device: auto takes OptiX, then CUDA, HIP, oneAPI, Metal, then the CPU; a run option, "
@@ -209,6 +212,10 @@ class MarkersCfg(Strict):
     min_gap_mm: float = Field(2.0, ge=0, description="clearance between random markers and anything else")
     max_tries: int = Field(200, ge=1)
     material: MarkerMaterialCfg = MarkerMaterialCfg()
+    indirect: bool = Field(False, description=(
+        "markers seen by diffuse and glossy rays too (their reflections, bounced light and indirect "
+        "occlusion, ~1/255 near a 6 mm marker); off, a marker changes only its silhouette and its shadows "
+        "and neighbourhood, so influence twins equal full twins (see README)"))
 
     @field_validator("radius_mm")
     @classmethod

@@ -67,6 +67,10 @@ class ObjectInstance:
         return primitive_mesh(self.primitive["kind"], self.primitive["dims"])
 
 
+CEILING_LIGHT_FRACTION = 0.25  # half-size of the ceiling panel as a fraction of the room's width and depth
+CEILING_LIGHT_DROP_MM = 10.0  # the panel hangs this far below the ceiling
+
+
 @dataclass
 class SceneDesc:
     scene_id: int
@@ -89,6 +93,18 @@ class SceneDesc:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    def lights(self) -> list[dict]:
+        return scene_lights(self.room_size, self.point_location, self.point_radius)
+
+
+def scene_lights(room_size, point_location, point_radius) -> list[dict]:
+    """The emitters' geometry (world, mm): what the renderer builds and the twins' influence region
+    casts shadows from. The ceiling panel faces down, into the room; the point light is a sphere."""
+    sx, sy, sz = room_size
+    return [{"kind": "rect", "center": (0.0, 0.0, sz - CEILING_LIGHT_DROP_MM),
+             "half_size": (CEILING_LIGHT_FRACTION * sx, CEILING_LIGHT_FRACTION * sy), "normal": (0.0, 0.0, -1.0)},
+            {"kind": "sphere", "center": tuple(point_location), "radius": float(point_radius)}]
 
 
 def _surface_material(rng, cfg) -> Material:

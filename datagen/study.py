@@ -64,7 +64,7 @@ class _Steps:
 
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
               progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
-              estimator: str = "gdr", prepare_only: bool = False) -> dict:
+              estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None) -> dict:
     """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
     trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
     test split; its numbers go in the report beside the built-in estimator's."""
@@ -78,7 +78,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     steps = _Steps()
     render_dir = out / "render"
     common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False,
-                  device=device)
+                  device=device, twins=twins)
     device = device if device in ("auto", "cpu", "cuda") else "auto"  # torch's device for training
     with steps("render train"):
         render_dataset(recipe, render_dir, scenes=sc["scenes"], views=sc["views"], **common)
@@ -115,25 +115,27 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     cdir.mkdir(parents=True, exist_ok=True)
     cache = out / "cache" / "coords"  # the ray-cast targets: I-V and the noise grid share most labels
     train_s: dict[str, list[float]] = {}
-    for name, ds in datasets.items():
-        for s in range(n_seeds[name]):
-            run = rdir / name / f"seed{s}"
-            with steps("train"):
-                rec = train(ds, run, epochs=sc["epochs"], seed=s, device=device, progress=progress,
-                            estimator=estimator, coords_cache=cache)
-            train_s.setdefault(name, []).append(rec.get("seconds", 0.0))
-            evals = [("test", name)]
-            if name in ("I", "II"):
-                evals.append(("test_marker", {"I": "VI", "II": "VII"}[name]))
-            for split, label in evals:
-                csv = cdir / _csv_name(name, s, split)
-                with steps("predict"):
-                    if not csv.is_file() or csv.stat().st_mtime < (run / "model.pt").stat().st_mtime:
-                        predict(run, ds, csv, split=split, device=device)
-                with steps("evaluate"):
-                    res = evaluate_files(ds, split, csv)
-                results.setdefault(label, []).append({k: res["overall"][k] for k in KEYS} |
-                                                     {"csv": str(csv), "dataset": str(ds), "split": split, "seed": s})
+    # seed-major: every dataset's first model before any second seed, so an interrupted study
+    # (it resumes) already holds one complete comparison
+    for s, name in [(s, n) for s in range(max(n_seeds.values())) for n in datasets if s < n_seeds[n]]:
+        ds = datasets[name]
+        run = rdir / name / f"seed{s}"
+        with steps("train"):
+            rec = train(ds, run, epochs=sc["epochs"], seed=s, device=device, progress=progress,
+                        estimator=estimator, coords_cache=cache)
+        train_s.setdefault(name, []).append(rec.get("seconds", 0.0))
+        evals = [("test", name)]
+        if name in ("I", "II"):
+            evals.append(("test_marker", {"I": "VI", "II": "VII"}[name]))
+        for split, label in evals:
+            csv = cdir / _csv_name(name, s, split)
+            with steps("predict"):
+                if not csv.is_file() or csv.stat().st_mtime < (run / "model.pt").stat().st_mtime:
+                    predict(run, ds, csv, split=split, device=device)
+            with steps("evaluate"):
+                res = evaluate_files(ds, split, csv)
+            results.setdefault(label, []).append({k: res["overall"][k] for k in KEYS} |
+                                                 {"csv": str(csv), "dataset": str(ds), "split": split, "seed": s})
     # the floor: the training set's mean pose, from variant I's first run
     csv = cdir / _csv_name("meanpose", 0, "test")
     if not csv.is_file() or csv.stat().st_mtime < (rdir / "I" / "seed0" / "model.pt").stat().st_mtime:

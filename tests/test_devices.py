@@ -66,3 +66,22 @@ def test_gpu_labels_equal_cpu_labels(tiny_dataset, tmp_path):
             da = cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(int)
             db = cv2.imread(str(b / "depth" / f.name), cv2.IMREAD_UNCHANGED).astype(int)
             assert np.abs(da - db).max() <= 1, f  # one depth_scale step
+
+
+def test_optix_denoiser_without_an_optix_device_is_refused(tmp_path):
+    if found().get("OPTIX"):
+        pytest.skip("this machine has OptiX")
+    r = tmp_path / "recipe.yaml"
+    import yaml
+    body = yaml.safe_load(TINY.read_text())
+    body["render"]["denoiser"] = "optix"
+    r.write_text(yaml.safe_dump(body))
+    out = tmp_path / "o"
+    p = datagen("render", r, "--out", out, *TINY_ARGS, "--device", "cpu", check=False)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert "render.denoiser: optix needs an OptiX device" in p.stderr and "oidn" in p.stderr
+    assert not out.exists(), "nothing written"
+    body["render"]["denoiser"] = "nlm"
+    r.write_text(yaml.safe_dump(body))
+    p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
+    assert p.returncode == 2 and "render.denoiser" in p.stderr and "oidn" in p.stderr, p.stderr

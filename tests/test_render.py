@@ -262,3 +262,13 @@ def test_same_seed_same_labels(tiny_dataset, tiny_dataset_again):
             for p in sorted((sd / d).iterdir()):
                 q = tiny_dataset_again / "train_pbr" / sd.name / d / p.name
                 assert p.read_bytes() == q.read_bytes(), p
+
+
+def test_labels_cast_at_the_scene_meshes_equal_the_cycles_label_renders(tiny_dataset):
+    """An independent path to the labels: pixel-centre rays cast by Embree at the world meshes of
+    scene_world.json, the room and the marker spheres give the same masks and depth as Cycles."""
+    from datagen.bench import bench_raycast_labels
+    r = bench_raycast_labels(tiny_dataset, max_views=4)
+    d = r["pixels_differing"]
+    assert r["views"] == 4
+    assert d["mask"] + d["mask_visib"] + d["mask_marker"] + d["depth"] <= 1e-3 * r["pixels"], d

@@ -115,7 +115,23 @@ def test_unwritable_output_directory(tmp_path):
 def test_rendering_into_a_folder_of_another_recipe_is_refused(tiny_dataset, tmp_path):
     r = _recipe_variant(tmp_path, lambda d: d["render"].update({"samples": 5}))
     p = datagen("render", r, "--out", tiny_dataset, *TINY_ARGS, check=False)
-    _assert_fails(p, "recipe.yaml", "different recipe", "render")
+    _assert_fails(p, "recipe.yaml", "different recipe", "render.samples")
+
+
+def test_a_render_from_before_twins_resumes_as_full_twins_only(tiny_dataset, tmp_path):
+    """A dataset whose recipe.yaml predates `render.twins` and `markers.indirect` rendered full twins of
+    markers every ray saw: resuming it with today's defaults is refused by name; with those settings
+    it is accepted."""
+    old = tmp_path / "old"
+    shutil.copytree(tiny_dataset, old)
+    body = yaml.safe_load((old / "recipe.yaml").read_text())
+    body["render"].pop("twins")
+    body["render"]["twin_margin_px"] = None
+    body["markers"].pop("indirect")
+    (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+    _assert_fails(datagen("render", TINY, "--out", old, *TINY_ARGS, check=False), "render.twins", "markers.indirect")
+    r = _recipe_variant(tmp_path, lambda d: d.setdefault("markers", {}).update({"indirect": True}))
+    datagen("render", r, "--out", old, *TINY_ARGS, "--twins", "full")
 
 
 def test_user_models_folder_and_texture_folder_render(tmp_path):
@@ -203,32 +219,6 @@ def test_ray_executor_gives_the_same_labels(tiny_dataset, tmp_path):
     datagen("render", TINY, "--out", out, *TINY_ARGS, "--executor", "ray", "--threads", "1",
             "--max-scenes-per-worker", "1")
     assert labels(out) == labels(tiny_dataset)
-
-
-def test_cheaper_twins_match_full_twins_inside_their_region(tiny_dataset, tmp_path):
-    import cv2
-    import numpy as np
-
-    from datagen.render.runner import twin_region
-    r = _recipe_variant(tmp_path, lambda d: d["render"].update({"twin_margin_px": 12}))
-    out = tmp_path / "cheap"
-    datagen("render", r, "--out", out, *TINY_ARGS, "--scenes", "1")
-    sd_full, sd = tiny_dataset / "train_pbr" / "000000", out / "train_pbr" / "000000"
-    assert labels(out)["000000/scene_gt.json"] == labels(tiny_dataset)["000000/scene_gt.json"]
-    checked = 0
-    for v in ("marker", "markeraug"):
-        for p in sorted((sd / f"rgb_{v}").iterdir()):
-            cheap, full = cv2.imread(str(p)), cv2.imread(str(sd_full / f"rgb_{v}" / p.name))
-            plain = cv2.imread(str(sd / "rgb" / p.name))
-            mk = cv2.imread(str(sd / f"mask_{v}" / p.name), cv2.IMREAD_UNCHANGED) > 0
-            box = twin_region(mk, 12)
-            inside = np.zeros(mk.shape, bool)
-            if box:
-                inside[box[1]:box[3], box[0]:box[2]] = True
-                checked += 1
-            assert np.array_equal(cheap[inside], full[inside]), "the render border reproduces the full render"
-            assert np.array_equal(cheap[~inside], plain[~inside])
-    assert checked
 
 
 def test_full_disk_gives_a_clear_error_and_keeps_completed_scenes(tmp_path):

@@ -161,13 +161,12 @@ class BlenderScene:
         self._room_colliders = (hx, hy, sz)
 
     def _build_lights(self, desc: SceneDesc) -> None:
-        sx, sy, sz = (s * MM for s in desc.room_size)
-        me = bpy.data.meshes.new("ceiling_light")
-        w = 0.25
-        me.from_pydata([(-w * sx, -w * sy, 0), (-w * sx, w * sy, 0), (w * sx, w * sy, 0), (w * sx, -w * sy, 0)],
-                       [], [(0, 1, 2, 3)])
+        panel, point = desc.lights()
+        hx, hy = (h * MM for h in panel["half_size"])
+        me = bpy.data.meshes.new("ceiling_light")  # wound to face down, into the room
+        me.from_pydata([(-hx, -hy, 0), (-hx, hy, 0), (hx, hy, 0), (hx, -hy, 0)], [], [(0, 1, 2, 3)])
         ob = bpy.data.objects.new("ceiling_light", me)
-        ob.location = (0, 0, sz - 0.01)
+        ob.location = tuple(np.asarray(panel["center"]) * MM)
         self.sc.collection.objects.link(ob)
         mat = bpy.data.materials.new("ceiling_light")
         mat.use_nodes = True
@@ -183,9 +182,9 @@ class BlenderScene:
         light = bpy.data.lights.new("point", "POINT")
         light.energy = desc.point_strength
         light.color = desc.point_color
-        light.shadow_soft_size = desc.point_radius * MM
+        light.shadow_soft_size = point["radius"] * MM
         lo = bpy.data.objects.new("point", light)
-        lo.location = tuple(np.asarray(desc.point_location) * MM)
+        lo.location = tuple(np.asarray(point["center"]) * MM)
         self.sc.collection.objects.link(lo)
 
     def _material(self, name: str, m: Material, md: MeshData | None) -> bpy.types.Material:
@@ -365,8 +364,9 @@ class BlenderScene:
 
     # ------------------------------------------------------------------ markers
 
-    def set_markers(self, variant: str, markers: list[dict], material) -> None:
-        """Create the marker spheres of a variant (hidden until shown). Each dict: host, center_model, radius."""
+    def set_markers(self, variant: str, markers: list[dict], material, indirect: bool = False) -> None:
+        """Create the marker spheres of a variant (hidden until shown). Each dict: host, center_model, radius.
+        Without `indirect` only camera and shadow rays see them (recipe markers.indirect)."""
         for ob in self.markers.pop(variant, []):
             bpy.data.objects.remove(ob, do_unlink=True)
         obs = []
@@ -379,6 +379,7 @@ class BlenderScene:
             c = np.array(host.matrix_world) @ np.append(np.asarray(m["center_model"]) * MM, 1.0)
             ob.location = tuple(c[:3])
             ob.pass_index = MARKER_BASE + i
+            ob.visible_diffuse = ob.visible_glossy = ob.visible_transmission = indirect
             ob.hide_render = True
             obs.append(ob)
         self.markers[variant] = obs
@@ -425,8 +426,8 @@ class BlenderScene:
         W, H = self.intr.width, self.intr.height
         sc.render.use_border = region is not None
         sc.render.use_crop_to_border = False
-        if region is not None:
-            x0, y0, x1, y1 = region
+        if region is not None:  # one pixel more on each side: Blender rounds the border inwards
+            x0, y0, x1, y1 = max(0, region[0] - 1), max(0, region[1] - 1), min(W, region[2] + 1), min(H, region[3] + 1)
             sc.render.border_min_x, sc.render.border_max_x = x0 / W, x1 / W
             sc.render.border_min_y, sc.render.border_max_y = 1.0 - y1 / H, 1.0 - y0 / H  # Blender: y up
         c = sc.cycles
@@ -435,8 +436,12 @@ class BlenderScene:
         if cfg.adaptive_threshold > 0:
             c.adaptive_threshold = cfg.adaptive_threshold
         c.use_denoising = cfg.denoiser != "none"
-        if c.use_denoising:
-            c.denoiser = "OPENIMAGEDENOISE"
+        if c.use_denoising:  # guided by albedo and normal, prefiltered: the settings OIDN is trained for
+            c.denoiser = "OPTIX" if cfg.denoiser == "optix" else "OPENIMAGEDENOISE"
+            c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+            c.denoising_prefilter = "ACCURATE"
+            c.denoising_quality = "HIGH"
+            c.denoising_use_gpu = self.device is not None and self.device.type != "CPU"
         c.max_bounces = cfg.max_bounces
         c.diffuse_bounces = c.glossy_bounces = min(cfg.max_bounces, 3)
         c.transmission_bounces = c.transparent_max_bounces = cfg.max_bounces

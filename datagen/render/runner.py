@@ -28,6 +28,7 @@ from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atom
 from ..geometry import Intrinsics, invert_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
+from ..markers.influence import camera_lights, influence_region, region_boxes
 from ..markers.placement import Obstacle, sample_markers_on_host
 from ..objects import ObjectLibrary
 from ..raycast import cast_object
@@ -35,6 +36,7 @@ from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
 
 log = logging.getLogger("datagen.render")
+DENOISE_CONTEXT_PX = 32  # rendered around each twin's border when denoising, then cut off
 VARIANTS = ("marker", "markeraug")
 
 
@@ -52,16 +54,6 @@ def quiet_stdout():
         os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
-
-
-def twin_region(marker_px: np.ndarray, margin: int) -> tuple:
-    """Box (x0, y0, x1, y1) around every marker pixel grown by `margin`; () when no marker shows."""
-    ys, xs = np.nonzero(marker_px)
-    if len(xs) == 0:
-        return ()
-    H, W = marker_px.shape
-    return (max(0, int(xs.min()) - margin), max(0, int(ys.min()) - margin),
-            min(W, int(xs.max()) + 1 + margin), min(H, int(ys.max()) + 1 + margin))
 
 
 def resolve_intrinsics(recipe: Recipe, resolution: tuple[int, int] | None = None) -> Intrinsics:
@@ -114,6 +106,7 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     any_done = split_done or any(scene_complete(sd) for sd in out.glob("*/*"))
     if rfile.is_file() and split_done:
         old = yaml.safe_load(rfile.read_text()) or {}
+        old = _migrate(old)
         try:  # fields added to the recipe since that render read as their defaults
             old = type(recipe).model_validate(old).model_dump(mode="json")
         except Exception:
@@ -121,8 +114,8 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
         old.pop("scenes", None)
         old.get("render", {}).pop("device", None)
         if old != body_cmp:
-            diff = sorted(k for k in set(old) | set(body_cmp) if old.get(k) != body_cmp.get(k))
-            raise DatagenError(f"{rfile}: {out} was rendered from a different recipe (sections differing: "
+            diff = _differing(old, body_cmp)
+            raise DatagenError(f"{rfile}: {out} was rendered from a different recipe (fields differing: "
                                f"{', '.join(diff)}); use a new --out, or the same recipe and options to resume")
     cam = camera_json(intr, recipe.output.depth_scale)
     cfile = out / "camera.json"
@@ -131,6 +124,35 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     write_bytes_atomic(rfile, yaml.safe_dump(body, sort_keys=False).encode())
     write_json_atomic(cfile, cam)
     write_models(library, target_ids, out / "models")
+
+
+def _differing(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted names of the fields that differ between two recipe bodies."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += _differing(x, y, f"{prefix}{k}.")
+        elif x != y:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def _migrate(old: dict) -> dict:
+    """A recipe written by an older version, as this version reads it: renders from before
+    `render.twins` rendered every twin in full (or in a box, `twin_margin_px`, which stays a difference),
+    and before `markers.indirect` every ray saw the markers."""
+    m = old.get("markers")
+    if isinstance(m, dict) and "indirect" not in m:  # markers were seen by every ray
+        old = {**old, "markers": {**m, "indirect": True}}
+    r = old.get("render")
+    if isinstance(r, dict) and "twins" not in r:
+        r = dict(r)
+        if r.get("twin_margin_px") is None:
+            r.pop("twin_margin_px", None)
+            r["twins"] = "full"
+        old = {**old, "render": r}
+    return old
 
 
 def json_roundtrip(obj):
@@ -149,7 +171,8 @@ class SceneRenderer:
         from .blender import MARKER_BASE
         R = self.recipe
         t = {"build": 0.0, "physics": 0.0, "camera_sampling": 0.0, "labels": 0.0, "markers": 0.0,
-             "render_rgb": 0.0, "render_rgb_marker": 0.0, "render_rgb_markeraug": 0.0, "write": 0.0}
+             "render_rgb": 0.0, "render_rgb_marker": 0.0, "render_rgb_markeraug": 0.0, "twin_regions": 0.0,
+             "write": 0.0}
         t0 = time.perf_counter()
         desc = sample_scene(R, self.library, scene_id, split, seed)
         rngs = scene_rngs(seed, split, scene_id)
@@ -189,13 +212,13 @@ class SceneRenderer:
                 m = models[o.name]
                 fixed += [{"host": o.name, "center_model": c.tolist(), "radius": m.marker_radius}
                           for c in m.marker_centers]
-        self.bs.set_markers("marker", fixed, marker_materials(len(fixed)))
+        self.bs.set_markers("marker", fixed, marker_materials(len(fixed)), Mcfg.indirect)
 
         dirs = ["rgb", "rgb_marker", "rgb_markeraug", "depth", "depth_marker", "depth_markeraug", "mask",
                 "mask_visib", "mask_marker", "mask_markeraug", "mask_marker_id", "mask_markeraug_id"]
         for d in dirs:
             (folder / d).mkdir(parents=True, exist_ok=True)
-        scene_gt, scene_camera, scene_info, scene_markers, cams = {}, {}, {}, {}, []
+        scene_gt, scene_camera, scene_info, scene_markers, cams, twin_boxes = {}, {}, {}, {}, [], {}
         ext = R.output.rgb_format
         C = R.cameras
         for im_id in range(C.views_per_scene):
@@ -260,7 +283,7 @@ class SceneRenderer:
                     log.warning("scene %d view %d: placed %d of %d random markers on %s (markers.max_tries=%d)",
                                 scene_id, im_id, len(cs), want, o.name, Mcfg.max_tries)
                 aug += [{"host": o.name, "center_model": c.tolist(), "radius": Mcfg.radius_mm} for c in cs]
-            self.bs.set_markers("markeraug", aug, marker_materials(len(aug)))
+            self.bs.set_markers("markeraug", aug, marker_materials(len(aug)), Mcfg.indirect)
             t["markers"] += time.perf_counter() - t0
 
             # ---- the three twins: same scene, camera, lights and Cycles seed
@@ -272,24 +295,34 @@ class SceneRenderer:
             t["render_rgb"] += dt
             write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
             variant_passes = {}
+            lights = camera_lights(desc.lights(), Tcw) if rc.twins == "influence" else []
             for variant, spec in (("marker", fixed), ("markeraug", aug)):
                 self.bs.show_markers(variant)
                 with quiet_stdout():
                     d_v, i_v, dt = self.bs.render_labels(view_seed)
                 t["labels"] += dt
-                region = twin_region(i_v >= MARKER_BASE, rc.twin_margin_px) if rc.twin_margin_px is not None else None
-                if region == ():  # cheaper twins and no marker in view: the twin is the markerless render
-                    img, dt = plain, 0.0
+                if rc.twins == "influence":  # only where these markers can change the image
+                    t0 = time.perf_counter()
+                    centers = [poses_c[m["host"]][:3, :3] @ np.asarray(m["center_model"], float) +
+                               poses_c[m["host"]][:3, 3] for m in spec]
+                    region = influence_region(depth, K, np.reshape(centers, (-1, 3)), [m["radius"] for m in spec],
+                                              lights, i_v >= MARKER_BASE)
+                    borders = region_boxes(region)
+                    t["twin_regions"] += time.perf_counter() - t0
                 else:
+                    borders = [(0, 0, W, H)]
+                img, dt = plain.copy(), 0.0
+                ctx = DENOISE_CONTEXT_PX if rc.denoiser != "none" else 0  # the denoiser sees around the box
+                for box in borders:
+                    x0, y0, x1, y1 = box
+                    wide = (max(0, x0 - ctx), max(0, y0 - ctx), min(W, x1 + ctx), min(H, y1 + ctx))
                     with quiet_stdout():
-                        img, dt = self.bs.render_beauty(rc, view_seed, region or None)
-                    if region:
-                        x0, y0, x1, y1 = region
-                        comp = plain.copy()
-                        comp[y0:y1, x0:x1] = img[y0:y1, x0:x1]
-                        img = comp
+                        part, dt_box = self.bs.render_beauty(rc, view_seed, None if wide == (0, 0, W, H) else wide)
+                    img[y0:y1, x0:x1] = part[y0:y1, x0:x1]
+                    dt += dt_box
                 t[f"render_rgb_{variant}"] += dt
                 write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
+                twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
                 variant_passes[variant] = (d_v, i_v, spec)
             self.bs.show_markers(None)
 
@@ -345,6 +378,8 @@ class SceneRenderer:
         write_json_atomic(folder / "scene_gt_info.json", scene_info)
         write_json_atomic(folder / "scene_camera.json", scene_camera)
         write_json_atomic(folder / "scene_markers.json", scene_markers)
+        # the render borders each twin was rendered in (x0, y0, x1, y1), composited onto rgb/
+        write_json_atomic(folder / "scene_twins.json", {"mode": R.render.twins, "boxes": twin_boxes})
         world = desc.to_json()
         world["physics"] = physics
         world["cameras_world"] = cams
@@ -492,7 +527,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
                    workers: int = 1, max_scenes_per_worker: int | None = None, executor: str = "local",
                    address: str | None = None, shard: tuple[int, int] | None = None,
                    overrides: dict | None = None, device: str | None = None,
-                   gpus: list[int] | None = None) -> dict:
+                   gpus: list[int] | None = None, twins: str | None = None) -> dict:
     """Render (or resume) a dataset; returns a summary with per-stage seconds per view.
 
     Scenes are independent (seeded by recipe seed, split and scene id), so one worker, K workers,
@@ -522,7 +557,13 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         overrides["render.samples"] = samples
     if device is not None:
         overrides["render.device"] = device
+    if twins is not None:
+        overrides["render.twins"] = twins
     recipe = load_recipe(recipe_path, overrides)
+    if recipe.markers.indirect and recipe.render.twins == "influence":
+        log.warning("markers.indirect: true with render.twins: influence: the markers' bounced light and "
+                    "reflections reach beyond their influence region, so these twins differ from full twins "
+                    "at single pixels (README, `make bench`); use --twins full for exact twins")
     intr = resolve_intrinsics(recipe, resolution)
     if resolution is not None:  # validated like the recipe itself, before anything is written
         body = recipe.model_dump(mode="json")
@@ -537,6 +578,10 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         library.get(oid).mesh  # fail early on a missing or broken model file
     from .devices import choose  # bpy: the device is checked before anything is written
     dev = choose(recipe.render.device, gpus)
+    if recipe.render.denoiser == "optix" and dev.type != "OPTIX":
+        raise DatagenError(f"{recipe_path}: render.denoiser: optix needs an OptiX device, and this run renders on "
+                           f"{dev.type} ({', '.join(dev.names) or 'CPU'}); use render.denoiser: oidn (any device) "
+                           f"or none, or --device optix where there is one")
     with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
         return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
                               workers, max_scenes_per_worker, executor, address, dev, gpus)

@@ -1,0 +1,167 @@
+"""The pixels a marker twin can differ in from the markerless render, from the scene's geometry.
+
+A marker changes a pixel only if the ray through it meets the marker (its silhouette), if the
+pixel's surface point sees part of a light through the marker (its shadow), or if the point is close
+enough to take light the marker bounces or blocks (its neighbourhood). Rendering a twin inside this
+region only and compositing it onto the markerless render gives the full twin at a fraction of the
+cost; `datagen bench` measures how close. Plain numpy: the renderer and the tests share it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+REACH_RADII = 4.0  # the neighbourhood: surface points within this many marker radii of a centre
+PAD_PX = 3  # pixels around the region: the pixel filter (1.5 px), depth edges and grazing surfaces
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light in the camera frame (mm): a sphere, or a planar panel bounded by its circumscribed
+    sphere and facing `normal` (the panel only lights points on that side)."""
+    center: np.ndarray
+    radius: float
+    normal: np.ndarray | None = None
+
+
+def camera_lights(lights: list[dict], T_cam_world: np.ndarray) -> list[Light]:
+    """`SceneDesc.lights()` (world) in the camera frame of `T_cam_world` (4x4, mm)."""
+    R, t = np.asarray(T_cam_world, float)[:3, :3], np.asarray(T_cam_world, float)[:3, 3]
+    out = []
+    for l in lights:
+        c = R @ np.asarray(l["center"], float) + t
+        if l["kind"] == "sphere":
+            out.append(Light(c, float(l["radius"])))
+        elif l["kind"] == "rect":
+            out.append(Light(c, float(np.hypot(*l["half_size"])), R @ np.asarray(l["normal"], float)))
+        else:
+            raise ValueError(f"unknown light kind {l['kind']!r}")
+    return out
+
+
+def surface_points(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """H x W x 3 camera-frame points of the depth image (pixel centres at integer coordinates)."""
+    H, W = depth_mm.shape
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    z = depth_mm.astype(np.float64)
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
+
+
+def shadow(P: np.ndarray, centers: np.ndarray, radii: np.ndarray, light: Light) -> np.ndarray:
+    """Whether each point of P (N x 3) sees part of `light` through any sphere (centers M x 3, radii M):
+    the cone from the point to the sphere overlaps the cone to the light, and the sphere is nearer.
+    Angles are compared by their cosines (theta < a + b), which needs no arcsin/arccos per pixel."""
+    e = light.center - P
+    dl = np.maximum(np.linalg.norm(e, axis=1), 1e-6)
+    e /= dl[:, None]
+    sin_b = np.minimum(light.radius / dl, 1.0)
+    cos_b = np.sqrt(1.0 - sin_b ** 2)
+    side = None
+    if light.normal is not None:  # the panel lights one side: the sphere must lie between the point and its plane
+        n = light.normal / np.linalg.norm(light.normal)
+        h_p = (P - light.center) @ n
+        side = h_p > 0
+    hit = np.zeros(len(P), bool)
+    for c, r in zip(centers, radii):
+        d = c - P
+        dist = np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+        sin_a = np.minimum(r / dist, 1.0)
+        cos_a = np.sqrt(1.0 - sin_a ** 2)
+        cos_t = np.einsum("ij,ij->i", d, e) / dist
+        h = (cos_t > cos_a * cos_b - sin_a * sin_b) & (dist - r < dl)
+        if side is not None:
+            h &= side & (float((c - light.center) @ n) - r < h_p)
+        hit |= h | (dist <= r)
+    return hit
+
+
+def influence_region(depth_mm: np.ndarray, K: np.ndarray, centers: np.ndarray, radii, lights: list[Light],
+                     silhouette: np.ndarray | None = None, reach: float = REACH_RADII, pad: int = PAD_PX,
+                     margin: float = 0.1) -> np.ndarray:
+    """Boolean H x W mask of the pixels the markers (camera frame, mm) can change.
+
+    `depth_mm` is the markerless depth (0 = nothing hit), `silhouette` the markers' own pixels from
+    the twin's label render. Radii are grown by `margin` (fraction) for the shadow test.
+    """
+    H, W = depth_mm.shape
+    mask = np.zeros((H, W), bool) if silhouette is None else np.asarray(silhouette, bool).copy()
+    centers = np.asarray(centers, np.float32).reshape(-1, 3)
+    radii = np.broadcast_to(np.asarray(radii, np.float32), len(centers))
+    valid = depth_mm > 0
+    if len(centers) and valid.any():
+        P = surface_points(depth_mm, K).astype(np.float32)[valid]
+        hit = np.zeros(len(P), bool)
+        for c, r in zip(centers, radii):
+            hit |= ((P - c) ** 2).sum(1) < (reach * r) ** 2
+        for light in lights:
+            hit |= shadow(P, centers, radii * (1.0 + margin), light)
+        mask[valid] |= hit
+    if pad > 0 and mask.any():
+        mask = cv2.dilate(mask.astype(np.uint8), np.ones((2 * pad + 1, 2 * pad + 1), np.uint8)) > 0
+    return mask
+
+
+def _area(b) -> int:
+    return (b[2] - b[0]) * (b[3] - b[1])
+
+
+def _union(a, b) -> tuple:
+    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+
+
+def region_boxes(mask: np.ndarray, overhead_px: float | None = None) -> list[tuple[int, int, int, int]]:
+    """Render borders (x0, y0, x1, y1, end exclusive) covering `mask`: one per connected part, merged
+    while a merged box costs less than two renders (`overhead_px`: one render's fixed cost in pixels,
+    default 5 % of the image). The whole frame when that is cheaper; [] for an empty mask."""
+    H, W = mask.shape
+    overhead = 0.05 * W * H if overhead_px is None else float(overhead_px)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    boxes = [(int(x), int(y), int(x + w), int(y + h)) for x, y, w, h, _ in stats[1:]]
+    while len(boxes) > 1:
+        best = None
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                gain = _area(boxes[i]) + _area(boxes[j]) + overhead - _area(_union(boxes[i], boxes[j]))
+                if gain >= 0 and (best is None or gain > best[0]):
+                    best = (gain, i, j)
+        if best is None:
+            break
+        _, i, j = best
+        merged = _union(boxes[i], boxes[j])
+        boxes = [b for k, b in enumerate(boxes) if k not in (i, j)] + [merged]
+    if boxes and sum(_area(b) + overhead for b in boxes) >= W * H + overhead:
+        return [(0, 0, W, H)]
+    return sorted(boxes)
+
+
+def boxes_mask(boxes, shape) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    for x0, y0, x1, y1 in boxes:
+        m[y0:y1, x0:x1] = True
+    return m
+
+
+def view_region(scene_dir, im_id: int, variant: str) -> np.ndarray:
+    """The influence region of one rendered view's twin, recomputed from the scene's files (markerless
+    depth, camera, markers, lights in scene_world.json, the twin's marker mask): for `datagen bench`
+    and the tests, which hold the files, not the renderer's memory."""
+    from pathlib import Path
+
+    from ..bop.reader import camera_K, find_image, read_depth_mm
+    from ..fileio import read_image, read_json
+    from ..scene import scene_lights
+    sd, key = Path(scene_dir), str(im_id)
+    cams = read_json(sd / "scene_camera.json")
+    K, ds = camera_K(cams, key, sd / "scene_camera.json")
+    depth = read_depth_mm(find_image(sd, "depth", im_id), ds)
+    world = read_json(sd / "scene_world.json")
+    T = np.eye(4)
+    T[:3, :3] = np.reshape(cams[key]["cam_R_w2c"], (3, 3))
+    T[:3, 3] = cams[key]["cam_t_w2c"]
+    lights = camera_lights(scene_lights(world["room_size"], world["point_location"], world["point_radius"]), T)
+    ms = read_json(sd / "scene_markers.json")[key][variant]
+    sil = read_image(sd / f"mask_{variant}" / f"{im_id:06d}.png", unchanged=True) > 0
+    return influence_region(depth, K, np.reshape([m["center_cam"] for m in ms], (-1, 3)),
+                            [m["radius"] for m in ms], lights, sil)

@@ -1,0 +1,144 @@
+"""The marker twins' influence region: the shadow geometry against brute-force ray tests, the
+render borders, and influence twins rendered by Cycles against full twins of the same seed."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from conftest import TINY, datagen
+from datagen.markers.influence import Light, boxes_mask, influence_region, region_boxes, surface_points, view_region
+from helpers import scenes
+
+K = np.array([[500.0, 0, 80], [0, 500.0, 60], [0, 0, 1]])
+PLANE = np.full((120, 160), 1000.0)  # a wall 1 m in front of the camera
+
+
+def _segment_hits_sphere(P, L, c, r):
+    """Brute force: does the segment P -> L (N x 3 each) pass within r of c?"""
+    d = L - P
+    s = np.clip(np.einsum("ij,ij->i", c - P, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+    return np.linalg.norm(P + s[:, None] * d - c, axis=1) <= r
+
+
+def test_point_light_shadow_is_exactly_the_points_that_see_the_light_through_the_marker():
+    c, r = np.array([0.0, 0.0, 900.0]), 10.0
+    light = Light(np.array([-400.0, 0.0, 500.0]), 0.0)
+    got = influence_region(PLANE, K, c[None], [r], [light], reach=0, pad=0, margin=0)
+    P = surface_points(PLANE, K).reshape(-1, 3)
+    want = _segment_hits_sphere(P, np.broadcast_to(light.center, P.shape), c, r).reshape(PLANE.shape)
+    assert want.sum() > 50
+    assert (got != want).sum() <= 0.02 * want.sum()  # only pixels on the shadow's edge may differ
+    # the shadow falls 100 mm beside the marker (L + 1.25 (c - L) meets the wall): 50 px from its image
+    assert got[60, 80 + 50] and not got[60, 80] and not got[60, 80 - 50]
+
+
+def test_area_lights_shadow_contains_every_point_that_sees_part_of_it_through_the_marker():
+    rng = np.random.default_rng(1)
+    c, r = np.array([30.0, -240.0, 850.0]), 12.0  # its shadow lands at y ~ +100 on the wall
+    center, normal, half = np.array([0.0, -600.0, 700.0]), np.array([0.0, 1.0, 0.0]), (150.0, 100.0)
+    light = Light(center, float(np.hypot(*half)), normal)  # a panel facing +y, bounded by its circle
+    got = influence_region(PLANE, K, c[None], [r], [light], reach=0, pad=0, margin=0)
+    P = surface_points(PLANE, K).reshape(-1, 3)
+    brute = np.zeros(len(P), bool)
+    for _ in range(300):  # points of the panel (its plane is y = -600)
+        q = center + np.array([rng.uniform(-half[0], half[0]), 0.0, rng.uniform(-half[1], half[1])])
+        brute |= _segment_hits_sphere(P, np.broadcast_to(q, P.shape), c, r)
+    brute = brute.reshape(PLANE.shape)
+    assert brute.sum() > 100
+    assert not (brute & ~got).any(), "a pixel that sees part of the panel through the marker is outside"
+    assert got.sum() < 2 * brute.sum(), "the bound on the panel is far too loose"
+    # the panel lights only its front side: behind it (y < -600 here: none of the wall) nothing, and
+    # a marker beyond the point (between the wall and nothing) casts no shadow
+    behind = influence_region(PLANE, K, np.array([[0.0, 0.0, 1100.0]]), [r], [light], reach=0, pad=0)
+    assert not behind.any()
+
+
+def test_neighbourhood_and_silhouette_are_in_the_region():
+    c, r = np.array([0.0, 0.0, 990.0]), 5.0
+    sil = np.zeros(PLANE.shape, bool)
+    sil[58:63, 78:83] = True
+    got = influence_region(PLANE, K, c[None], [r], [], silhouette=sil, reach=4, pad=0)
+    P = surface_points(PLANE, K)
+    assert np.array_equal(got, sil | (np.linalg.norm(P - c, axis=-1) < 4 * r))
+    assert not influence_region(PLANE, K, np.zeros((0, 3)), [], []).any()
+
+
+def test_region_boxes_split_far_parts_and_merge_near_ones():
+    m = np.zeros((120, 160), bool)
+    m[10:20, 10:20] = m[100:110, 140:150] = True
+    assert region_boxes(m, overhead_px=50) == [(10, 10, 20, 20), (140, 100, 150, 110)]
+    assert region_boxes(m, overhead_px=1e5) == [(10, 10, 150, 110)]  # one render is cheaper than two
+    m[:] = False
+    m[10:20, 10:20] = m[10:20, 24:30] = True
+    assert region_boxes(m, overhead_px=50) == [(10, 10, 30, 20)]
+    assert region_boxes(np.zeros((8, 8), bool)) == []
+    assert boxes_mask(region_boxes(m, 50), m.shape)[m].all()
+
+
+# ---- Cycles: influence twins against full twins of the same seed
+
+@pytest.fixture(scope="module")
+def far_shadow_pair(tmp_path_factory):
+    """One tiny scene, 2 views, a point light low and to the side (shadows land far from their
+    markers) and a dim ceiling panel, rendered with influence and with full twins."""
+    root = tmp_path_factory.mktemp("influence")
+    data = yaml.safe_load(TINY.read_text())
+    data.update(scenes=1)
+    data["room"] = {"size_mm": [1600, 1600, 900]}
+    data["lights"] = {"ceiling_strength": [0.4, 0.4], "point_strength_w": [120, 120],
+                      "point_height_mm": [350, 350], "point_radius_mm": [550, 550]}
+    data["render"]["samples"] = 32  # one path's change stays below 8/255 in a pixel
+    recipe = root / "recipe.yaml"
+    recipe.write_text(yaml.safe_dump(data))
+    out = {}
+    for mode in ("influence", "full"):
+        out[mode] = root / mode
+        datagen("render", recipe, "--out", out[mode], "--resolution", "160x120", "--twins", mode, "--no-progress")
+    return out["influence"], out["full"]
+
+
+def test_influence_twins_keep_labels_and_marker_truth_byte_identical(far_shadow_pair):
+    inf, full = far_shadow_pair
+    skip = ("rgb_marker", "rgb_markeraug")
+    files = sorted(p.relative_to(inf) for p in inf.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(full) for p in full.rglob("*") if p.is_file())
+    compared = 0
+    for f in files:
+        if (len(f.parts) > 1 and f.parts[-2] in skip) or f.name in ("scene_timings.json", "scene_twins.json", "recipe.yaml") \
+                or f.name.startswith("contact_sheet"):
+            continue
+        assert (inf / f).read_bytes() == (full / f).read_bytes(), f
+        compared += 1
+    assert compared > 30
+
+
+def test_influence_twins_equal_full_twins_wherever_a_marker_changes_the_image(far_shadow_pair):
+    inf, full = far_shadow_pair
+    far = 0
+    for sd in scenes(inf):
+        twins = json.loads((sd / "scene_twins.json").read_text())
+        assert twins["mode"] == "influence"
+        for im_key, per_variant in twins["boxes"].items():
+            im = int(im_key)
+            for v, boxes in per_variant.items():
+                name = f"{im:06d}.png"
+                a = cv2.imread(str(sd / f"rgb_{v}" / name)).astype(int)
+                b = cv2.imread(str(full / "train_pbr" / sd.name / f"rgb_{v}" / name)).astype(int)
+                plain = cv2.imread(str(sd / "rgb" / name)).astype(int)
+                inside = boxes_mask(boxes, a.shape[:2])
+                assert np.array_equal(a[inside], b[inside]), "the render border reproduces the full twin"
+                assert np.array_equal(a[~inside], plain[~inside])
+                region = view_region(sd, im, v)
+                assert inside[region].all(), "the render borders cover the region"
+                changed = np.abs(b - plain).max(-1) > 8
+                assert changed.any()
+                assert not (changed & ~region).any(), (
+                    f"{sd.name}/{im} {v}: {(changed & ~region).sum()} pixels changed by the marker lie outside")
+                sil = cv2.imread(str(sd / f"mask_{v}" / name), cv2.IMREAD_UNCHANGED) > 0
+                dist = cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, 3)
+                far += int((changed & (dist > 12)).sum())
+    assert far > 0, "no shadow landed away from its marker: the scene does not test the shadow region"
