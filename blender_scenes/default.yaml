@@ -33,8 +33,9 @@ cameras:
 render:
   resolution: [640, 480]
   intrinsics: {fx: 610.0, fy: 610.0, cx: 322.5, cy: 237.0}
-  # 8 samples and 2 bounces keep `make render` near 10 minutes on 2 CPU cores; raise them on a GPU.
-  samples: 8
+  # 24 samples and 2 bounces keep `make render` near 10 minutes on 2 CPU cores (influence twins cost
+  # 1.2x one render); blender_scenes/gpu.yaml is the clean recipe for a GPU.
+  samples: 24
   adaptive_threshold: 0
   denoiser: none
   max_bounces: 2

@@ -115,17 +115,18 @@ def bench_twins(recipe: Path, out: Path, scenes: int = 1, views: int = 3) -> dic
     return res
 
 
-def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 32), reference: int = 1024) -> dict:
+def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 16, 24, 32), reference: int = 1024) -> dict:
     """Image noise: PSNR of one view (markerless and fixed-marker twin) against a `reference`-sample
-    render of the same view, with and without the denoiser, and the beauty seconds; then the
-    influence twins of a denoised render against denoised full twins."""
+    render of the same view, with and without the denoiser (full twins: it needs them), and the
+    beauty seconds."""
     from skimage.metrics import peak_signal_noise_ratio as psnr
 
     from .render.runner import render_dataset
     kw = dict(scenes=1, views=1, progress=False, sheet=False, resolution=tuple(resolution))
 
-    def render(name, spp, den, twins="influence"):
+    def render(name, spp, den):
         d = out / name
+        twins = "full" if den != "none" else "influence"
         render_dataset(recipe, d, samples=spp, overrides={"render.denoiser": den}, twins=twins, **kw)
         sd = list_scenes(d / "train_pbr")[0]
         return sd, read_json(sd / "scene_timings.json")
@@ -141,11 +142,8 @@ def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 32
                 b = read_image(find_image(sd, folder, 0))
                 row[f"psnr_{folder}"] = float(psnr(a, b, data_range=255))
             rows.append(row)
-    spp = samples[0]
-    render(f"denoise_{spp}_oidn_full", spp, "oidn", twins="full")
     return {"resolution": list(resolution), "reference_samples": reference,
-            "reference_seconds": ref_t["render_rgb"], "rows": rows,
-            "twins_denoised": twin_bound(out / f"denoise_{spp}_oidn", out / f"denoise_{spp}_oidn_full")}
+            "reference_seconds": ref_t["render_rgb"], "rows": rows}
 
 
 def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int = 6) -> dict:
@@ -338,10 +336,6 @@ def markdown(res: dict) -> str:
         for r in dn["rows"]:
             lines.append(f"| {r['samples']} | {r['denoiser']} | {r['seconds_render_rgb']:.2f} | {r['psnr_rgb']:.2f} | "
                          f"{r['psnr_rgb_marker']:.2f} |")
-        bd = dn["twins_denoised"]
-        lines += ["", f"denoised influence twins against denoised full twins: outside mean {bd['mean_abs_diff_outside']:.3f}, "
-                      f"99.99th percentile {bd['p9999_abs_diff_outside']:.1f}; inside max {bd['max_abs_diff_inside']} "
-                      f"(the denoiser sees the border, not the frame); meets the bound: {bd['meets_bound']}"]
     if "persistent_data" in res:
         p = res["persistent_data"]
         lines += ["", f"Cycles persistent data ({p['views']} views of one scene): {p['seconds_per_view_off']:.2f} -> "

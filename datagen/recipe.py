@@ -198,6 +198,15 @@ class RenderCfg(Strict):
             raise ValueError("width and height must be in 8..8192")
         return v
 
+    @model_validator(mode="after")
+    def _denoised_twins(self):
+        if self.denoiser != "none" and self.twins == "influence":
+            raise ValueError(
+                f"render.denoiser: {self.denoiser} needs render.twins: full. The denoiser normalises over the "
+                f"frame it sees, so a twin denoised inside its borders differs from the full twin everywhere "
+                f"inside them (1-2/255 mean, up to 18/255, `make bench`); set twins: full, or denoiser: none")
+        return self
+
 
 class MarkerMaterialCfg(Strict):
     grey: Range = (0.55, 0.95)

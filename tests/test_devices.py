@@ -74,7 +74,7 @@ def test_optix_denoiser_without_an_optix_device_is_refused(tmp_path):
     r = tmp_path / "recipe.yaml"
     import yaml
     body = yaml.safe_load(TINY.read_text())
-    body["render"]["denoiser"] = "optix"
+    body["render"].update(denoiser="optix", twins="full")
     r.write_text(yaml.safe_dump(body))
     out = tmp_path / "o"
     p = datagen("render", r, "--out", out, *TINY_ARGS, "--device", "cpu", check=False)
@@ -85,3 +85,8 @@ def test_optix_denoiser_without_an_optix_device_is_refused(tmp_path):
     r.write_text(yaml.safe_dump(body))
     p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
     assert p.returncode == 2 and "render.denoiser" in p.stderr and "oidn" in p.stderr, p.stderr
+    body["render"].update(denoiser="oidn", twins="influence")  # denoised twins must be full
+    r.write_text(yaml.safe_dump(body))
+    p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
+    assert p.returncode == 2 and "needs render.twins: full" in p.stderr, p.stderr
+    assert not out.exists()

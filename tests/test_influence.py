@@ -10,7 +10,8 @@ import pytest
 import yaml
 
 from conftest import TINY, datagen
-from datagen.markers.influence import Light, boxes_mask, influence_region, region_boxes, surface_points, view_region
+from datagen.markers.influence import (Light, boxes_mask, footprint, influence_region, region_boxes, surface_points,
+                                      view_region)
 from helpers import scenes
 
 K = np.array([[500.0, 0, 80], [0, 500.0, 60], [0, 0, 1]])
@@ -27,7 +28,7 @@ def _segment_hits_sphere(P, L, c, r):
 def test_point_light_shadow_is_exactly_the_points_that_see_the_light_through_the_marker():
     c, r = np.array([0.0, 0.0, 900.0]), 10.0
     light = Light(np.array([-400.0, 0.0, 500.0]), 0.0)
-    got = influence_region(PLANE, K, c[None], [r], [light], reach=0, pad=0, margin=0)
+    got = influence_region(PLANE, K, c[None], [r], [light], reach=0, pad=0, margin=0, slack_radii=0)
     P = surface_points(PLANE, K).reshape(-1, 3)
     want = _segment_hits_sphere(P, np.broadcast_to(light.center, P.shape), c, r).reshape(PLANE.shape)
     assert want.sum() > 50
@@ -41,7 +42,7 @@ def test_area_lights_shadow_contains_every_point_that_sees_part_of_it_through_th
     c, r = np.array([30.0, -240.0, 850.0]), 12.0  # its shadow lands at y ~ +100 on the wall
     center, normal, half = np.array([0.0, -600.0, 700.0]), np.array([0.0, 1.0, 0.0]), (150.0, 100.0)
     light = Light(center, float(np.hypot(*half)), normal)  # a panel facing +y, bounded by its circle
-    got = influence_region(PLANE, K, c[None], [r], [light], reach=0, pad=0, margin=0)
+    got = influence_region(PLANE, K, c[None], [r], [light], reach=0, pad=0, margin=0, slack_radii=0)
     P = surface_points(PLANE, K).reshape(-1, 3)
     brute = np.zeros(len(P), bool)
     for _ in range(300):  # points of the panel (its plane is y = -600)
@@ -61,10 +62,23 @@ def test_neighbourhood_and_silhouette_are_in_the_region():
     c, r = np.array([0.0, 0.0, 990.0]), 5.0
     sil = np.zeros(PLANE.shape, bool)
     sil[58:63, 78:83] = True
-    got = influence_region(PLANE, K, c[None], [r], [], silhouette=sil, reach=4, pad=0)
+    got = influence_region(PLANE, K, c[None], [r], [], silhouette=sil, reach=4, pad=0, slack_radii=0)
     P = surface_points(PLANE, K)
     assert np.array_equal(got, sil | (np.linalg.norm(P - c, axis=-1) < 4 * r))
     assert not influence_region(PLANE, K, np.zeros((0, 3)), [], []).any()
+
+
+def test_a_pixels_footprint_reaches_its_farthest_neighbour():
+    """Grazing surfaces and rims hide between pixel centres: each point counts with the distance to
+    its farthest neighbour's point (capped), so a shadow falling there is not missed."""
+    d = PLANE.copy()
+    d[:, 80:] = 1010.0  # a 10 mm step
+    P = surface_points(d, K)
+    fp = footprint(P, d > 0, cap=50.0)
+    assert fp[60, 40] == pytest.approx(2 * np.sqrt(2), rel=1e-4)  # the diagonal neighbour, 2 mm pixels
+    assert 10.0 < fp[60, 79] < 10.5 and 10.0 < fp[60, 80] < 10.5
+    assert footprint(P, d > 0, cap=5.0)[60, 79] == 5.0
+    assert footprint(P, np.zeros_like(d, bool), cap=5.0).max() == 0
 
 
 def test_region_boxes_split_far_parts_and_merge_near_ones():

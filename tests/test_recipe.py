@@ -8,7 +8,7 @@ from datagen.recipe import load_recipe
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize("name", ["tiny", "default", "teabox", "ycbv5"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "blender_scenes").glob("*.yaml")))
 def test_shipped_recipes_validate(name):
     r = load_recipe(ROOT / "blender_scenes" / f"{name}.yaml")
     assert r.objects.targets
@@ -27,6 +27,8 @@ BASE = "objects:\n  targets: [{object: teabox}]\n"
     ("markers: {radius_mm: -1}\n", ["markers.radius_mm", "positive", "-1"]),
     ("cameras: {elevation_deg: [50, 10]}\n", ["cameras.elevation_deg", "above high"]),
     ("render: {resolution: [4, 4]}\n", ["render.resolution"]),
+    ("render: {denoiser: oidn}\n", ["render.denoiser: oidn needs render.twins: full"]),
+    ("render: {twins: half}\n", ["render.twins", "influence", "full"]),
     ("lights: {colour: 3}\n", ["lights.colour", "unknown field"]),
     ("cameras: {distance_mm: [100, 9000]}\n", ["cameras.distance_mm", "room.size_mm"]),
     ("output: {rgb_format: tiff}\n", ["output.rgb_format", "tiff"]),

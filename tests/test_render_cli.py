@@ -245,3 +245,16 @@ def test_a_folder_rendered_before_a_recipe_field_existed_resumes(tiny_dataset, t
     p = datagen("render", TINY, "--out", out, *TINY_ARGS)
     assert p.returncode == 0
     assert "persistent_data" in yaml.safe_load(rfile.read_text())["render"]
+
+
+def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_path):
+    import json
+    datagen("bench", tiny_dataset, "--out", tmp_path / "bench", "--quick")
+    res = json.loads((tmp_path / "bench" / "bench.json").read_text())
+    md = (tmp_path / "bench" / "bench.md").read_text()
+    spv = res["render"]["seconds_per_view"]
+    assert spv["render_rgb"] > 0 and "twin_regions" in spv
+    assert 1.0 < res["render"]["twin_cost_ratio"] < 3.5
+    d = res["raycast_labels"]["pixels_differing"]
+    assert sum(d.values()) <= 1e-3 * res["raycast_labels"]["pixels"], d
+    assert "three twins / one render" in md and "labels by ray casting" in md

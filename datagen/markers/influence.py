@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-REACH_RADII = 4.0  # the neighbourhood: surface points within this many marker radii of a centre
+REACH_RADII = 12.0  # the neighbourhood: surface points within this many marker radii of a centre
+SLACK_RADII = 4.0  # a pixel's footprint counts up to this many marker radii
 PAD_PX = 3  # pixels around the region: the pixel filter (1.5 px), depth edges and grazing surfaces
 
 
@@ -49,41 +50,62 @@ def surface_points(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
 
 
-def shadow(P: np.ndarray, centers: np.ndarray, radii: np.ndarray, light: Light) -> np.ndarray:
-    """Whether each point of P (N x 3) sees part of `light` through any sphere (centers M x 3, radii M):
-    the cone from the point to the sphere overlaps the cone to the light, and the sphere is nearer.
-    Angles are compared by their cosines (theta < a + b), which needs no arcsin/arccos per pixel."""
-    e = light.center - P
-    dl = np.maximum(np.linalg.norm(e, axis=1), 1e-6)
+def shadow(P: np.ndarray, centers: np.ndarray, radii: np.ndarray, light: Light, slack=0.0) -> np.ndarray:
+    """Whether each point of P (N x 3) sees part of `light` through any sphere (centers M x 3, radii M),
+    or would if it moved by up to `slack` (mm, per point): the cone from the point to the sphere grown
+    by the slack overlaps the cone to the light, and the sphere is nearer. Angles are compared by their
+    cosines (theta < a + b), which needs no arcsin/arccos per pixel."""
+    Lc = np.asarray(light.center, P.dtype)
+    e = Lc - P
+    dl = np.maximum(np.sqrt(np.einsum("ij,ij->i", e, e)), 1e-6)
     e /= dl[:, None]
     sin_b = np.minimum(light.radius / dl, 1.0)
     cos_b = np.sqrt(1.0 - sin_b ** 2)
     side = None
     if light.normal is not None:  # the panel lights one side: the sphere must lie between the point and its plane
-        n = light.normal / np.linalg.norm(light.normal)
-        h_p = (P - light.center) @ n
+        n = (light.normal / np.linalg.norm(light.normal)).astype(P.dtype)
+        h_p = (P - Lc) @ n
         side = h_p > 0
     hit = np.zeros(len(P), bool)
     for c, r in zip(centers, radii):
         d = c - P
-        dist = np.maximum(np.linalg.norm(d, axis=1), 1e-6)
-        sin_a = np.minimum(r / dist, 1.0)
+        dist = np.maximum(np.sqrt(np.einsum("ij,ij->i", d, d)), 1e-6)
+        rr = r + slack
+        sin_a = np.minimum(rr / dist, 1.0)
         cos_a = np.sqrt(1.0 - sin_a ** 2)
         cos_t = np.einsum("ij,ij->i", d, e) / dist
-        h = (cos_t > cos_a * cos_b - sin_a * sin_b) & (dist - r < dl)
+        h = (cos_t > cos_a * cos_b - sin_a * sin_b) & (dist - rr < dl)
         if side is not None:
-            h &= side & (float((c - light.center) @ n) - r < h_p)
-        hit |= h | (dist <= r)
+            h &= side & (float((c - Lc) @ n) - rr < h_p)
+        hit |= h | (dist <= rr)
     return hit
+
+
+def footprint(P: np.ndarray, valid: np.ndarray, cap: float) -> np.ndarray:
+    """Per pixel, the largest 3D distance (mm, at most `cap`) from its surface point to a valid
+    neighbour's: how far the surface its samples hit can lie from the centre's point (grazing
+    surfaces, rims between pixel centres)."""
+    H, W = valid.shape
+    out = np.zeros((H, W), np.float32)
+    Pp = np.pad(P, ((1, 1), (1, 1), (0, 0)))
+    vp = np.pad(valid, 1)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                q = P - Pp[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+                d2 = np.einsum("ijk,ijk->ij", q, q)
+                out = np.maximum(out, np.where(vp[1 + dy:1 + dy + H, 1 + dx:1 + dx + W], d2, 0.0))
+    return np.minimum(np.sqrt(np.where(valid, out, 0.0)), cap)
 
 
 def influence_region(depth_mm: np.ndarray, K: np.ndarray, centers: np.ndarray, radii, lights: list[Light],
                      silhouette: np.ndarray | None = None, reach: float = REACH_RADII, pad: int = PAD_PX,
-                     margin: float = 0.1) -> np.ndarray:
+                     margin: float = 0.1, slack_radii: float = SLACK_RADII) -> np.ndarray:
     """Boolean H x W mask of the pixels the markers (camera frame, mm) can change.
 
     `depth_mm` is the markerless depth (0 = nothing hit), `silhouette` the markers' own pixels from
-    the twin's label render. Radii are grown by `margin` (fraction) for the shadow test.
+    the twin's label render. Each pixel's point counts with its footprint (`footprint`, at most
+    `slack_radii` marker radii); radii are grown by `margin` (fraction) for the shadow test.
     """
     H, W = depth_mm.shape
     mask = np.zeros((H, W), bool) if silhouette is None else np.asarray(silhouette, bool).copy()
@@ -91,12 +113,15 @@ def influence_region(depth_mm: np.ndarray, K: np.ndarray, centers: np.ndarray, r
     radii = np.broadcast_to(np.asarray(radii, np.float32), len(centers))
     valid = depth_mm > 0
     if len(centers) and valid.any():
-        P = surface_points(depth_mm, K).astype(np.float32)[valid]
+        P_img = surface_points(depth_mm, K).astype(np.float32)
+        slack = footprint(P_img, valid, slack_radii * float(radii.min()))[valid]
+        P = P_img[valid]
         hit = np.zeros(len(P), bool)
         for c, r in zip(centers, radii):
-            hit |= ((P - c) ** 2).sum(1) < (reach * r) ** 2
+            q = P - c
+            hit |= np.einsum("ij,ij->i", q, q) < (reach * r + slack) ** 2
         for light in lights:
-            hit |= shadow(P, centers, radii * (1.0 + margin), light)
+            hit |= shadow(P, centers, radii * (1.0 + margin), light, slack)
         mask[valid] |= hit
     if pad > 0 and mask.any():
         mask = cv2.dilate(mask.astype(np.uint8), np.ones((2 * pad + 1, 2 * pad + 1), np.uint8)) > 0

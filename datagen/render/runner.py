@@ -36,7 +36,6 @@ from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
 
 log = logging.getLogger("datagen.render")
-DENOISE_CONTEXT_PX = 32  # rendered around each twin's border when denoising, then cut off
 VARIANTS = ("marker", "markeraug")
 
 
@@ -312,12 +311,10 @@ class SceneRenderer:
                 else:
                     borders = [(0, 0, W, H)]
                 img, dt = plain.copy(), 0.0
-                ctx = DENOISE_CONTEXT_PX if rc.denoiser != "none" else 0  # the denoiser sees around the box
                 for box in borders:
                     x0, y0, x1, y1 = box
-                    wide = (max(0, x0 - ctx), max(0, y0 - ctx), min(W, x1 + ctx), min(H, y1 + ctx))
                     with quiet_stdout():
-                        part, dt_box = self.bs.render_beauty(rc, view_seed, None if wide == (0, 0, W, H) else wide)
+                        part, dt_box = self.bs.render_beauty(rc, view_seed, None if box == (0, 0, W, H) else box)
                     img[y0:y1, x0:x1] = part[y0:y1, x0:x1]
                     dt += dt_box
                 t[f"render_rgb_{variant}"] += dt
