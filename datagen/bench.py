@@ -27,7 +27,9 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
     per_view["total"] = sum(per_view.values())
     beauty = sum(v for k, v in per_view.items() if k.startswith("render_rgb"))
     cycles = beauty + per_view.get("labels", 0.0)  # the label renders (masks, depth) are Cycles renders too
-    return {"scenes": len(rows), "views": views, "seconds_per_view": per_view,
+    devices = sorted({f"{r['device']['type']} ({', '.join(r['device']['names']) or 'CPU'})" for r in rows if "device" in r})
+    return {"scenes": len(rows), "views": views, "seconds_per_view": per_view, "devices": devices,
+            "views_per_second": 1.0 / per_view["total"] if per_view["total"] else None,
             "twin_cost_ratio": beauty / per_view["render_rgb"] if per_view.get("render_rgb") else None,
             "cycles_seconds_per_view": cycles,
             "overhead_ratio": per_view["total"] / cycles if cycles else None,
@@ -297,7 +299,9 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
 
 def markdown(res: dict) -> str:
     r, m = res["render"], res["masks_inpaint"]
-    lines = ["# datagen bench", "", f"dataset: {res['dataset']} ({r['scenes']} scenes, {r['views']} views)", "",
+    lines = ["# datagen bench", "", f"dataset: {res['dataset']} ({r['scenes']} scenes, {r['views']} views), rendered on "
+             f"{', '.join(r.get('devices') or ['?'])}: {r['views_per_second'] or 0:.3f} views per second (each view: "
+             f"labels and three twins)", "",
              "| stage | seconds per view |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in r["seconds_per_view"].items()]
     lines += ["", f"- three twins / one render (Cycles time): {r['twin_cost_ratio']:.2f}",

@@ -258,3 +258,4 @@ def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_p
     d = res["raycast_labels"]["pixels_differing"]
     assert sum(d.values()) <= 1e-3 * res["raycast_labels"]["pixels"], d
     assert "three twins / one render" in md and "labels by ray casting" in md
+    assert res["render"]["devices"] and "views per second" in md
