@@ -23,7 +23,8 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
     rows = [read_json(sd / "scene_timings.json") for sd in list_scenes(dataset / split)
             if (sd / "scene_timings.json").is_file()]
     views = sum(r["views"] for r in rows)
-    per_view = {k: sum(r[k] for r in rows) / views for k in rows[0] if k not in ("views", "device")} if rows else {}
+    keys = list(dict.fromkeys(k for r in rows for k in r if k not in ("views", "device")))  # scenes from older versions lack some
+    per_view = {k: sum(r.get(k, 0.0) for r in rows) / views for k in keys} if rows else {}
     per_view["total"] = sum(per_view.values())
     beauty = sum(v for k, v in per_view.items() if k.startswith("render_rgb"))
     cycles = beauty + per_view.get("labels", 0.0)  # the label renders (masks, depth) are Cycles renders too
