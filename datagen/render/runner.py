@@ -300,10 +300,10 @@ class SceneRenderer:
                 with quiet_stdout():
                     d_v, i_v, dt = self.bs.render_labels(view_seed)
                 t["labels"] += dt
+                centers = [poses_c[m["host"]][:3, :3] @ np.asarray(m["center_model"], float) +
+                           poses_c[m["host"]][:3, 3] for m in spec]  # camera frame, mm
                 if rc.twins == "influence":  # only where these markers can change the image
                     t0 = time.perf_counter()
-                    centers = [poses_c[m["host"]][:3, :3] @ np.asarray(m["center_model"], float) +
-                               poses_c[m["host"]][:3, 3] for m in spec]
                     region = influence_region(depth, K, np.reshape(centers, (-1, 3)), [m["radius"] for m in spec],
                                               lights, i_v >= MARKER_BASE)
                     borders = region_boxes(region)
@@ -320,7 +320,7 @@ class SceneRenderer:
                 t[f"render_rgb_{variant}"] += dt
                 write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
                 twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
-                variant_passes[variant] = (d_v, i_v, spec)
+                variant_passes[variant] = (d_v, i_v, spec, centers)
             self.bs.show_markers(None)
 
             # ---- labels
@@ -346,7 +346,7 @@ class SceneRenderer:
             ds = R.output.depth_scale
             write_image_atomic(folder / "depth" / f"{im_id:06d}.png", depth_to_png(depth, ds))
             markers_json = {}
-            for variant, (d_v, i_v, spec) in variant_passes.items():
+            for variant, (d_v, i_v, spec, centers) in variant_passes.items():
                 write_image_atomic(folder / f"depth_{variant}" / f"{im_id:06d}.png", depth_to_png(d_v, ds))
                 write_image_atomic(folder / f"mask_{variant}" / f"{im_id:06d}.png",
                                    (i_v >= MARKER_BASE).astype(np.uint8) * 255)
@@ -355,12 +355,11 @@ class SceneRenderer:
                 write_image_atomic(folder / f"mask_{variant}_id" / f"{im_id:06d}.png", ids)
                 lst = []
                 for mid, m in enumerate(spec):
-                    cm = np.asarray(m["center_model"], float)
-                    Tc = poses_c[m["host"]]
                     px = int((i_v == MARKER_BASE + mid).sum())
                     lst.append({"marker_id": mid, "gt_id": gt_index[m["host"]],
-                                "obj_id": int(models[m["host"]].obj_id), "center_model": cm.tolist(),
-                                "center_cam": (Tc[:3, :3] @ cm + Tc[:3, 3]).tolist(), "radius": float(m["radius"]),
+                                "obj_id": int(models[m["host"]].obj_id),
+                                "center_model": np.asarray(m["center_model"], float).tolist(),
+                                "center_cam": centers[mid].tolist(), "radius": float(m["radius"]),
                                 "visible": px > 0, "px_count": px})
                 markers_json[variant] = lst
             scene_gt[str(im_id)] = gts
