@@ -37,7 +37,7 @@ def test_auto_device_is_recorded_and_a_missing_device_is_an_error(tiny_dataset, 
     for sd in scenes(tiny_dataset):
         rec = json.loads((sd / "scene_timings.json").read_text())["device"]
         assert rec["type"] == (gpu or "CPU") and rec["names"]
-    missing = next((t for t in ("CUDA", "HIP", "ONEAPI") if t in found() and not found()[t]), None)
+    missing = next((t for t in ("OPTIX", "CUDA", "HIP", "ONEAPI") if t in found() and not found()[t]), None)
     if missing is None:
         pytest.skip("every device type this Blender knows is present here")
     out = tmp_path / "o"
