@@ -90,3 +90,10 @@ def test_optix_denoiser_without_an_optix_device_is_refused(tmp_path):
     p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
     assert p.returncode == 2 and "needs render.twins: full" in p.stderr, p.stderr
     assert not out.exists()
+
+
+def test_auto_says_which_device_it_chose(tmp_path):
+    gpu = next((t for t in ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL") if found().get(t)), None)
+    p = datagen("render", TINY, "--out", tmp_path / "o", *TINY_ARGS, "--scenes", "1", "--views", "1")
+    want = gpu or "CPU"
+    assert f"rendering on {want}" in p.stderr and f"device: {want}" in p.stdout, (p.stdout, p.stderr)
