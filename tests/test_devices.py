@@ -97,3 +97,11 @@ def test_auto_says_which_device_it_chose(tmp_path):
     p = datagen("render", TINY, "--out", tmp_path / "o", *TINY_ARGS, "--scenes", "1", "--views", "1")
     want = gpu or "CPU"
     assert f"rendering on {want}" in p.stderr and f"device: {want}" in p.stdout, (p.stdout, p.stderr)
+
+
+def test_gpus_naming_a_missing_index_is_refused(tmp_path):
+    out = tmp_path / "o"
+    p = datagen("render", TINY, "--out", out, *TINY_ARGS, "--gpus", "7", check=False)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert "--gpus 7" in p.stderr and "devices found:" in p.stderr
+    assert not out.exists(), "nothing written"

@@ -80,6 +80,10 @@ def choose(requested: str, gpus: list[int] | None = None) -> Device:
             raise DatagenError(f"--device {requested}: no {kind} device on this machine (devices found: "
                                f"{describe(found)}); use --device auto or cpu")
     if kind == "CPU":
+        if gpus:
+            raise DatagenError(f"--gpus {','.join(map(str, gpus))}: this run renders on the CPU (--device {requested}), "
+                               f"which has no GPU indices (devices found: {describe(found)}); drop --gpus, or name "
+                               f"a GPU type with --device")
         dev = Device("CPU", [n for _, n in found["CPU"]])
     else:
         devs = found[kind]
