@@ -184,7 +184,7 @@ class RenderCfg(Strict):
         "`make bench`: 5 % faster, identical output; off re-syncs the scene for every render)"))
     twins: Literal["influence", "full"] = Field("influence", description=(
         "influence: render each marker twin only inside the pixels its markers can change (silhouette, "
-        "shadows from every light, a neighbourhood of a few radii) and composite it onto the markerless "
+        "shadows from every light, surfaces within 12 marker radii) and composite it onto the markerless "
         "render; full: render every twin in full (see README, `make bench`)"))
     seed: int = Field(0, ge=0)
     device: Literal["auto", "cpu", "cuda", "optix", "hip", "oneapi", "metal"] = Field("auto", description=(
