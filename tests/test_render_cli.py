@@ -121,7 +121,7 @@ def test_rendering_into_a_folder_of_another_recipe_is_refused(tiny_dataset, tmp_
 def test_a_render_from_before_twins_resumes_as_full_twins_only(tiny_dataset, tmp_path):
     """A dataset whose recipe.yaml predates `render.twins` and `markers.indirect` rendered full twins of
     markers every ray saw: resuming it with today's defaults is refused by name; with those settings
-    it is accepted."""
+    it is accepted, and its recipe.yaml stays as written (variants built from it record its hash)."""
     old = tmp_path / "old"
     shutil.copytree(tiny_dataset, old)
     body = yaml.safe_load((old / "recipe.yaml").read_text())
@@ -129,9 +129,11 @@ def test_a_render_from_before_twins_resumes_as_full_twins_only(tiny_dataset, tmp
     body["render"]["twin_margin_px"] = None
     body["markers"].pop("indirect")
     (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+    written = (old / "recipe.yaml").read_bytes()
     _assert_fails(datagen("render", TINY, "--out", old, *TINY_ARGS, check=False), "render.twins", "markers.indirect")
     r = _recipe_variant(tmp_path, lambda d: d.setdefault("markers", {}).update({"indirect": True}))
     datagen("render", r, "--out", old, *TINY_ARGS, "--twins", "full")
+    assert (old / "recipe.yaml").read_bytes() == written
 
 
 def test_user_models_folder_and_texture_folder_render(tmp_path):

@@ -103,6 +103,7 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     # files left by a run that failed before its first scene bind nothing: the corrected command may replace them
     split_done = any(scene_complete(sd) for sd in (out / split).glob("*"))
     any_done = split_done or any(scene_complete(sd) for sd in out.glob("*/*"))
+    keep = False  # an equivalent recipe file is left as written: what was built from it stays valid
     if rfile.is_file() and split_done:
         old = yaml.safe_load(rfile.read_text()) or {}
         old = _migrate(old)
@@ -110,8 +111,9 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
             old = type(recipe).model_validate(old).model_dump(mode="json")
         except Exception:
             pass  # compared as written: any difference is reported below
-        old.pop("scenes", None)
         old.get("render", {}).pop("device", None)
+        keep = old == {**body, "render": body_cmp["render"]}
+        old.pop("scenes", None)
         if old != body_cmp:
             diff = _differing(old, body_cmp)
             raise DatagenError(f"{rfile}: {out} was rendered from a different recipe (fields differing: "
@@ -120,7 +122,8 @@ def _prepare_root(out: Path, recipe: Recipe, split: str, intr: Intrinsics, libra
     cfile = out / "camera.json"
     if any_done and cfile.is_file() and read_json(cfile) != json_roundtrip(cam):
         raise DatagenError(f"{cfile}: the folder holds another camera ({read_json(cfile)}); use a new --out")
-    write_bytes_atomic(rfile, yaml.safe_dump(body, sort_keys=False).encode())
+    if not keep:
+        write_bytes_atomic(rfile, yaml.safe_dump(body, sort_keys=False).encode())
     write_json_atomic(cfile, cam)
     write_models(library, target_ids, out / "models")
 
