@@ -1,5 +1,5 @@
 # The default scene for a GPU: `default.yaml` rendered clean (128 samples, OpenImageDenoise with albedo
-# and normal guides; denoised twins are rendered in full). `datagen render blender_scenes/gpu.yaml --out DIR`.
+# and normal guides, influence twins denoised after compositing). `datagen render blender_scenes/gpu.yaml --out DIR`.
 # Units: mm and degrees. Every field is documented in datagen/recipe.py; unset fields take its defaults.
 name: gpu
 scenes: 4
@@ -37,7 +37,6 @@ render:
   samples: 128
   adaptive_threshold: 0
   denoiser: oidn
-  twins: full
   max_bounces: 4
   device: auto
   light_tree: false

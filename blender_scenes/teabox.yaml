@@ -25,7 +25,6 @@ render:
   samples: 64
   adaptive_threshold: 0.02
   denoiser: oidn
-  twins: full  # denoised twins are rendered in full (README)
   max_bounces: 4
   seed: 1
 markers:

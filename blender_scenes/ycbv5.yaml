@@ -29,7 +29,6 @@ render:
   samples: 64
   adaptive_threshold: 0.02
   denoiser: oidn
-  twins: full  # denoised twins are rendered in full (README)
   max_bounces: 4
   seed: 2
 markers:

@@ -15,8 +15,9 @@ from .fileio import read_image, read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out
 from .inpaint.backends import get_backend
 from .inpaint.passes import run_passes
-from .markers.stage import depth_folder, image_folder
 from .markers.masks import dilate, project_markers
+from .markers.stage import depth_folder, image_folder
+from .recipe import load_recipe
 
 
 def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
@@ -74,10 +75,13 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
 def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
     """The influence twins against full twins of the same seed: outside the rendered borders the mean
     and 99.99th percentile of |diff| (of 255) and the largest connected blob above 8/255 (a cut-off
-    shadow would be one); inside, the largest difference (0: identical)."""
+    shadow would be one); inside, the largest difference (0: identical). Denoised twins are denoised
+    whole after compositing, and the denoiser carries the few outside differences across the borders,
+    so inside them the bound is that of the outside (no pixel above 8/255) instead of identity."""
     import cv2
 
     from .markers.influence import boxes_mask
+    denoised = load_recipe(influence / "recipe.yaml").render.denoiser != "none"
     out_d, worst_in, blob, n = [], 0, 0, 0
     for sd in list_scenes(influence / split):
         twins = read_json(sd / "scene_twins.json")["boxes"]
@@ -97,31 +101,38 @@ def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
     return {"twins": n, "mean_abs_diff_outside": float(o.mean()) if o.size else 0.0,
             "p9999_abs_diff_outside": float(np.percentile(o, 99.99)) if o.size else 0.0,
             "max_abs_diff_outside": int(o.max()) if o.size else 0, "largest_blob_above_8": blob,
-            "pixels_above_8_outside": int((o > 8).sum()), "max_abs_diff_inside": worst_in,
+            "pixels_above_8_outside": int((o > 8).sum()), "max_abs_diff_inside": worst_in, "denoised": denoised,
+            "bound_inside": 8 if denoised else 0,
             "meets_bound": bool(o.size == 0 or (o.mean() <= 0.1 and np.percentile(o, 99.99) <= 4 and blob <= 4))
-            and worst_in == 0}
+            and worst_in <= (8 if denoised else 0)}
 
 
-def bench_twins(recipe: Path, out: Path, scenes: int = 1, views: int = 3) -> dict:
+def bench_twins(recipe: Path, out: Path, scenes: int = 1, views: int = 3, resolution=None, denoiser: str | None = None
+                ) -> dict:
     """`render.twins: full` and `influence` on the same views: seconds per view, twin cost ratio
-    (three twins / one render, Cycles time), and the influence twins' bound against the full ones."""
+    (three twins / one render, Cycles time), and the influence twins' bound against the full ones;
+    `denoiser` overrides the recipe's (oidn: both denoised after compositing)."""
     from .render.runner import render_dataset
-    kw = dict(scenes=scenes, views=views, progress=False, sheet=False)
+    kw = dict(scenes=scenes, views=views, progress=False, sheet=False, resolution=resolution,
+              overrides={"render.denoiser": denoiser} if denoiser else None)
+    tag = f"twins_{denoiser}_" if denoiser else "twins_"
     res = {}
     for mode in ("full", "influence"):
-        render_dataset(recipe, out / f"twins_{mode}", twins=mode, **kw)
-        r = bench_render(out / f"twins_{mode}")
+        render_dataset(recipe, out / f"{tag}{mode}", twins=mode, **kw)
+        r = bench_render(out / f"{tag}{mode}")
         res[mode] = {"twin_cost_ratio": r["twin_cost_ratio"], "seconds_per_view": r["seconds_per_view"]["total"],
                      "stages": r["seconds_per_view"]}
     res["views"] = scenes * views
-    res["bound"] = twin_bound(out / "twins_influence", out / "twins_full")
+    res["resolution"] = list(resolution) if resolution else None
+    res["denoiser"] = load_recipe(out / f"{tag}influence" / "recipe.yaml").render.denoiser
+    res["bound"] = twin_bound(out / f"{tag}influence", out / f"{tag}full")
     return res
 
 
 def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 16, 24, 32), reference: int = 1024) -> dict:
     """Image noise: PSNR of one view (markerless and fixed-marker twin) against a `reference`-sample
-    render of the same view, with and without the denoiser (full twins: it needs them), and the
-    beauty seconds."""
+    render of the same view, with and without the denoiser (influence twins, denoised after
+    compositing), and the beauty and denoise seconds."""
     from skimage.metrics import peak_signal_noise_ratio as psnr
 
     from .render.runner import render_dataset
@@ -129,8 +140,7 @@ def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 16
 
     def render(name, spp, den):
         d = out / name
-        twins = "full" if den != "none" else "influence"
-        render_dataset(recipe, d, samples=spp, overrides={"render.denoiser": den}, twins=twins, **kw)
+        render_dataset(recipe, d, samples=spp, overrides={"render.denoiser": den}, twins="influence", **kw)
         sd = list_scenes(d / "train_pbr")[0]
         return sd, read_json(sd / "scene_timings.json")
 
@@ -139,7 +149,8 @@ def bench_denoise(recipe: Path, out: Path, resolution=(320, 240), samples=(8, 16
     for spp in samples:
         for den in ("none", "oidn"):
             sd, t = render(f"denoise_{spp}_{den}", spp, den)
-            row = {"samples": spp, "denoiser": den, "seconds_render_rgb": t["render_rgb"]}
+            row = {"samples": spp, "denoiser": den, "seconds_render_rgb": t["render_rgb"],
+                   "seconds_denoise": t.get("denoise", 0.0) / 3}  # one of the view's three images
             for folder in ("rgb", "rgb_marker"):
                 a = read_image(find_image(ref_sd, folder, 0))
                 b = read_image(find_image(sd, folder, 0))
@@ -159,7 +170,6 @@ def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int
     from .objects import ObjectLibrary
     from .procedural import primitive_mesh
     from .raycast import cast_scene
-    from .recipe import load_recipe
     from .scene import scene_lights
     recipe = load_recipe(dataset / ("recipe.yaml" if split == "train_pbr" else f"recipe_{split}.yaml"))
     library = ObjectLibrary(recipe.objects.models_dir)
@@ -288,6 +298,7 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
            "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
         res["twins"] = bench_twins(recipe, out)
+        res["twins_denoised"] = bench_twins(recipe, out, views=1, resolution=(320, 240), denoiser="oidn")
         res["denoise"] = bench_denoise(recipe, out)
         res["persistent_data"] = bench_persistent(recipe, out)
         res["memory"] = bench_memory(tiny, out)
@@ -319,28 +330,34 @@ def markdown(res: dict) -> str:
                       f"mask {d['mask']}, mask_visib {d['mask_visib']}, marker masks {d['mask_marker']}, depth beyond "
                       f"depth_scale {d['depth']} of {rl['pixels']}; seconds per view {rl['seconds_per_view_cast']:.2f} "
                       f"cast vs {rl['seconds_per_view_cycles_labels']:.2f} Cycles (which includes rejected camera tries)"]
-    if "twins" in res:
-        t, bd = res["twins"], res["twins"]["bound"]
-        lines += ["", f"marker twins ({t['views']} views of `default.yaml`): full vs influence", "",
-                  "| twins | twin cost ratio | seconds per view | labels | twin regions |", "|---|---|---|---|---|"]
+    for key in ("twins", "twins_denoised"):
+        if key not in res:
+            continue
+        t, bd = res[key], res[key]["bound"]
+        size = f" at {t['resolution'][0]}x{t['resolution'][1]}" if t.get("resolution") else ""
+        lines += ["", f"marker twins ({t['views']} views of `default.yaml`{size}, denoiser {t.get('denoiser', 'none')}): "
+                      f"full vs influence", "",
+                  "| twins | twin cost ratio | seconds per view | labels | twin regions | denoise |", "|---|---|---|---|---|---|"]
         for mode in ("full", "influence"):
             m = t[mode]
             lines.append(f"| {mode} | {m['twin_cost_ratio']:.2f} | {m['seconds_per_view']:.2f} | "
-                         f"{m['stages']['labels']:.2f} | {m['stages'].get('twin_regions', 0.0):.2f} |")
+                         f"{m['stages']['labels']:.2f} | {m['stages'].get('twin_regions', 0.0):.2f} | "
+                         f"{m['stages'].get('denoise', 0.0):.2f} |")
         lines += ["", f"influence against full (same seed), {bd['twins']} twins: outside the rendered borders mean "
                       f"|diff| {bd['mean_abs_diff_outside']:.3f}/255 (bound 0.1), 99.99th percentile "
                       f"{bd['p9999_abs_diff_outside']:.1f} (bound 4), largest blob above 8/255 "
                       f"{bd['largest_blob_above_8']} px (bound 4), {bd['pixels_above_8_outside']} pixels above 8; "
-                      f"inside max {bd['max_abs_diff_inside']} (bound 0); meets the bound: {bd['meets_bound']}"]
+                      f"inside max {bd['max_abs_diff_inside']} (bound {bd.get('bound_inside', 0)}); meets the bound: "
+                      f"{bd['meets_bound']}"]
     if "denoise" in res:
         dn = res["denoise"]
         lines += ["", f"image noise, one view of `default.yaml` at {dn['resolution'][0]}x{dn['resolution'][1]}, against "
                       f"{dn['reference_samples']} samples ({dn['reference_seconds']:.0f} s):", "",
-                  "| samples | denoiser | beauty seconds | PSNR markerless (dB) | PSNR fixed-marker twin (dB) |",
-                  "|---|---|---|---|---|"]
+                  "| samples | denoiser | beauty seconds | denoise seconds | PSNR markerless (dB) | "
+                  "PSNR fixed-marker twin (dB) |", "|---|---|---|---|---|---|"]
         for r in dn["rows"]:
-            lines.append(f"| {r['samples']} | {r['denoiser']} | {r['seconds_render_rgb']:.2f} | {r['psnr_rgb']:.2f} | "
-                         f"{r['psnr_rgb_marker']:.2f} |")
+            lines.append(f"| {r['samples']} | {r['denoiser']} | {r['seconds_render_rgb']:.2f} | "
+                         f"{r.get('seconds_denoise', 0.0):.2f} | {r['psnr_rgb']:.2f} | {r['psnr_rgb_marker']:.2f} |")
     if "persistent_data" in res:
         p = res["persistent_data"]
         lines += ["", f"Cycles persistent data ({p['views']} views of one scene): {p['seconds_per_view_off']:.2f} -> "

@@ -174,8 +174,10 @@ class RenderCfg(Strict):
     samples: int = Field(8, ge=1)
     adaptive_threshold: float = Field(0.0, ge=0, description="Cycles noise threshold; 0 disables adaptive sampling")
     denoiser: Literal["none", "oidn", "optix"] = Field("none", description=(
-        "Cycles denoiser with albedo and normal guides, the same for the three twins: oidn "
-        "(OpenImageDenoise, CPU, or the GPU when rendering on one that supports it) or optix (--device optix)"))
+        "denoiser with albedo and normal guides, the same for the three twins: oidn (OpenImageDenoise, "
+        "on the CPU or the rendering GPU; each twin is composited from its noisy borders first and then "
+        "denoised whole, so influence twins agree with full ones) or optix (Cycles' own, --device optix, "
+        "full twins only)"))
     max_bounces: int = Field(2, ge=0)
     light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
     threads: int = Field(0, ge=0, description="0: all cores")
@@ -200,11 +202,12 @@ class RenderCfg(Strict):
 
     @model_validator(mode="after")
     def _denoised_twins(self):
-        if self.denoiser != "none" and self.twins == "influence":
+        if self.denoiser == "optix" and self.twins == "influence":
             raise ValueError(
-                f"render.denoiser: {self.denoiser} needs render.twins: full. The denoiser normalises over the "
-                f"frame it sees, so a twin denoised inside its borders differs from the full twin everywhere "
-                f"inside them (1-2/255 mean, up to 18/255, `make bench`); set twins: full, or denoiser: none")
+                "render.denoiser: optix needs render.twins: full. Cycles denoises each render over the frame "
+                "it sees, so a twin denoised inside its borders differs from the full twin everywhere inside "
+                "them (1-2/255 mean, up to 18/255); use denoiser: oidn (denoised after compositing), or "
+                "twins: full")
         return self
 
 

@@ -85,7 +85,7 @@ def test_optix_denoiser_without_an_optix_device_is_refused(tmp_path):
     r.write_text(yaml.safe_dump(body))
     p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
     assert p.returncode == 2 and "render.denoiser" in p.stderr and "oidn" in p.stderr, p.stderr
-    body["render"].update(denoiser="oidn", twins="influence")  # denoised twins must be full
+    body["render"].update(denoiser="optix", twins="influence")  # Cycles' own denoiser needs full twins
     r.write_text(yaml.safe_dump(body))
     p = datagen("render", r, "--out", out, *TINY_ARGS, check=False)
     assert p.returncode == 2 and "needs render.twins: full" in p.stderr, p.stderr

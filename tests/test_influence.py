@@ -156,3 +156,69 @@ def test_influence_twins_equal_full_twins_wherever_a_marker_changes_the_image(fa
                 dist = cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, 3)
                 far += int((changed & (dist > 12)).sum())
     assert far > 0, "no shadow landed away from its marker: the scene does not test the shadow region"
+
+
+# ---- denoised twins: composited from their noisy borders, then denoised whole
+
+@pytest.fixture(scope="module")
+def denoised_pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("denoised")
+    data = yaml.safe_load(TINY.read_text())
+    data.update(scenes=1)
+    data["render"]["denoiser"] = "oidn"
+    recipe = root / "recipe.yaml"
+    recipe.write_text(yaml.safe_dump(data))
+    out = {}
+    for mode in ("influence", "full"):
+        out[mode] = root / mode
+        datagen("render", recipe, "--out", out[mode], "--twins", mode, "--no-progress")
+    return out["influence"], out["full"]
+
+
+def test_denoised_influence_twins_agree_with_denoised_full_twins(denoised_pair):
+    """The bound `make bench` checks, on denoised twins: the denoiser sees the same composited frame,
+    so only the few noisy pixels that differ outside the borders can move a pixel, inside or out."""
+    from datagen.bench import twin_bound
+    inf, full = denoised_pair
+    b = twin_bound(inf, full)
+    assert b["denoised"] and b["twins"] == 4
+    assert b["meets_bound"], b
+    assert b["max_abs_diff_inside"] <= 2 and b["max_abs_diff_outside"] <= 2, b
+    for sd in scenes(inf):
+        timings = json.loads((sd / "scene_timings.json").read_text())
+        assert timings["denoise"] > 0
+
+
+def test_denoising_the_passes_is_cycles_own_denoiser(denoised_pair, tmp_path):
+    """The compositor's OIDN on a full frame's passes writes the bytes Cycles' built-in OIDN writes
+    (same guides, prefilter, quality and view transform), and it removes noise."""
+    inf, _ = denoised_pair
+    code = f"""
+import numpy as np, sys
+from datagen.objects import ObjectLibrary
+from datagen.recipe import load_recipe
+from datagen.render.blender import BlenderScene
+from datagen.render.runner import resolve_intrinsics
+from datagen.geometry import look_at_cv
+from datagen.scene import sample_scene
+R = load_recipe({str(inf / 'recipe.yaml')!r})
+lib = ObjectLibrary(R.objects.models_dir)
+bs = BlenderScene(lib, resolve_intrinsics(R))
+bs.build(sample_scene(R, lib, 0, "train_pbr", R.render.seed))
+bs.set_camera(look_at_cv(np.array([450.0, -300.0, 500.0]), np.zeros(3)))
+own, _ = bs.render_beauty(R.render, 3)
+passes, _ = bs.render_passes(R.render, 3)
+ours, _ = bs.denoise(passes)
+noisy, _ = bs.render_beauty(R.render.model_copy(update={{"denoiser": "none"}}), 3)
+np.savez({str(tmp_path / 'd.npz')!r}, own=own, ours=ours, noisy=noisy)
+"""
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    d = np.load(tmp_path / "d.npz")
+    assert np.array_equal(d["ours"], d["own"]), np.abs(d["ours"].astype(int) - d["own"]).max()
+
+    def roughness(x):
+        return np.abs(cv2.Laplacian(x.astype(np.float64).mean(-1), cv2.CV_64F)).mean()
+    assert roughness(d["ours"]) < 0.8 * roughness(d["noisy"])

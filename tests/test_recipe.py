@@ -27,7 +27,7 @@ BASE = "objects:\n  targets: [{object: teabox}]\n"
     ("markers: {radius_mm: -1}\n", ["markers.radius_mm", "positive", "-1"]),
     ("cameras: {elevation_deg: [50, 10]}\n", ["cameras.elevation_deg", "above high"]),
     ("render: {resolution: [4, 4]}\n", ["render.resolution"]),
-    ("render: {denoiser: oidn}\n", ["render.denoiser: oidn needs render.twins: full"]),
+    ("render: {denoiser: optix}\n", ["render.denoiser: optix needs render.twins: full", "oidn"]),
     ("render: {twins: half}\n", ["render.twins", "influence", "full"]),
     ("lights: {colour: 3}\n", ["lights.colour", "unknown field"]),
     ("cameras: {distance_mm: [100, 9000]}\n", ["cameras.distance_mm", "room.size_mm"]),

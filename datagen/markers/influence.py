@@ -31,14 +31,14 @@ def camera_lights(lights: list[dict], T_cam_world: np.ndarray) -> list[Light]:
     """`SceneDesc.lights()` (world) in the camera frame of `T_cam_world` (4x4, mm)."""
     R, t = np.asarray(T_cam_world, float)[:3, :3], np.asarray(T_cam_world, float)[:3, 3]
     out = []
-    for l in lights:
-        c = R @ np.asarray(l["center"], float) + t
-        if l["kind"] == "sphere":
-            out.append(Light(c, float(l["radius"])))
-        elif l["kind"] == "rect":
-            out.append(Light(c, float(np.hypot(*l["half_size"])), R @ np.asarray(l["normal"], float)))
+    for light in lights:
+        c = R @ np.asarray(light["center"], float) + t
+        if light["kind"] == "sphere":
+            out.append(Light(c, float(light["radius"])))
+        elif light["kind"] == "rect":
+            out.append(Light(c, float(np.hypot(*light["half_size"])), R @ np.asarray(light["normal"], float)))
         else:
-            raise ValueError(f"unknown light kind {l['kind']!r}")
+            raise ValueError(f"unknown light kind {light['kind']!r}")
     return out
 
 

@@ -42,7 +42,9 @@ def breakdown(dataset: Path, split: str, csv: Path) -> dict:
         dep.append(float(abs(dt[2])))
         rot.append(rotation_error_deg(e["R"], Rg))
         tra.append(translation_error_mm(e["t"], tg))
-    med = (lambda v: float(np.median(v)) if v else None)
+
+    def med(v):
+        return float(np.median(v)) if v else None
     return {"instances": res["instances"], "add_s": res["add_s"], "auc_add_s": res["auc_add_s"],
             "auc_adds": res["auc_adds"], "median_rot_deg": med(rot), "median_trans_mm": med(tra),
             "median_lateral_mm": med(lat), "median_depth_mm": med(dep),

@@ -422,6 +422,104 @@ class BlenderScene:
         `region` (x0, y0, x1, y1, pixels, end exclusive) renders only that box (Cycles render border,
         full frame kept); pixels outside it are undefined and must come from elsewhere.
         """
+        self._setup_beauty(cfg, seed, region, denoise=cfg.denoiser != "none")
+        s = self.sc.render.image_settings
+        s.media_type = "IMAGE"
+        s.file_format, s.color_depth, s.compression = "PNG", "8", 0
+        s.color_mode = "RGB"
+        raw = self._tmp / f"beauty_{os.getpid()}.png"
+        self.sc.render.filepath = str(raw)
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        dt = time.perf_counter() - t0
+        self.sc.render.use_border = False
+        return read_image(raw), dt
+
+    def render_passes(self, cfg, seed: int, region: tuple[int, int, int, int] | None = None
+                      ) -> tuple[dict[str, np.ndarray], float]:
+        """The noisy beauty as the denoiser takes it: linear RGB, albedo and normal guides (float32,
+        H x W x 3 each, top row first) and the render seconds. Twins composited from these in their
+        borders and denoised afterwards (`denoise`) agree with denoised full twins; a frame denoised
+        inside its border does not (OIDN sees only the border)."""
+        self._setup_beauty(cfg, seed, region, denoise=False)
+        vl = self.sc.view_layers[0]
+        vl.cycles.denoising_store_passes = True
+        s = self.sc.render.image_settings
+        s.media_type = "MULTI_LAYER_IMAGE"
+        s.file_format, s.color_depth, s.exr_codec = "OPEN_EXR_MULTILAYER", "32", "ZIP"
+        path = self._tmp / f"passes_{os.getpid()}.exr"
+        self.sc.render.filepath = str(path)
+        t0 = time.perf_counter()
+        try:
+            bpy.ops.render.render(write_still=True)
+        finally:
+            vl.cycles.denoising_store_passes = False
+            self.sc.render.use_border = False
+        dt = time.perf_counter() - t0
+        want = {"rgb": ("Combined", "RGB"), "albedo": ("Denoising Albedo", "RGB"), "normal": ("Denoising Normal", "XYZ")}
+        found: dict[str, dict[str, np.ndarray]] = {}
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            for part in f.parts:
+                for name, ch in part.channels.items():
+                    for key, (pass_name, comps) in want.items():
+                        for c in comps:
+                            if name.endswith(f"{pass_name}.{c}"):
+                                found.setdefault(key, {})[c] = np.array(ch.pixels, np.float32)
+        out = {}
+        for key, (pass_name, comps) in want.items():
+            if len(found.get(key, {})) != 3:
+                raise DatagenError(f"{path}: Blender wrote no {pass_name} pass (channels {comps})")
+            out[key] = np.stack([found[key][c] for c in comps], -1)
+        return out, dt
+
+    def denoise(self, passes: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+        """OpenImageDenoise on full-frame passes (the compositor's Denoise node: albedo and normal
+        guides, accurate prefilter, high quality, HDR), then the scene's view transform to uint8 RGB,
+        as `render_beauty` writes it. Returns the image and the seconds."""
+        sc, W, H = self.sc, self.intr.width, self.intr.height
+        ds = bpy.data.scenes.get("datagen_denoise")
+        if ds is None:  # a scene with no render layers: rendering it only runs its compositor
+            ds = bpy.data.scenes.new("datagen_denoise")
+            ds.render.resolution_x, ds.render.resolution_y, ds.render.resolution_percentage = W, H, 100
+            ds.render.dither_intensity = 0.0
+            for attr in dir(ds.render):
+                if attr.startswith("use_stamp"):
+                    setattr(ds.render, attr, False)
+            ds.view_settings.view_transform = sc.view_settings.view_transform
+            ds.view_settings.look = sc.view_settings.look
+            ds.render.compositor_denoise_final_quality = "HIGH"
+            tree = bpy.data.node_groups.new("datagen_denoise", "CompositorNodeTree")
+            ds.compositing_node_group = tree
+            tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+            node = tree.nodes.new("CompositorNodeDenoise")
+            node.inputs["Prefilter"].default_value = "Accurate"
+            node.inputs["HDR"].default_value = True
+            out = tree.nodes.new("NodeGroupOutput")
+            tree.links.new(node.outputs["Image"], out.inputs[0])
+            for key, sock in (("rgb", "Image"), ("albedo", "Albedo"), ("normal", "Normal")):
+                im = bpy.data.images.new(f"datagen_denoise_{key}", W, H, alpha=True, float_buffer=True)
+                im.colorspace_settings.name = "Non-Color" if key == "normal" else "Linear Rec.709"
+                n = tree.nodes.new("CompositorNodeImage")
+                n.image = im
+                tree.links.new(n.outputs["Image"], node.inputs[sock])
+            s = ds.render.image_settings
+            s.media_type = "IMAGE"
+            s.file_format, s.color_depth, s.compression, s.color_mode = "PNG", "8", 0, "RGB"
+        gpu = self.device is not None and self.device.type != "CPU"
+        ds.render.compositor_device = ds.render.compositor_denoise_device = "GPU" if gpu else "CPU"
+        t0 = time.perf_counter()
+        for key in ("rgb", "albedo", "normal"):
+            im = bpy.data.images[f"datagen_denoise_{key}"]
+            rgba = np.ones((H, W, 4), np.float32)
+            rgba[..., :3] = passes[key]
+            im.pixels.foreach_set(rgba[::-1].ravel())  # Blender's rows run bottom up
+            im.pack()  # the compositor reads the packed buffer, not the unsaved pixels
+        raw = self._tmp / f"denoised_{os.getpid()}.png"
+        ds.render.filepath = str(raw)
+        bpy.ops.render.render(write_still=True, scene=ds.name)
+        return read_image(raw), time.perf_counter() - t0
+
+    def _setup_beauty(self, cfg, seed: int, region, denoise: bool) -> None:
         sc = self.sc
         W, H = self.intr.width, self.intr.height
         sc.render.use_border = region is not None
@@ -435,7 +533,7 @@ class BlenderScene:
         c.use_adaptive_sampling = cfg.adaptive_threshold > 0
         if cfg.adaptive_threshold > 0:
             c.adaptive_threshold = cfg.adaptive_threshold
-        c.use_denoising = cfg.denoiser != "none"
+        c.use_denoising = denoise
         if c.use_denoising:  # guided by albedo and normal, prefiltered: the settings OIDN is trained for
             c.denoiser = "OPTIX" if cfg.denoiser == "optix" else "OPENIMAGEDENOISE"
             c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
@@ -450,17 +548,6 @@ class BlenderScene:
         c.use_light_tree = cfg.light_tree
         c.filter_width = 1.5
         c.seed = seed
-        s = sc.render.image_settings
-        s.media_type = "IMAGE"
-        s.file_format, s.color_depth, s.compression = "PNG", "8", 0
-        s.color_mode = "RGB"
-        raw = self._tmp / f"beauty_{os.getpid()}.png"
-        sc.render.filepath = str(raw)
-        t0 = time.perf_counter()
-        bpy.ops.render.render(write_still=True)
-        dt = time.perf_counter() - t0
-        sc.render.use_border = False
-        return read_image(raw), dt
 
     def render_labels(self, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
         """Exact per-pixel Z depth (mm, 0 = none) and object pass index at pixel centres.

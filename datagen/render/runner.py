@@ -174,7 +174,7 @@ class SceneRenderer:
         R = self.recipe
         t = {"build": 0.0, "physics": 0.0, "camera_sampling": 0.0, "labels": 0.0, "markers": 0.0,
              "render_rgb": 0.0, "render_rgb_marker": 0.0, "render_rgb_markeraug": 0.0, "twin_regions": 0.0,
-             "write": 0.0}
+             "denoise": 0.0, "write": 0.0}
         t0 = time.perf_counter()
         desc = sample_scene(R, self.library, scene_id, split, seed)
         rngs = scene_rngs(seed, split, scene_id)
@@ -292,8 +292,14 @@ class SceneRenderer:
             name = f"{im_id:06d}.{ext}"
             rc = R.render
             self.bs.show_markers(None)
+            passes = rc.denoiser == "oidn"  # denoised after compositing: twins agree with full ones
             with quiet_stdout():
-                plain, dt = self.bs.render_beauty(rc, view_seed)
+                if passes:
+                    plain_p, dt = self.bs.render_passes(rc, view_seed)
+                    plain, dt_d = self.bs.denoise(plain_p)
+                    t["denoise"] += dt_d
+                else:
+                    plain, dt = self.bs.render_beauty(rc, view_seed)
             t["render_rgb"] += dt
             write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
             variant_passes = {}
@@ -313,14 +319,24 @@ class SceneRenderer:
                     t["twin_regions"] += time.perf_counter() - t0
                 else:
                     borders = [(0, 0, W, H)]
-                img, dt = plain.copy(), 0.0
+                img, dt = (({k: a.copy() for k, a in plain_p.items()} if passes else plain.copy()), 0.0)
                 for box in borders:
                     x0, y0, x1, y1 = box
+                    border = None if box == (0, 0, W, H) else box
                     with quiet_stdout():
-                        part, dt_box = self.bs.render_beauty(rc, view_seed, None if box == (0, 0, W, H) else box)
-                    img[y0:y1, x0:x1] = part[y0:y1, x0:x1]
+                        if passes:
+                            part, dt_box = self.bs.render_passes(rc, view_seed, border)
+                            for k in img:
+                                img[k][y0:y1, x0:x1] = part[k][y0:y1, x0:x1]
+                        else:
+                            part, dt_box = self.bs.render_beauty(rc, view_seed, border)
+                            img[y0:y1, x0:x1] = part[y0:y1, x0:x1]
                     dt += dt_box
                 t[f"render_rgb_{variant}"] += dt
+                if passes:
+                    with quiet_stdout():
+                        img, dt_d = self.bs.denoise(img)
+                    t["denoise"] += dt_d
                 write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
                 twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
                 variant_passes[variant] = (d_v, i_v, spec, centers)
