@@ -506,7 +506,8 @@ class BlenderScene:
             s.media_type = "IMAGE"
             s.file_format, s.color_depth, s.compression, s.color_mode = "PNG", "8", 0, "RGB"
         gpu = self.device is not None and self.device.type != "CPU"
-        ds.render.compositor_device = ds.render.compositor_denoise_device = "GPU" if gpu else "CPU"
+        ds.render.compositor_device = "CPU"  # the GPU compositor needs a GPU context headless bpy may lack
+        ds.render.compositor_denoise_device = "AUTO" if gpu else "CPU"  # OIDN itself on the rendering GPU
         t0 = time.perf_counter()
         for key in ("rgb", "albedo", "normal"):
             im = bpy.data.images[f"datagen_denoise_{key}"]
