@@ -237,16 +237,18 @@ def test_full_disk_gives_a_clear_error_and_keeps_completed_scenes(tmp_path):
 
 
 def test_a_folder_rendered_before_a_recipe_field_existed_resumes(tiny_dataset, tmp_path):
-    """A recipe.yaml without a field added later (at its default) is the same recipe."""
+    """A recipe.yaml without a field added later (at its default) is the same recipe, and it is left
+    as written: the variants built from the render record its hash."""
     out = tmp_path / "ds"
     shutil.copytree(tiny_dataset, out)
     rfile = out / "recipe.yaml"
     body = yaml.safe_load(rfile.read_text())
     assert body["render"].pop("persistent_data") is True  # the default
     rfile.write_text(yaml.safe_dump(body, sort_keys=False))
+    written = rfile.read_bytes()
     p = datagen("render", TINY, "--out", out, *TINY_ARGS)
     assert p.returncode == 0
-    assert "persistent_data" in yaml.safe_load(rfile.read_text())["render"]
+    assert rfile.read_bytes() == written
 
 
 def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_path):
