@@ -208,7 +208,7 @@ def cmd_study(a) -> int:
             raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
         external.append((label, variant, csv))
     run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
-              estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins)
+              estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs)
     print((Path(a.out) / "report.md").read_text())
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
@@ -414,6 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "type (optix, hip, oneapi, metal) for rendering with training on auto")
     st.add_argument("--twins", choices=["influence", "full"], help="marker twins rendered only where their markers "
                    "can change the image, or in full (default: render.twins, influence)")
+    st.add_argument("--jobs", type=int, help="models trained at once, each with cores / jobs threads (default: 2 "
+                    "on a CPU with 2 or more cores, 1 on a GPU)")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)

@@ -62,18 +62,62 @@ class _Steps:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
 
 
+def _default_jobs(device: str) -> int:
+    """Two models at once on a CPU: two 1-thread trainings on 2 cores do 1.26x the epochs of one
+    2-thread training (7.3 vs 4.6 s per epoch each, small scale); one on a GPU."""
+    import os
+
+    from .pose.train import pick_device
+    return 2 if str(pick_device(device)) == "cpu" and (os.cpu_count() or 1) >= 2 else 1
+
+
+def _train_worker_init(threads: int) -> None:
+    import torch
+    torch.set_num_threads(threads)
+
+
+def _train_job(job):
+    ds, run, seed, kw = job
+    return train(ds, run, seed=seed, progress=False, **kw)["config"]["seed"]
+
+
+def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
+    """Train `runs` (dataset, run folder, seed) in `jobs` spawned processes, in order; a failure
+    stops the study with its message (the other runs' checkpoints are kept and resume)."""
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    log_jobs = f"{len(runs)} models, {jobs} at a time, {threads} thread(s) each"
+    print(f"training {log_jobs}", flush=True)
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_train_worker_init,
+                             initargs=(threads,)) as pool:
+        futs = [pool.submit(_train_job, (ds, run, seed, kw)) for ds, run, seed in runs]
+        try:
+            for f in futs:
+                f.result()
+        except BaseException:
+            for f in futs:
+                f.cancel()
+            raise
+
+
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
               progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
-              estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None) -> dict:
+              estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None,
+              jobs: int | None = None) -> dict:
     """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
     trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
-    test split; its numbers go in the report beside the built-in estimator's."""
+    test split; its numbers go in the report beside the built-in estimator's. `jobs`: models trained
+    at once, each with cores // jobs threads (default: 2 on a CPU with 2 or more cores, else 1)."""
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
     seeds = sc["seeds"] if seeds is None else seeds
     if seeds < 1:
         raise DatagenError(f"--seeds must be >= 1, got {seeds}")
+    if jobs is not None and jobs < 1:
+        raise DatagenError(f"--jobs must be >= 1, got {jobs}")
     out = check_out(out, "--out")
     steps = _Steps()
     render_dir = out / "render"
@@ -117,12 +161,18 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     train_s: dict[str, list[float]] = {}
     # seed-major: every dataset's first model before any second seed, so an interrupted study
     # (it resumes) already holds one complete comparison
-    for s, name in [(s, n) for s in range(max(n_seeds.values())) for n in datasets if s < n_seeds[n]]:
+    order = [(s, n) for s in range(max(n_seeds.values())) for n in datasets if s < n_seeds[n]]
+    kw = dict(epochs=sc["epochs"], device=device, estimator=estimator, coords_cache=cache)
+    jobs = _default_jobs(device) if jobs is None else jobs
+    todo = [(datasets[n], rdir / n / f"seed{s}", s) for s, n in order if not (rdir / n / f"seed{s}" / "model.pt").is_file()]
+    if jobs > 1 and len(todo) > 1:
+        with steps("train"):
+            _train_parallel(todo, jobs, kw)
+    for s, name in order:
         ds = datasets[name]
         run = rdir / name / f"seed{s}"
-        with steps("train"):
-            rec = train(ds, run, epochs=sc["epochs"], seed=s, device=device, progress=progress,
-                        estimator=estimator, coords_cache=cache)
+        with steps("train"):  # finds a run trained above finished
+            rec = train(ds, run, seed=s, progress=progress, **kw)
         train_s.setdefault(name, []).append(rec.get("seconds", 0.0))
         evals = [("test", name)]
         if name in ("I", "II"):

@@ -73,7 +73,9 @@ def test_fine_tuning_and_mismatched_runs(tiny_dataset_320, tiny_dataset, tmp_pat
 
 def test_tiny_study_end_to_end(tmp_path):
     out = tmp_path / "study"
-    datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress")
+    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress")
+    if (os.cpu_count() or 1) >= 2:  # two models at a time on a CPU, one thread each
+        assert "2 at a time" in p.stdout, p.stdout[-2000:]
     report = (out / "report.md").read_text()
     summary = json.loads((out / "study.json").read_text())
     for v in ("I", "II", "III", "IV", "V", "VI", "VII"):
@@ -122,3 +124,5 @@ def test_tiny_study_end_to_end(tmp_path):
     p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--no-progress", "--external", "gdrnet=x.csv",
                 check=False)
     assert p.returncode != 0 and "TRAINER:VARIANT=RESULTS.csv" in p.stderr
+    p = datagen("study", TINY, "--out", tmp_path / "j0", "--scale", "tiny", "--jobs", "0", check=False)
+    assert p.returncode == 2 and "--jobs must be >= 1" in p.stderr and not (tmp_path / "j0").exists(), p.stderr
