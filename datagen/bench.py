@@ -82,6 +82,7 @@ def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
 
     from .markers.influence import boxes_mask
     denoised = load_recipe(influence / "recipe.yaml").render.denoiser != "none"
+    bound_inside = 8 if denoised else 0
     out_d, worst_in, blob, n = [], 0, 0, 0
     for sd in list_scenes(influence / split):
         twins = read_json(sd / "scene_twins.json")["boxes"]
@@ -102,9 +103,9 @@ def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
             "p9999_abs_diff_outside": float(np.percentile(o, 99.99)) if o.size else 0.0,
             "max_abs_diff_outside": int(o.max()) if o.size else 0, "largest_blob_above_8": blob,
             "pixels_above_8_outside": int((o > 8).sum()), "max_abs_diff_inside": worst_in, "denoised": denoised,
-            "bound_inside": 8 if denoised else 0,
+            "bound_inside": bound_inside,
             "meets_bound": bool(o.size == 0 or (o.mean() <= 0.1 and np.percentile(o, 99.99) <= 4 and blob <= 4))
-            and worst_in <= (8 if denoised else 0)}
+            and worst_in <= bound_inside}
 
 
 def bench_twins(recipe: Path, out: Path, scenes: int = 1, views: int = 3, resolution=None, denoiser: str | None = None
@@ -298,7 +299,7 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
            "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
         res["twins"] = bench_twins(recipe, out)
-        res["twins_denoised"] = bench_twins(recipe, out, views=1, resolution=(320, 240), denoiser="oidn")
+        res["twins_denoised"] = bench_twins(recipe, out, views=3, resolution=(320, 240), denoiser="oidn")
         res["denoise"] = bench_denoise(recipe, out)
         res["persistent_data"] = bench_persistent(recipe, out)
         res["memory"] = bench_memory(tiny, out)

@@ -76,9 +76,8 @@ def _train_worker_init(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _train_job(job):
-    ds, run, seed, kw = job
-    return train(ds, run, seed=seed, progress=False, **kw)["config"]["seed"]
+def _train_job(ds, run, seed, kw) -> None:
+    train(ds, run, seed=seed, progress=False, **kw)
 
 
 def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
@@ -88,17 +87,15 @@ def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
     import os
     from concurrent.futures import ProcessPoolExecutor
     threads = max(1, (os.cpu_count() or 1) // jobs)
-    log_jobs = f"{len(runs)} models, {jobs} at a time, {threads} thread(s) each"
-    print(f"training {log_jobs}", flush=True)
+    print(f"training {len(runs)} models, {jobs} at a time, {threads} thread(s) each", flush=True)
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_train_worker_init,
                              initargs=(threads,)) as pool:
-        futs = [pool.submit(_train_job, (ds, run, seed, kw)) for ds, run, seed in runs]
+        futs = [pool.submit(_train_job, ds, run, seed, kw) for ds, run, seed in runs]
         try:
             for f in futs:
                 f.result()
         except BaseException:
-            for f in futs:
-                f.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)
             raise
 
 

@@ -319,7 +319,8 @@ class SceneRenderer:
                     t["twin_regions"] += time.perf_counter() - t0
                 else:
                     borders = [(0, 0, W, H)]
-                img, dt = (({k: a.copy() for k, a in plain_p.items()} if passes else plain.copy()), 0.0)
+                img = {k: a.copy() for k, a in plain_p.items()} if passes else plain.copy()
+                dt = 0.0
                 for box in borders:
                     x0, y0, x1, y1 = box
                     border = None if box == (0, 0, W, H) else box
