@@ -27,8 +27,8 @@ SCALES = {
     "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4, seeds=1,
                  grid="full"),
     # one CPU afternoon on 2 cores: 500 training images from 100 scenes, 200 markerless test instances
-    # (one instance = 0.5 %); 180 gdr epochs (~14 min per model): I-IV with 3 seeds, V and the noise grid
-    # (thinned to the paper's thresholds) with one, 15 models in ~3.5 h
+    # (one instance = 0.5 %); 180 gdr epochs (~22 min per model, two at a time: ~11 min each): I-IV with
+    # 3 seeds, V and the noise grid (thinned to the paper's thresholds) with one, 15 models in ~2.8 h
     "small": dict(scenes=100, views=5, test_scenes=100, test_views=2, resolution=(256, 192), samples=4, epochs=180,
                   seeds=3, grid="thresholds", one_seed=("V",)),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40,
