@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import DatagenError
 from .pose.evaluate import evaluate_files
-from .fileio import write_bytes_atomic, write_json_atomic
+from .fileio import read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out
 from .perturb import PAPER_GRID, noise_name, perturb_grid
 from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
@@ -48,10 +48,13 @@ def _csv_name(dataset: str, seed: int, split: str) -> str:
 
 
 class _Steps:
-    """Wall time per study step (reused steps take ~0 s), for the report."""
+    """Wall time per study step, summed over every run of the study folder (kept in `file`): a
+    study interrupted and resumed reports what its steps cost in all, not only the last run's
+    (where reused steps take ~0 s)."""
 
-    def __init__(self):
-        self.times: dict[str, float] = {}
+    def __init__(self, file: Path):
+        self.file = file
+        self.times: dict[str, float] = dict(read_json(file).get("seconds", {})) if file.is_file() else {}
 
     @contextlib.contextmanager
     def __call__(self, name):
@@ -60,6 +63,7 @@ class _Steps:
             yield
         finally:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+            write_json_atomic(self.file, {"seconds": self.times})
 
 
 def _default_jobs(device: str) -> int:
@@ -116,7 +120,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     if jobs is not None and jobs < 1:
         raise DatagenError(f"--jobs must be >= 1, got {jobs}")
     out = check_out(out, "--out")
-    steps = _Steps()
+    steps = _Steps(out / "study_steps.json")
     render_dir = out / "render"
     common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False,
                   device=device, twins=twins)
@@ -420,7 +424,8 @@ def write_report(out: Path, summary: dict) -> None:
     if curves:
         lines += ["", "## Accuracy vs threshold", ""] + [f"![{p}]({p})" for p in curves]
     if summary.get("step_seconds"):
-        lines += ["", "## Time per step (this run; reused steps take ~0 s)", "", "| step | seconds |", "|---|---|"]
+        lines += ["", "## Time per step (summed over every run of this study folder)", "", "| step | seconds |",
+                  "|---|---|"]
         lines += [f"| {k} | {v:.0f} |" for k, v in summary["step_seconds"].items()]
         ts = [x for v in summary.get("train_seconds", {}).values() for x in v if x]
         if ts:

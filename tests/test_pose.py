@@ -116,9 +116,12 @@ def test_tiny_study_end_to_end(tmp_path):
     csv = tmp_path / "gdrn-iter0_I-test.csv"
     csv.write_text("\n".join(rows) + "\n")
     model_mtime = (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns
+    first = summary["step_seconds"]
     datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress",
             "--external", f"gdrnet:I={csv}")
     assert (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns == model_mtime
+    again = json.loads((out / "study.json").read_text())["step_seconds"]  # the rerun's time adds to the first's
+    assert again["train"] >= first["train"] > 0 and again["render train"] >= first["render train"] > 0, (first, again)
     ext = [ln for ln in (out / "report.md").read_text().splitlines() if ln.startswith("| gdrnet | I |")]
     assert ext and "100.0" in ext[0] and "1.00" in ext[0], ext
     p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--no-progress", "--external", "gdrnet=x.csv",
