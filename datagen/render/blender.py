@@ -73,6 +73,36 @@ def mesh_from_data(name: str, md: MeshData) -> bpy.types.Mesh:
     return me
 
 
+def _repeatable_output(sc) -> None:
+    """No dither and no date/time/render-time stamps: same scene, same bytes."""
+    sc.render.dither_intensity = 0.0
+    for attr in dir(sc.render):
+        if attr.startswith("use_stamp"):
+            setattr(sc.render, attr, False)
+
+
+def _png_output(sc) -> None:
+    s = sc.render.image_settings
+    s.media_type = "IMAGE"
+    s.file_format, s.color_depth, s.compression, s.color_mode = "PNG", "8", 0, "RGB"
+
+
+def _exr_channels(path: Path, suffixes: list[str]) -> dict[str, np.ndarray]:
+    """The channels of a multilayer EXR whose names end with `suffixes` (Blender prefixes the view
+    layer; bpy 5 writes each pass as its own part), by suffix; a missing one is an error."""
+    out = {}
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                for suf in suffixes:
+                    if name.endswith(suf):
+                        out[suf] = np.array(ch.pixels)
+    missing = [x for x in suffixes if x not in out]
+    if missing:
+        raise DatagenError(f"{path}: Blender wrote no {', '.join(missing)} channel(s)")
+    return out
+
+
 class BlenderScene:
     """One scene in Blender. Rebuilt from factory settings per scene so nothing leaks between scenes."""
 
@@ -106,10 +136,7 @@ class BlenderScene:
             sc.render.threads = self.threads
         sc.render.resolution_x, sc.render.resolution_y = self.intr.width, self.intr.height
         sc.render.resolution_percentage = 100
-        sc.render.dither_intensity = 0.0
-        for attr in dir(sc.render):  # no date/time/render-time stamps: same scene, same bytes
-            if attr.startswith("use_stamp"):
-                setattr(sc.render, attr, False)
+        _repeatable_output(sc)
         sc.view_settings.view_transform = "Standard"
         sc.view_settings.look = "None"
         sc.cycles.use_animated_seed = False
@@ -423,10 +450,7 @@ class BlenderScene:
         full frame kept); pixels outside it are undefined and must come from elsewhere.
         """
         self._setup_beauty(cfg, seed, region, denoise=cfg.denoiser != "none")
-        s = self.sc.render.image_settings
-        s.media_type = "IMAGE"
-        s.file_format, s.color_depth, s.compression = "PNG", "8", 0
-        s.color_mode = "RGB"
+        _png_output(self.sc)
         raw = self._tmp / f"beauty_{os.getpid()}.png"
         self.sc.render.filepath = str(raw)
         t0 = time.perf_counter()
@@ -457,20 +481,9 @@ class BlenderScene:
             self.sc.render.use_border = False
         dt = time.perf_counter() - t0
         want = {"rgb": ("Combined", "RGB"), "albedo": ("Denoising Albedo", "RGB"), "normal": ("Denoising Normal", "XYZ")}
-        found: dict[str, dict[str, np.ndarray]] = {}
-        with OpenEXR.File(str(path), separate_channels=True) as f:
-            for part in f.parts:
-                for name, ch in part.channels.items():
-                    for key, (pass_name, comps) in want.items():
-                        for c in comps:
-                            if name.endswith(f"{pass_name}.{c}"):
-                                found.setdefault(key, {})[c] = np.array(ch.pixels, np.float32)
-        out = {}
-        for key, (pass_name, comps) in want.items():
-            if len(found.get(key, {})) != 3:
-                raise DatagenError(f"{path}: Blender wrote no {pass_name} pass (channels {comps})")
-            out[key] = np.stack([found[key][c] for c in comps], -1)
-        return out, dt
+        ch = _exr_channels(path, [f"{p}.{c}" for p, comps in want.values() for c in comps])
+        return {k: np.stack([ch[f"{p}.{c}"] for c in comps], -1).astype(np.float32)
+                for k, (p, comps) in want.items()}, dt
 
     def denoise(self, passes: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
         """OpenImageDenoise on full-frame passes (the compositor's Denoise node: albedo and normal
@@ -481,10 +494,7 @@ class BlenderScene:
         if ds is None:  # a scene with no render layers: rendering it only runs its compositor
             ds = bpy.data.scenes.new("datagen_denoise")
             ds.render.resolution_x, ds.render.resolution_y, ds.render.resolution_percentage = W, H, 100
-            ds.render.dither_intensity = 0.0
-            for attr in dir(ds.render):
-                if attr.startswith("use_stamp"):
-                    setattr(ds.render, attr, False)
+            _repeatable_output(ds)
             ds.view_settings.view_transform = sc.view_settings.view_transform
             ds.view_settings.look = sc.view_settings.look
             ds.render.compositor_denoise_final_quality = "HIGH"
@@ -502,9 +512,7 @@ class BlenderScene:
                 n = tree.nodes.new("CompositorNodeImage")
                 n.image = im
                 tree.links.new(n.outputs["Image"], node.inputs[sock])
-            s = ds.render.image_settings
-            s.media_type = "IMAGE"
-            s.file_format, s.color_depth, s.compression, s.color_mode = "PNG", "8", 0, "RGB"
+            _png_output(ds)
         gpu = self.device is not None and self.device.type != "CPU"
         ds.render.compositor_device = "CPU"  # the GPU compositor needs a GPU context headless bpy may lack
         ds.render.compositor_denoise_device = "AUTO" if gpu else "CPU"  # OIDN itself on the rendering GPU
@@ -574,16 +582,9 @@ class BlenderScene:
         t0 = time.perf_counter()
         bpy.ops.render.render(write_still=True)
         dt = time.perf_counter() - t0
-        depth = index = None
-        with OpenEXR.File(str(path), separate_channels=True) as f:
-            for part in f.parts:
-                for name, ch in part.channels.items():
-                    if name.endswith("Depth.Z"):
-                        depth = np.array(ch.pixels, np.float64)
-                    elif name.endswith("Object Index.X"):
-                        index = np.rint(ch.pixels).astype(np.int32)
-        if depth is None or index is None:
-            raise DatagenError(f"{path}: Blender wrote no Depth/Object Index pass")
+        ch = _exr_channels(path, ["Depth.Z", "Object Index.X"])
+        depth = ch["Depth.Z"].astype(np.float64)
+        index = np.rint(ch["Object Index.X"]).astype(np.int32)
         depth = depth / MM
         depth[~np.isfinite(depth) | (depth > 1e8)] = 0.0
         return depth, index, dt
