@@ -207,8 +207,13 @@ def cmd_study(a) -> int:
         if not (sep and sep2 and label and variant and csv):
             raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
         external.append((label, variant, csv))
-    run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
-              estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs)
+    res = run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
+                    estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs,
+                    real_tests=a.real_test)
+    if a.prepare_only:  # no report: the datasets are the result
+        for name, path in res["datasets"].items():
+            print(f"{name}: {path}")
+        return 0
     print((Path(a.out) / "report.md").read_text())
     print(f"report: {Path(a.out) / 'report.md'}")
     return 0
@@ -416,6 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "can change the image, or in full (default: render.twins, influence)")
     st.add_argument("--jobs", type=int, help="models trained at once, each with cores / jobs threads (default: 2 "
                     "on a CPU with 2 or more cores, 1 on a GPU)")
+    st.add_argument("--real-test", action="append", metavar="DIR[:SPLIT]",
+                    help="also test every model of I-V on a real BOP test split (e.g. YCB-V's test; objects matched "
+                         "by names.json or geometry, boxes from its scene_gt_info); repeatable; SPLIT defaults to test")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)

@@ -16,8 +16,10 @@ import numpy as np
 from .errors import DatagenError
 from .pose.evaluate import evaluate_files
 from .fileio import read_json, write_bytes_atomic, write_json_atomic
-from .guard import check_out
+from .guard import check_out, record_path
 from .perturb import PAPER_GRID, noise_name, perturb_grid
+from .pose.power import power, seed_components
+from .pose.realtest import build_view, match_objects, parse_spec
 from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
 from .pose.train import predict, train
 from .render.runner import render_dataset
@@ -106,11 +108,13 @@ def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
               progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
               estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None,
-              jobs: int | None = None) -> dict:
+              jobs: int | None = None, real_tests: list[str] | None = None) -> dict:
     """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
     trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
     test split; its numbers go in the report beside the built-in estimator's. `jobs`: models trained
-    at once, each with cores // jobs threads (default: 2 on a CPU with 2 or more cores, else 1)."""
+    at once, each with cores // jobs threads (default: 2 on a CPU with 2 or more cores, else 1).
+    `real_tests`: DIR[:SPLIT] of real BOP test splits every model of I-V is also tested on
+    (datagen.pose.realtest), with the same tables and paired comparisons."""
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
@@ -119,7 +123,16 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         raise DatagenError(f"--seeds must be >= 1, got {seeds}")
     if jobs is not None and jobs < 1:
         raise DatagenError(f"--jobs must be >= 1, got {jobs}")
-    out = check_out(out, "--out")
+    reals = [parse_spec(r) for r in real_tests or []]
+    if reals:  # objects matched before any work (against the recipe's library, which the datasets' models come from)
+        from .objects import ObjectLibrary
+        from .recipe import load_recipe
+        rc = load_recipe(recipe)
+        lib = ObjectLibrary(rc.objects.models_dir)
+        targets = {lib.resolve(t.object) for t in rc.objects.targets}
+        for root, _ in reals:
+            match_objects(lib.dir, root / "models", targets)
+    out = check_out(out, "--out", inputs=tuple(r for r, _ in reals))
     steps = _Steps(out / "study_steps.json")
     render_dir = out / "render"
     common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False,
@@ -205,17 +218,43 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         res = evaluate_files(datasets[variant], "test", csv)
         ext.append({"trainer": label, "variant": variant, "csv": str(csv), "dataset": str(datasets[variant]),
                     "split": "test"} | {k: res["overall"][k] for k in KEYS})
+    real = []
+    for root, split in reals:
+        with steps("real test"):
+            real.append(_real_test(root, split, out, datasets, order, rdir, cdir, device))
     with steps("statistics and report"):
         comparisons = compare_orderings(results, grid)
+        for r in real:
+            r["comparisons"] = compare_orderings(r["results"], [])
     from .pose.gdr import DEFAULT_SOLVER
     summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds,
                "estimator": estimator + (f", solver {DEFAULT_SOLVER}" if estimator == "gdr" else ""), "settings": sc,
                "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext,
-               "comparisons": comparisons, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
+               "comparisons": comparisons, "real_tests": real, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
                "train_seconds": train_s, "step_seconds": {k: round(v, 1) for k, v in steps.times.items()}}
     write_json_atomic(out / "study.json", summary)
     write_report(out, summary)
     return summary
+
+
+def _real_test(root: Path, split: str, out: Path, datasets: dict, order: list, rdir: Path, cdir: Path,
+               device: str) -> dict:
+    """Every model of I-V predicts the real split (through a view in our ids) and is evaluated on it."""
+    tag = "".join(ch for ch in f"{root.name}{split}" if ch.isalnum()) or "real"
+    view = out / "real" / tag
+    info = build_view(datasets["I"], root, split, view)
+    results: dict[str, list] = {}
+    for s, name in order:
+        if name not in VARIANTS:
+            continue
+        run, csv = rdir / name / f"seed{s}", cdir / _csv_name(f"{name}real{tag}", s, split)
+        if not csv.is_file() or csv.stat().st_mtime < max((run / "model.pt").stat().st_mtime,
+                                                          record_path(view).stat().st_mtime):
+            predict(run, view, csv, split=split, device=device)
+        res = evaluate_files(view, split, csv)
+        results.setdefault(name, []).append({k: res["overall"][k] for k in KEYS} |
+                                            {"csv": str(csv), "dataset": str(view), "split": split, "seed": s})
+    return {"root": str(root), "split": split, "view": str(view), **info, "results": results}
 
 
 def _per_instance(rows: list[dict]):
@@ -245,6 +284,7 @@ def compare_orderings(results: dict, grid) -> list[dict]:
         if (r, t) != (0.0, 0.0) and (r >= 2.5 or t >= 4.0):
             todo.append(("I", ">", name, f"Figures 5/6: label noise sigma_R {r:g} deg, sigma_t {t:g} mm falls below "
                                          f"sigma 0"))
+    fallback = {m: _seed_variance(results, m) for m in ("add_s", "auc_add_s")}
     out = []
     for a, rel, b, what in todo:
         if a not in results or b not in results:
@@ -254,21 +294,34 @@ def compare_orderings(results: dict, grid) -> list[dict]:
             raise DatagenError(f"{a} and {b} were tested on different instances; rerun the study")
         row = {"a": a, "relation": rel, "b": b, "what": what, "instances": len(ka), "seeds": [len(ea), len(eb)]}
         for metric in ("add_s", "auc_add_s"):
-            c = compare(instance_values(ea, da, metric), instance_values(eb, da, metric),
-                        success_a=ea < 0.1 * da, success_b=eb < 0.1 * da)
-            row[metric] = {"diff": c.diff, "lo": c.lo, "hi": c.hi}
+            va, vb = instance_values(ea, da, metric), instance_values(eb, da, metric)
+            c = compare(va, vb, success_a=ea < 0.1 * da, success_b=eb < 0.1 * da)
+            v = verdict(c, rel)
+            if metric == "add_s" and not (ea < 0.1 * da).any() and not (eb < 0.1 * da).any():  # 0 = 0 says nothing
+                v = "not separable at this scale"
+            row[metric] = {"diff": c.diff, "lo": c.lo, "hi": c.hi, "verdict": v,
+                           "power": power(va, vb, rel, seed_var=(fallback[metric],) * 2).as_dict()}
             if metric == "add_s":
                 row["mcnemar_p"], row["discordant"] = c.mcnemar_p, [c.a_only, c.b_only]
-                row["verdict"] = verdict(c, rel)
-                if not (ea < 0.1 * da).any() and not (eb < 0.1 * da).any():  # 0 = 0 says nothing
-                    row["verdict"] = "not separable at this scale"
+                row["verdict"] = v
         out.append(row)
     chain = [r for r in out if r["what"].startswith("Table 2: V lies between")]
     if len(chain) == 2:
-        v = combine([r["verdict"] for r in chain])
-        for r in chain:
-            r["chain_verdict"] = v
+        for metric in ("add_s", "auc_add_s"):
+            v = combine([r[metric]["verdict"] for r in chain])
+            for r in chain:
+                r[metric]["chain_verdict"] = v
+                if metric == "add_s":
+                    r["chain_verdict"] = v
     return out
+
+
+def _seed_variance(results: dict, metric: str) -> tuple[float, float] | None:
+    """Mean seed components (sv2, se2) of the variants trained with several seeds: what a one-seed
+    variant (V, the thinned noise grid) is assumed to have in the power figures."""
+    comps = [seed_components(instance_values(e, d, metric)) for v in VARIANTS if len(results.get(v, ())) > 1
+             for _, e, d in [_per_instance(results[v])]]
+    return tuple(float(np.mean(x)) for x in zip(*comps)) if comps else None
 
 
 def _stat(rows, key):
@@ -348,25 +401,66 @@ def _ci(d: dict) -> str:
     return f"{d['diff']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
 
 
-def _orderings(summary: dict) -> list[str]:
-    res = summary["results"]
+def _ordering_table(comparisons: list[dict]) -> list[str]:
+    """The orderings with both metrics' CIs and verdicts, then what scale would decide each."""
     lines = ["| ordering | the paper's claim | ΔADD-(S) [95 % CI] | ΔAUC of ADD-(S) [95 % CI] | McNemar p "
-             "(A only / B only) | verdict |", "|---|---|---|---|---|---|"]
-    for c in summary.get("comparisons", []):
-        v = c["verdict"] + (f" (chain II < V < IV: {c['chain_verdict']})" if "chain_verdict" in c else "")
+             "(A only / B only) | verdict on ADD-(S) | verdict on AUC of ADD-(S) |", "|---|---|---|---|---|---|---|"]
+
+    def named(c, metric):
+        d = c[metric] if "verdict" in c[metric] else {"verdict": c["verdict"]}  # studies written before per-metric verdicts
+        ch = d.get("chain_verdict", c.get("chain_verdict") if metric == "add_s" else None)
+        return d["verdict"] + (f" (chain II < V < IV: {ch})" if ch else "")
+    for c in comparisons:
         lines.append(f"| {c['a']} {c['relation']} {c['b']} | {c['what']} | {_ci(c['add_s'])} | {_ci(c['auc_add_s'])} | "
-                     f"{c['mcnemar_p']:.3g} ({c['discordant'][0]} / {c['discordant'][1]}) | {v} |")
-    lines += ["", f"Differences are A - B in points on the same {summary['comparisons'][0]['instances'] if summary.get('comparisons') else 0} "
+                     f"{c['mcnemar_p']:.3g} ({c['discordant'][0]} / {c['discordant'][1]}) | {named(c, 'add_s')} | "
+                     f"{named(c, 'auc_add_s')} |")
+    lines += ["", f"Differences are A - B in points on the same {comparisons[0]['instances'] if comparisons else 0} "
               f"test instances, averaged over seeds; the CI resamples test instances (paired) and each variant's "
               f"seeds (10,000 bootstrap draws). `holds`: the whole CI is on the paper's side of 0; `reversed`: the "
               f"whole CI is on the other side; `~` holds when the CI lies within ±5 points. McNemar's exact test "
               f"pairs seed s of A with seed s of B on each instance."]
+    return lines + _power(comparisons)
+
+
+def _orderings(summary: dict) -> list[str]:
+    res = summary["results"]
+    lines = _ordering_table(summary.get("comparisons", []))
     if "mean pose" in res and "I" in res:
         a, b = _stat(res["I"], "auc_add_s")[0], _stat(res["mean pose"], "auc_add_s")[0]
         lines += ["", f"The estimator trained on I {'beats' if a > b else 'does not beat'} the training set's mean "
                       f"pose: AUC of ADD-(S) {a:.1f} vs {b:.1f}, ADD-(S) {_stat(res['I'], 'add_s')[0]:.1f} vs "
                       f"{_stat(res['mean pose'], 'add_s')[0]:.1f}" + ("" if a > b else " (too little data or training "
                                                                        "for this scale)") + "."]
+    return lines
+
+
+def _power(comparisons: list[dict]) -> list[str]:
+    """What scale would decide each ordering: Var(diff) split into test instances and seeds, and the
+    instances (at these seeds) or seeds (at these instances) at which a difference this size is decided."""
+    rows = [(c, m) for c in comparisons for m in ("add_s", "auc_add_s") if "power" in c[m]]
+    if not rows:
+        return []
+    lines = ["", "### What scale would decide each ordering", "",
+             "| ordering | metric | Δ | SE | Var from test instances | Var from seeds | test instances to decide "
+             "(at these seeds) | seeds per variant to decide (at these instances) |", "|---|---|---|---|---|---|---|---|"]
+    borrowed = False
+    for c, m in rows:
+        p = c[m]["power"]
+        borrowed |= not p["seeds_estimated"]
+        if not p.get("decidable", True):
+            need_n = need_s = "never: no difference" if c["relation"] == ">" else "never: the difference exceeds the margin"
+        else:
+            need_n = f"{p['need_instances']:,}" if p["need_instances"] else "none: the seed part alone is too large"
+            need_s = f"{p['need_seeds']}" if p["need_seeds"] else "none (over 1000, or the instance part alone is too large)"
+        share = p["var_instances"] + p["var_seeds"]
+        lines.append(f"| {c['a']} {c['relation']} {c['b']} | {'ADD-(S)' if m == 'add_s' else 'AUC of ADD-(S)'} | "
+                     f"{p['diff']:+.1f} | {p['se']:.2f} | {p['var_instances']:.2f} ({100 * p['var_instances'] / share if share else 0:.0f} %) | "
+                     f"{p['var_seeds']:.2f} ({100 * p['var_seeds'] / share if share else 0:.0f} %) | {need_n} | {need_s} |")
+    lines += ["", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
+              "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
+              "part falls only with more trained models, the instance part with more test views."
+              + (" A variant with one seed is given the mean seed variance of the variants with several."
+                 if borrowed else "")]
     return lines
 
 
@@ -411,15 +505,28 @@ def write_report(out: Path, summary: dict) -> None:
         lines += ["", "## Label noise (Figures 5 and 6): AUC of ADD-(S) / ADD-(S)", "",
                   "| σR \\ σt (mm) | " + " | ".join(f"{t:g}" for t in sorted({g[1] for g in summary["grid"]})) + " |",
                   "|---|" + "---|" * len({g[1] for g in summary["grid"]})]
-        names = {(r, t): n for r, t, n in summary["grid"]}
+        at = {(r, t): n for r, t, n in summary["grid"]}
         for sr in sorted({g[0] for g in summary["grid"]}):
-            cells = [f"{_cell(res[names[sr, t]], 'auc_add_s')} / {_cell(res[names[sr, t]], 'add_s')}"
-                     if (sr, t) in names else "-" for t in sorted({g[1] for g in summary["grid"]})]
+            cells = [f"{_cell(res[at[sr, t]], 'auc_add_s')} / {_cell(res[at[sr, t]], 'add_s')}"
+                     if (sr, t) in at else "-" for t in sorted({g[1] for g in summary["grid"]})]
             lines.append(f"| {sr:g}° | " + " | ".join(cells) + " |")
         for p in _plots(out, summary):
             lines += ["", f"![{p}]({p})"]
     lines += ["", "## Do the paper's orderings hold? (ADD-(S) success, paired on the same test instances)", ""]
     lines += _orderings(summary)
+    for r in summary.get("real_tests", []):
+        lines += ["", f"## Real test images: {r['root']}:{r['split']}", "",
+                  f"{r['instances']} instances of the study's objects in {r['images']} images (their object ids -> "
+                  f"ours: {', '.join(f'{a} -> {b}' for a, b in r['matched'].items())}); boxes from its "
+                  f"scene_gt_info.json (oracle detector).", "",
+                  "| | trained on | AUC of ADD-S | AUC of ADD-(S) | ADD-(S) | rot err (deg) | trans err (mm) |",
+                  "|---|---|---|---|---|---|---|"]
+        for v in VARIANTS:
+            if v in r["results"]:
+                rows = r["results"][v]
+                lines.append(f"| {v} | {names[v]} | {_cell(rows, 'auc_adds')} | {_cell(rows, 'auc_add_s')} | "
+                             f"{_cell(rows, 'add_s')} | {_cell(rows, 'rot_err_deg', 2)} | {_cell(rows, 'trans_err_mm', 2)} |")
+        lines += ["", "Orderings on the real images:", ""] + _ordering_table(r.get("comparisons", []))
     curves = _curves(out, summary)
     if curves:
         lines += ["", "## Accuracy vs threshold", ""] + [f"![{p}]({p})" for p in curves]

@@ -12,6 +12,7 @@ import time
 import pytest
 
 from datagen.pose.evaluate import evaluate_files
+from datagen.pose.stats import per_instance_errors
 from datagen.pose.train import predict, train
 
 from conftest import ROOT, TINY, datagen
@@ -71,8 +72,43 @@ def test_fine_tuning_and_mismatched_runs(tiny_dataset_320, tiny_dataset, tmp_pat
     assert p.returncode == 2 and "does not validate" in p.stderr and "rgb: image 000000 missing" in p.stderr
 
 
+def _foreign_layout(src, dst, ids: dict[int, int]):
+    """src's test split as another BOP dataset would lay it out: other object ids, jpg images, no
+    names.json, and an instance of an object the study does not know (left out of the real-test view)."""
+    import cv2
+    (dst / "models").mkdir(parents=True)
+    info = json.loads((src / "models" / "models_info.json").read_text())
+    for o, n in ids.items():
+        shutil.copy(src / "models" / f"obj_{o:06d}.ply", dst / "models" / f"obj_{n:06d}.ply")
+    foreign = {str(n): info[str(o)] for o, n in ids.items()}
+    foreign["99"] = dict(info["1"], diameter=info["1"]["diameter"] * 4, size_x=info["1"]["size_x"] * 4)
+    (dst / "models" / "models_info.json").write_text(json.dumps(foreign))
+    shutil.copy(src / "camera.json", dst / "camera.json")
+    for sd in sorted(p for p in (src / "test").iterdir() if p.name.isdigit()):
+        out = dst / "test" / sd.name
+        (out / "rgb").mkdir(parents=True)
+        for png in sorted((sd / "rgb").glob("*.png")):
+            cv2.imwrite(str(out / "rgb" / f"{png.stem}.jpg"), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        gt = json.loads((sd / "scene_gt.json").read_text())
+        gi = json.loads((sd / "scene_gt_info.json").read_text())
+        for k in gt:
+            gt[k] = [dict(g, obj_id=ids[g["obj_id"]]) for g in gt[k]] + [dict(gt[k][0], obj_id=99)]
+            gi[k] = gi[k] + [gi[k][0]]
+        (out / "scene_gt.json").write_text(json.dumps(gt))
+        (out / "scene_gt_info.json").write_text(json.dumps(gi))
+        shutil.copy(sd / "scene_camera.json", out / "scene_camera.json")
+    targets = json.loads((src / "test_targets_bop19.json").read_text())
+    (dst / "test_targets_bop19.json").write_text(json.dumps([dict(t, obj_id=ids[t["obj_id"]]) for t in targets]))
+    return dst
+
+
 def test_tiny_study_end_to_end(tmp_path):
     out = tmp_path / "study"
+    # --prepare-only (make bench-pose's first step): the datasets and no report; the full run resumes from them
+    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress", "--prepare-only")
+    assert f"I: {out / 'variants' / 'I'}" in p.stdout and not (out / "report.md").exists(), p.stdout[-2000:]
+    assert not (out / "runs").exists()
+    datagen("validate", out / "variants" / "I")
     p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress")
     if (os.cpu_count() or 1) >= 2:  # two models at a time on a CPU, one thread each
         assert "2 at a time" in p.stdout, p.stdout[-2000:]
@@ -95,6 +131,12 @@ def test_tiny_study_end_to_end(tmp_path):
             c["verdict"].startswith("holds (within"), c
         row = [ln for ln in report.splitlines() if ln.startswith(f"| {key[0]} {key[1]} {key[2]} |")]
         assert row and c["verdict"] in row[0], key
+        # both metrics' verdicts, and what scale would decide each (power rows for both metrics)
+        assert c["add_s"]["verdict"] == c["verdict"] and c["auc_add_s"]["verdict"] in row[0], (key, row[0])
+        for m, label in (("add_s", "ADD-(S)"), ("auc_add_s", "AUC of ADD-(S)")):
+            pw = c[m]["power"]
+            assert pw["instances"] == c["instances"] and pw["se"] >= 0 and pw["var_instances"] >= 0, pw
+            assert any(ln.startswith(f"| {key[0]} {key[1]} {key[2]} | {label} | ") for ln in row[1:]), (key, m)
     # every number is reproduced by `datagen evaluate` from the saved CSV
     for label, rows in summary["results"].items():
         for r in rows:
@@ -124,6 +166,33 @@ def test_tiny_study_end_to_end(tmp_path):
     assert again["train"] >= first["train"] > 0 and again["render train"] >= first["render train"] > 0, (first, again)
     ext = [ln for ln in (out / "report.md").read_text().splitlines() if ln.startswith("| gdrnet | I |")]
     assert ext and "100.0" in ext[0] and "1.00" in ext[0], ext
+    # a real test split in a foreign layout (other ids, jpg, an object the study does not know) adds its tables
+    real = _foreign_layout(out / "variants" / "I", tmp_path / "foreign", {1: 7, 2: 3})
+    datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress",
+            "--real-test", f"{real}:test")
+    summary = json.loads((out / "study.json").read_text())
+    rt = summary["real_tests"][0]
+    assert rt["matched"] == {"3": 2, "7": 1} and (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns == model_mtime
+    mine = summary["results"]["I"][0]
+    n_test = len(per_instance_errors([(mine["dataset"], "test", mine["csv"])])[0])
+    assert rt["instances"] == len(per_instance_errors([(rt["view"], "test", rt["results"]["I"][0]["csv"])])[0]) == n_test
+    report = (out / "report.md").read_text()
+    sec = report[report.index(f"## Real test images: {real}:test"):]
+    for v in ("I", "II", "III", "IV", "V"):
+        assert any(ln.startswith(f"| {v} | ") for ln in sec.splitlines()), v
+    assert any(ln.startswith("| I > II | ") for ln in sec.splitlines()) and "seeds per variant to decide" in sec
+    assert {(c["a"], c["b"]) for c in rt["comparisons"]} >= {("I", "II"), ("III", "II"), ("III", "I")}
+    shutil.rmtree(real / "models")
+    shutil.copytree(ROOT / "objects" / "models", real / "models")  # other objects under the same ids: no match
+    for f in (real / "models").glob("names.json"):
+        f.unlink()
+    info = json.loads((real / "models" / "models_info.json").read_text())
+    (real / "models" / "models_info.json").write_text(json.dumps({k: dict(v, diameter=v["diameter"] * 3)
+                                                                  for k, v in info.items()}))
+    p = datagen("study", TINY, "--out", tmp_path / "r2", "--scale", "tiny", "--no-progress", "--real-test", str(real),
+                check=False)
+    assert p.returncode == 2 and "none of its objects is one the study trained on" in p.stderr, p.stderr[-2000:]
+    assert not (tmp_path / "r2").exists() or not any((tmp_path / "r2").iterdir()), "refused after it began"
     p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--no-progress", "--external", "gdrnet=x.csv",
                 check=False)
     assert p.returncode != 0 and "TRAINER:VARIANT=RESULTS.csv" in p.stderr

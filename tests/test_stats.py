@@ -84,3 +84,75 @@ def test_paired_differences_from_handmade_results_csvs(tiny_dataset, tmp_path):
     assert c.diff == pytest.approx(100.0 * (len(keys) - len(keys) // 2) / len(keys)) and c.lo > 0
     same = compare(instance_values(ea, diam, "add_s"), instance_values(ea, diam, "add_s"), n_boot=500)
     assert same.lo <= 0 <= same.hi
+
+
+def _simulate(rng, n, seeds, mu, su, sv, se):
+    """Per-instance values with known components: instance effects u (shared draw passed in), seed effects
+    of sd sv, interaction of sd se."""
+    return mu + su[None, :] + rng.normal(0, sv, (seeds, 1)) + rng.normal(0, se, (seeds, n))
+
+
+def test_power_components_and_needed_scale_match_the_analytic_values():
+    """Known components (paired instance sd 30, seed sds 3 and 2, interaction sd 20, effect 2 points):
+    estimated from 600 seeds x 1000 instances they are within 20 % of the truth (the variance estimates'
+    relative sd there is about sqrt(2/599) = 6 %, so 20 % is over 3 sd), and the scale they ask for
+    matches the analytic formula's within 20 %."""
+    from datagen.pose.power import Z95, components, decision_variance, power
+    rng = np.random.default_rng(5)
+    n, S = 1000, 600
+    u = rng.normal(0, 30, n)
+    a = _simulate(rng, n, S, 52.0, u, 3.0, 20.0)
+    b = _simulate(rng, n, S, 50.0, np.zeros(n), 2.0, 20.0)
+    c, estimated = components(a, b)
+    assert estimated
+    truth = dict(su2=900.0, svA=9.0, seA=400.0, svB=4.0, seB=400.0)
+    for k, v in truth.items():
+        assert abs(getattr(c, k) / v - 1) < 0.2, (k, getattr(c, k), v)
+    # analytic: at 3 seeds, Var = (900 + 400/3 + 400/3) / n + 9/3 + 4/3 must fall below (2 / 1.96)^2
+    target = (2.0 / Z95) ** 2
+    want_n = (900 + 800 / 3) / (target - 13 / 3) if target > 13 / 3 else None
+    assert want_n is None and c.need_instances(target, 3, 3) is None  # 3 seeds cannot decide 2 points
+    want_s = (400 / 10000 * 2 + 13) / (target - 900 / 10000)  # at 10,000 instances
+    assert abs(c.need_seeds(target, 10000) / want_s - 1) < 0.2, (c.need_seeds(target, 10000), want_s)
+    # at 20 seeds, instances do decide it
+    want_n = (900 + 800 / 20) / (target - 13 / 20)
+    assert abs(c.need_instances(target, 20, 20) / want_n - 1) < 0.2, (c.need_instances(target, 20, 20), want_n)
+    assert decision_variance(2.0, "~", 5.0) == pytest.approx((3.0 / Z95) ** 2)
+    p = power(a, b)
+    assert p.diff == pytest.approx(a.mean() - b.mean())
+    assert abs(p.var_instances / ((900 + 800 / 600) / 1000) - 1) < 0.2 and abs(p.var_seeds / (13 / 600) - 1) < 0.2, p
+
+
+def test_power_variance_is_the_spread_of_repeated_studies():
+    """The formula's Var(diff) at 3 seeds x 200 instances matches the spread of the difference over 400
+    simulated studies of that size (within 25 %: the spread's own relative sd over 400 studies is 7 %)."""
+    from datagen.pose.power import components
+    rng = np.random.default_rng(8)
+    n, S = 200, 3
+    diffs = []
+    for _ in range(400):
+        u = rng.normal(0, 30, n)
+        diffs.append(_simulate(rng, n, S, 52.0, u, 3.0, 20.0).mean() - _simulate(rng, n, S, 50.0, 0 * u, 2.0, 20.0).mean())
+    from datagen.pose.power import Components
+    vi, vs = Components(900.0, 9.0, 400.0, 4.0, 400.0).parts(n, S, S)
+    assert abs(np.var(diffs) / (vi + vs) - 1) < 0.25, (np.var(diffs), vi + vs)
+    # and the estimate from one such study is unbiased on average over studies
+    est = []
+    for _ in range(200):
+        u = rng.normal(0, 30, n)
+        c, _ = components(_simulate(rng, n, S, 52.0, u, 3.0, 20.0), _simulate(rng, n, S, 50.0, 0 * u, 2.0, 20.0))
+        est.append(sum(c.parts(n, S, S)))
+    assert abs(np.mean(est) / (vi + vs) - 1) < 0.15, (np.mean(est), vi + vs)
+
+
+def test_power_of_an_equivalence_and_of_no_difference():
+    from datagen.pose.power import power
+    rng = np.random.default_rng(3)
+    u = rng.normal(0, 30, 500)
+    a = _simulate(rng, 500, 3, 50.0, u, 1.0, 10.0)
+    p = power(a, a.copy())
+    assert p.diff == 0 and p.need_instances is None and p.need_seeds is None  # nothing decides 0 > 0
+    q = power(a, a + 1.0, relation="~", margin=5.0)  # 1 point apart, margin 5: decided at some scale
+    assert q.need_instances is not None and q.need_seeds is not None
+    one = power(a[:1], a[:1] + 1.0, seed_var=((4.0, 100.0), (4.0, 100.0)))
+    assert not one.seeds_estimated and one.var_seeds == pytest.approx(8.0)

@@ -1,0 +1,125 @@
+"""What scale would decide an ordering: the variance of a paired difference split into test instances
+and training seeds, and the instances or seeds at which a difference of the observed size is decided.
+
+Model of a per-instance value (percent) of variant X, seed s, instance i:
+    x = mu_X + u_Xi + v_Xs + e_Xsi
+u: how hard instance i is for X (paired: A and B share the instance, only u_A - u_B matters),
+v: the seed's effect on the whole model (var sv2), e: seed-instance interaction (var se2).
+The study's difference D = mean(a) - mean(b) then has
+    Var D = (su2 + seA2 / Sa + seB2 / Sb) / n + svA2 / Sa + svB2 / Sb
+with su2 = var(u_A - u_B). The first term shrinks with more test instances (cheap: renders), the second
+only with more seeds (each one a trained model). The components come from a two-way ANOVA of each
+variant's (seeds x instances) matrix and the variance of the seed-averaged paired differences.
+Normal approximation (z = 1.96); the report's CIs are the bootstrap's, which agree at these sizes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+Z95 = 1.959963984540054
+MAX_SEEDS = 1000            # beyond this a "seeds needed" figure says nothing a user can act on
+
+
+def seed_components(x: np.ndarray) -> tuple[float | None, float | None]:
+    """(sv2, se2) of one variant's (seeds, instances) matrix: variance of the seed effect and of the
+    seed-instance interaction (None, None with a single seed: not estimable)."""
+    x = np.atleast_2d(np.asarray(x, float))
+    S, n = x.shape
+    if S < 2 or n < 2:
+        return None, None
+    r, c, g = x.mean(1, keepdims=True), x.mean(0, keepdims=True), x.mean()
+    ms_seed = n * ((r - g) ** 2).sum() / (S - 1)
+    ms_res = ((x - r - c + g) ** 2).sum() / ((S - 1) * (n - 1))
+    return max(0.0, (ms_seed - ms_res) / n), float(ms_res)
+
+
+@dataclass
+class Components:
+    """Variance components of a paired difference (points^2): su2 the paired instance term, sv*/se* each
+    variant's seed effect and seed-instance interaction."""
+    su2: float
+    svA: float
+    seA: float
+    svB: float
+    seB: float
+
+    def parts(self, n: float, sa: float, sb: float) -> tuple[float, float]:
+        """(instance part, seed part) of Var(diff) at n instances and sa, sb seeds."""
+        return (self.su2 + self.seA / sa + self.seB / sb) / n, self.svA / sa + self.svB / sb
+
+    def need_instances(self, target: float, sa: int, sb: int) -> int | None:
+        """Instances at which Var(diff) falls below `target` at these seeds (None: the seed part alone exceeds it)."""
+        vi1, vs = self.parts(1, sa, sb)
+        return max(2, math.ceil(vi1 / (target - vs))) if target > vs else None
+
+    def need_seeds(self, target: float, n: int) -> int | None:
+        """Seeds per variant at which Var(diff) falls below `target` at n instances."""
+        if target <= self.su2 / n:
+            return None
+        s = math.ceil((self.seA / n + self.svA + self.seB / n + self.svB) / (target - self.su2 / n))
+        return max(1, s) if s <= MAX_SEEDS else None
+
+
+def components(a: np.ndarray, b: np.ndarray,
+               seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None)
+               ) -> tuple[Components, bool]:
+    """The components of a - b, and whether both variants' seed terms were estimated from their own seeds
+    (a one-seed variant takes seed_var's (sv2, se2), e.g. the mean of the study's other variants, or 0)."""
+    a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
+    comps, estimated = [], True
+    for x, fallback in ((a, seed_var[0]), (b, seed_var[1])):
+        sv2, se2 = seed_components(x)
+        if sv2 is None:
+            estimated = False
+            sv2, se2 = fallback if fallback is not None else (0.0, 0.0)
+        comps.append((sv2, se2))
+    (svA, seA), (svB, seB) = comps
+    d = a.mean(0) - b.mean(0)
+    su2 = max(0.0, (float(d.var(ddof=1)) if d.size > 1 else 0.0) - seA / len(a) - seB / len(b))
+    return Components(su2, svA, seA, svB, seB), estimated
+
+
+def decision_variance(diff: float, relation: str = ">", margin: float = 5.0) -> float:
+    """The largest Var(diff) at which a difference of this size is decided: the 95 % CI excludes 0
+    ('>'), or lies within +-margin ('~'). 0 when nothing decides it (no difference, or one beyond the margin)."""
+    if relation == ">":
+        half = abs(diff) / Z95
+    elif relation == "~":
+        half = (margin - abs(diff)) / Z95
+    else:
+        raise ValueError(relation)
+    return half * half if half > 0 else 0.0
+
+
+@dataclass
+class Power:
+    diff: float                 # mean(A) - mean(B), points
+    se: float                   # its standard error at this scale
+    var_instances: float        # the part of Var(diff) from test instances (points^2)
+    var_seeds: float            # the part from training seeds
+    instances: int
+    seeds: tuple[int, int]
+    need_instances: int | None  # at these seeds: test instances that decide it (None: no number does)
+    need_seeds: int | None      # at these instances: seeds per variant that decide it (None: no number does)
+    seeds_estimated: bool       # False: a variant had one seed and its seed variance was borrowed
+    decidable: bool             # False: no scale decides it (no difference for '>', one beyond the margin for '~')
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__, seeds=list(self.seeds))
+
+
+def power(a: np.ndarray, b: np.ndarray, relation: str = ">", margin: float = 5.0,
+          seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None)) -> Power:
+    """a, b: (seeds, instances) per-instance values of two variants on the same instances."""
+    a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
+    (Sa, n), Sb = a.shape, b.shape[0]
+    c, estimated = components(a, b, seed_var)
+    diff = float(a.mean() - b.mean())
+    vi, vs = c.parts(n, Sa, Sb)
+    target = decision_variance(diff, relation, margin)
+    need_n = c.need_instances(target, Sa, Sb) if target > 0 else None
+    need_s = c.need_seeds(target, n) if target > 0 else None
+    return Power(diff, math.sqrt(vi + vs), vi, vs, n, (Sa, Sb), need_n, need_s, estimated, target > 0)
