@@ -14,11 +14,14 @@ triangulated in COLMAP's frame, then a least-squares similarity, Umeyama 1991).
 Output (a BOP dataset root, one scene):
 
     OUT/camera.json                       pinhole K of the undistorted images, width, height, depth_scale
+                                          (one size for all images: a model whose cameras differ gets one
+                                          common pinhole camera, every image resampled to it)
     OUT/train_pbr/000000/rgb/             undistorted images, {im_id:06d}.png (im_id: images in name order)
     OUT/train_pbr/000000/depth/           undistorted depth (nearest neighbour), uint16 x depth_scale = mm;
                                           all 0 ("no depth") when no depth maps are given
     OUT/train_pbr/000000/scene_camera.json  cam_K, depth_scale, cam_R_w2c, cam_t_w2c (mm)
     OUT/train_pbr/000000/scene_gt.json    {im_id: []} (a COLMAP model holds no object poses); scene_gt_info.json alike
+    OUT/models/models_info.json           {} (no object models, as a BOP dataset with no objects says)
     OUT/markers_world.json                the markers in the output world frame (for `datagen masks --markers`)
     OUT/similarity.json                   the transform used (reusable as --transform)
     OUT/capture.json                      options, inputs, image list, cameras, fit residuals; written last
@@ -53,7 +56,8 @@ STAGE = "capture"
 RECORD = "capture.json"
 SPLIT = "train_pbr"
 SCENE = "000000"
-NEW_CAMERAS = ("colmap", "same")
+MODELS_INFO = "models/models_info.json"
+NEW_CAMERAS = ("auto", "common", "colmap", "same")
 INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4,
                   "nearest": cv2.INTER_NEAREST}
 DEPTH_SUFFIXES = (".geometric.bin", ".photometric.bin", ".bin")
@@ -182,6 +186,7 @@ class Plan:
     images: list[CaptureImage]
     skipped: list[str]
     new_cams: dict[int, NewCamera]
+    camera_mode: str                                      # the mode that chose new_cams ('auto' resolved)
     sim: Similarity
     markers_file: Path
     markers: MarkerFile
@@ -213,20 +218,18 @@ def read_model(model: Path):
                            f"`colmap model_converter`") from None
 
 
-def new_camera(cam, mode: str, blank_pixels: float, max_image_size: int, cameras_file: Path, used_by: str
-               ) -> NewCamera:
-    """The pinhole camera of the undistorted images: COLMAP's choice (pycolmap.undistort_camera) or the
-    distorted camera's own focal lengths, principal point and size ('same')."""
-    import pycolmap
+def _check_perspective(cam, cameras_file: Path, used_by: str) -> None:
     if not cam.is_perspective():
         raise DatagenError(f"{cameras_file}: camera {cam.camera_id} (used by {used_by}): model {cam.model.name} "
                            f"cannot be undistorted to a pinhole camera (pycolmap undistorts perspective models "
                            f"only); reconstruct with a perspective model such as OPENCV or OPENCV_FISHEYE, or "
                            f"convert the images to perspective views first")
-    if mode == "same":
-        K = np.array([[cam.focal_length_x, 0, cam.principal_point_x - 0.5],
-                      [0, cam.focal_length_y, cam.principal_point_y - 0.5], [0, 0, 1.0]])
-        return NewCamera(K, int(cam.width), int(cam.height))
+
+
+def _undistorted(cam, blank_pixels: float, max_image_size: int, cameras_file: Path, used_by: str):
+    """pycolmap.undistort_camera: the pinhole camera COLMAP's image_undistorter picks (COLMAP's pixel
+    convention)."""
+    import pycolmap
     opts = pycolmap.UndistortCameraOptions()
     opts.blank_pixels = float(blank_pixels)
     opts.max_image_size = int(max_image_size)
@@ -235,13 +238,140 @@ def new_camera(cam, mode: str, blank_pixels: float, max_image_size: int, cameras
     except (ValueError, RuntimeError) as e:
         raise DatagenError(f"{cameras_file}: camera {cam.camera_id} (model {cam.model.name}, used by {used_by}): "
                            f"pycolmap cannot undistort it ({e}); try --new-camera same") from None
-    K = np.array(u.calibration_matrix(), float)
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
-    if u.width < 1 or u.height < 1 or not np.all(np.isfinite(K)):
+    if u.width < 1 or u.height < 1 or not np.all(np.isfinite(u.params)):
         raise DatagenError(f"{cameras_file}: camera {cam.camera_id} (model {cam.model.name}): undistortion gives "
                            f"an empty image ({u.width}x{u.height}); check its parameters or use --new-camera same")
+    return u
+
+
+def new_camera(cam, mode: str, blank_pixels: float, max_image_size: int, cameras_file: Path, used_by: str
+               ) -> NewCamera:
+    """The pinhole camera of one input camera's undistorted images: COLMAP's choice
+    (pycolmap.undistort_camera) or the distorted camera's own focal lengths, principal point and size
+    ('same')."""
+    _check_perspective(cam, cameras_file, used_by)
+    if mode == "same":
+        K = np.array([[cam.focal_length_x, 0, cam.principal_point_x - 0.5],
+                      [0, cam.focal_length_y, cam.principal_point_y - 0.5], [0, 0, 1.0]])
+        return NewCamera(K, int(cam.width), int(cam.height))
+    u = _undistorted(cam, blank_pixels, max_image_size, cameras_file, used_by)
+    K = np.array(u.calibration_matrix(), float)
+    K[:2, 2] -= 0.5
     return NewCamera(K, int(u.width), int(u.height))
+
+
+def _field_of_view(u) -> np.ndarray:
+    """[x_min, x_max, y_min, y_max] of a pinhole camera's image (pixel edges) on the plane z = 1."""
+    fx, fy, cx, cy = u.params
+    return np.array([-cx / fx, (u.width - cx) / fx, -cy / fy, (u.height - cy) / fy])
+
+
+def _camera_on(fov: np.ndarray, fx: float, fy: float, max_image_size: int) -> NewCamera:
+    """The pinhole camera of focal lengths fx, fy whose image lies inside FOV (z = 1 plane), centred in
+    it; scaled down so its longest side is at most max_image_size (> 0)."""
+    w, h = fx * (fov[1] - fov[0]), fy * (fov[3] - fov[2])
+    if max_image_size > 0 and max(w, h) > max_image_size:
+        k = max_image_size / max(w, h)
+        fx, fy, w, h = fx * k, fy * k, w * k, h * k
+    W, H = max(1, int(math.floor(w + 1e-6))), max(1, int(math.floor(h + 1e-6)))
+    cx = -fov[0] * fx - (w - W) / 2 - 0.5          # BOP convention
+    cy = -fov[2] * fy - (h - H) / 2 - 0.5
+    return NewCamera(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), W, H)
+
+
+def blank_fraction(cam, mx: np.ndarray, my: np.ndarray) -> float:
+    """Fraction of pinhole pixels whose ray falls outside the distorted image of `cam` (left blank)."""
+    out = (mx < -0.5) | (mx > cam.width - 0.5) | (my < -0.5) | (my > cam.height - 0.5)
+    return float(out.mean())
+
+
+def _coarse(nc: NewCamera, samples: int = 160) -> NewCamera:
+    """The same camera on a grid of about `samples` pixels along its longest side (for blank fractions)."""
+    k = min(1.0, samples / max(nc.width, nc.height))
+    K = nc.K.copy()
+    K[:2] *= k
+    return NewCamera(K, max(1, round(nc.width * k)), max(1, round(nc.height * k)))
+
+
+def common_camera(cams: dict, users: dict[int, str], blank_pixels: float, max_image_size: int,
+                  cameras_file: Path) -> tuple[NewCamera, dict[int, float]]:
+    """One pinhole camera for every input camera, so the dataset has one image size and K. Its field of
+    view spans from the intersection of COLMAP's no-blank choices of all cameras (blank_pixels 0) towards
+    the union of their keep-every-pixel choices (blank_pixels 1), as far as leaves no image more than
+    `blank_pixels` blank; its focal lengths are the largest of the cameras' (no image is downsampled,
+    unless --max-image-size asks). Returns it with the blank fraction of each camera's images."""
+    inner, outer, fx, fy = [], [], 0.0, 0.0
+    for cid, cam in cams.items():
+        _check_perspective(cam, cameras_file, users[cid])
+        u0 = _undistorted(cam, 0.0, -1, cameras_file, users[cid])
+        inner.append(_field_of_view(u0))
+        outer.append(_field_of_view(_undistorted(cam, 1.0, -1, cameras_file, users[cid])))
+        fx, fy = max(fx, u0.params[0]), max(fy, u0.params[1])
+    inner, outer = np.array(inner), np.array(outer)
+    lo = np.array([inner[:, 0].max(), inner[:, 1].min(), inner[:, 2].max(), inner[:, 3].min()])
+    hi = np.array([outer[:, 0].min(), outer[:, 1].max(), outer[:, 2].min(), outer[:, 3].max()])
+    if lo[1] - lo[0] < 1 / fx or lo[3] - lo[2] < 1 / fy:
+        raise DatagenError(f"{cameras_file}: cameras {sorted(cams)} share no field of view (their undistorted "
+                           f"images do not overlap on the image plane), so no one pinhole camera holds them all; "
+                           f"use --new-camera colmap with separate captures per camera, or raise --blank-pixels")
+
+    def blank(s: float, exact: bool = False) -> tuple[NewCamera, dict[int, float]]:
+        nc = _camera_on(lo + s * (hi - lo), fx, fy, max_image_size)
+        grid = nc if exact else _coarse(nc)
+        return nc, {cid: blank_fraction(cam, *undistortion_maps(cam, grid)) for cid, cam in cams.items()}
+
+    def widest(a: float, b: float, steps: int, exact: bool):
+        """The largest s in [a, b] whose images stay within the allowed blank (bisection; a is taken as
+        allowed)."""
+        best = blank(a, exact)
+        for _ in range(steps):
+            m = (a + b) / 2
+            trial = blank(m, exact)
+            if max(trial[1].values()) <= blank_pixels:
+                a, best = m, trial
+            else:
+                b = m
+        return a, best
+
+    if blank_pixels <= 0:
+        return blank(0.0)
+    top = blank(1.0, exact=True)
+    if max(top[1].values()) <= blank_pixels:
+        return top
+    s, _ = widest(0.0, 1.0, 12, exact=False)      # on a coarse grid, then checked on every pixel
+    best = blank(s, exact=True)
+    if max(best[1].values()) > blank_pixels:
+        _, best = widest(0.0, s, 6, exact=True)
+    return best
+
+
+def choose_cameras(cams: dict, users: dict[int, str], mode: str, blank_pixels: float, max_image_size: int,
+                   cameras_file: Path) -> tuple[dict[int, NewCamera], str]:
+    """The pinhole camera of each input camera and the mode that gave it. A BOP dataset has one image
+    size, so 'auto' is COLMAP's camera when the model's cameras all give the same one and 'common'
+    otherwise; 'colmap' and 'same' are refused where they would give images of different sizes."""
+    if mode == "common":
+        nc, _ = common_camera(cams, users, blank_pixels, max_image_size, cameras_file)
+        return {cid: nc for cid in cams}, mode
+    per = {cid: new_camera(cam, "same" if mode == "same" else "colmap", blank_pixels, max_image_size,
+                           cameras_file, users[cid]) for cid, cam in cams.items()}
+    first = next(iter(per.values()))
+    if mode == "auto":
+        if all(nc.width == first.width and nc.height == first.height and np.array_equal(nc.K, first.K)
+               for nc in per.values()):
+            return per, "colmap"
+        return choose_cameras(cams, users, "common", blank_pixels, max_image_size, cameras_file)
+    sizes = {}
+    for cid, nc in per.items():
+        sizes.setdefault((nc.width, nc.height), []).append(cid)
+    if len(sizes) > 1:
+        listed = "; ".join(f"{w}x{h}: camera(s) {ids[:5]}{' ...' if len(ids) > 5 else ''} (used by {users[ids[0]]})"
+                           for (w, h), ids in sorted(sizes.items()))
+        raise DatagenError(f"{cameras_file}: with --new-camera {mode} the {len(cams)} cameras of the model give "
+                           f"undistorted images of {len(sizes)} sizes ({listed}), but a BOP dataset has one image "
+                           f"size (camera.json width, height): use --new-camera common (the default for such a "
+                           f"model): one pinhole camera for all images, each resampled to it")
+    return per, mode
 
 
 def undistortion_maps(cam, new: NewCamera, rows_per_chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
@@ -416,7 +546,7 @@ def fit_similarity(path: Path, mocap_mm: np.ndarray, by_name: dict[str, CaptureI
 
 
 def plan_capture(model, images_dir, markers, transform=None, observations=None, depth=None,
-                 new_camera_mode="colmap", blank_pixels=0.0, max_image_size=-1, fit_max_rms_mm=10.0) -> Plan:
+                 new_camera_mode="auto", blank_pixels=0.0, max_image_size=-1, fit_max_rms_mm=10.0) -> Plan:
     model, images_dir, markers = Path(model), Path(images_dir), Path(markers)
     recon = read_model(model)
     images_file, cameras_file = model_file(model, "images"), model_file(model, "cameras")
@@ -434,7 +564,7 @@ def plan_capture(model, images_dir, markers, transform=None, observations=None, 
         raise DatagenError(f"{images_file}: none of the {len(skipped)} images of {model} has a pose (field "
                            f"'images': no registered image); give the model of a finished reconstruction")
     registered.sort(key=lambda im: im.name)
-    cams, new_cams, plan_images = {}, {}, []
+    cams, users, plan_images = {}, {}, []
     for im_id, im in enumerate(registered):
         path = images_dir / im.name
         if not path.is_file():
@@ -442,16 +572,15 @@ def plan_capture(model, images_dir, markers, transform=None, observations=None, 
                                f"{images_file}); pass --images the folder the reconstruction was made from "
                                f"(COLMAP's --image_path)")
         cam = recon.cameras[im.camera_id]
-        if im.camera_id not in new_cams:
-            new_cams[im.camera_id] = new_camera(cam, new_camera_mode, blank_pixels, max_image_size, cameras_file,
-                                                f"image '{im.name}'")
-            cams[im.camera_id] = cam
+        if im.camera_id not in cams:
+            cams[im.camera_id], users[im.camera_id] = cam, f"image '{im.name}'"
         w, h = image_size(path)
         if (w, h) != (cam.width, cam.height):
             raise DatagenError(f"{path}: image is {w}x{h} but camera {im.camera_id} in {cameras_file} (fields width, "
                                f"height) is {cam.width}x{cam.height}; give the images the model was made from")
         T = np.asarray(im.cam_from_world().matrix(), float)
         plan_images.append(CaptureImage(im_id, im.image_id, im.name, im.camera_id, path, T[:, :3], T[:, 3]))
+    new_cams, camera_mode = choose_cameras(cams, users, new_camera_mode, blank_pixels, max_image_size, cameras_file)
     if depth is not None:
         depth = Path(depth)
         if not depth.is_dir():
@@ -486,8 +615,8 @@ def plan_capture(model, images_dir, markers, transform=None, observations=None, 
     _check_in_front(sim, static_mm, per_image, plan_images, markers, model)
     world_static = (sim.apply(static_mm) / sim.scale).tolist() if len(static_mm) else []
     world_images = {f"0/{i}": (sim.apply(v) / sim.scale).tolist() for i, v in sorted(per_image.items())}
-    return Plan(model, images_dir, recon, plan_images, [im.name for im in skipped], new_cams, sim, markers, mf,
-                world_static, world_images)
+    return Plan(model, images_dir, recon, plan_images, [im.name for im in skipped], new_cams, camera_mode, sim,
+                markers, mf, world_static, world_images)
 
 
 def _check_in_front(sim: Similarity, static_mm, per_image, images: list[CaptureImage], markers: Path, model: Path):
@@ -544,7 +673,8 @@ def _check_output(out: Path) -> dict | None:
 
 def _outputs(out: Path) -> list[Path]:
     sd = out / SPLIT / SCENE
-    return [out / "camera.json", out / "markers_world.json", out / "similarity.json", sd / "rgb", sd / "depth",
+    return [out / "camera.json", out / "markers_world.json", out / "similarity.json", out / MODELS_INFO,
+            sd / "rgb", sd / "depth",
             sd / "scene_camera.json", sd / "scene_gt.json", sd / "scene_gt_info.json"]
 
 
@@ -555,7 +685,7 @@ def _inputs(plan: Plan, observations, transform) -> str:
 
 
 def capture_dataset(model, images, out, markers, transform=None, observations=None, depth=None,
-                    input_depth_scale: float = 1.0, depth_scale: float = 0.1, new_camera: str = "colmap",
+                    input_depth_scale: float = 1.0, depth_scale: float = 0.1, new_camera: str = "auto",
                     blank_pixels: float = 0.0, max_image_size: int = -1, interpolation: str = "linear",
                     fit_max_rms_mm: float = 10.0, progress: bool = True) -> dict:
     """Undistort a COLMAP reconstruction's images (and depth) to pinhole and write them as one BOP scene
@@ -598,13 +728,15 @@ def _write(plan: Plan, out: Path, options, inputs, input_depth_scale, depth_scal
     (tmp / "rgb").mkdir(parents=True)
     (tmp / "depth").mkdir()
     s = plan.sim.scale
-    maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # the last camera's only (one camera per image is common)
+    blank: dict[int, float] = {}
     scene_camera, scene_gt, listing = {}, {}, []
     try:
         for ci in tqdm(plan.images, desc="capture", unit="image", disable=not progress, file=sys.stderr):
             cam, nc = plan.recon.cameras[ci.camera_id], plan.new_cams[ci.camera_id]
             if ci.camera_id not in maps:
-                maps[ci.camera_id] = undistortion_maps(cam, nc)
+                maps = {ci.camera_id: undistortion_maps(cam, nc)}
+                blank[ci.camera_id] = blank_fraction(cam, *maps[ci.camera_id])
             mx, my = maps[ci.camera_id]
             img = read_image(ci.path)
             rgb = cv2.remap(img, mx, my, INTERPOLATIONS[interpolation], borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -640,7 +772,8 @@ def _write(plan: Plan, out: Path, options, inputs, input_depth_scale, depth_scal
                               "params": np.asarray(plan.recon.cameras[cid].params).tolist(),
                               "width": plan.recon.cameras[cid].width, "height": plan.recon.cameras[cid].height,
                               "pinhole_K": nc.K.reshape(-1).tolist(), "pinhole_width": nc.width,
-                              "pinhole_height": nc.height} for cid, nc in plan.new_cams.items()}
+                              "pinhole_height": nc.height, "blank_fraction": blank[cid]}
+                   for cid, nc in plan.new_cams.items()}
         sd = out / SPLIT / SCENE
         sd.mkdir(parents=True, exist_ok=True)
         base = {"stage": STAGE, "options": options, "inputs": inputs}
@@ -651,11 +784,14 @@ def _write(plan: Plan, out: Path, options, inputs, input_depth_scale, depth_scal
         write_json_atomic(sd / "scene_gt.json", scene_gt)
         write_json_atomic(sd / "scene_gt_info.json", scene_gt)
         write_json_atomic(out / "camera.json", camera)
+        (out / MODELS_INFO).parent.mkdir(exist_ok=True)
+        write_json_atomic(out / MODELS_INFO, {})     # a COLMAP model holds no objects: no object models
         write_json_atomic(out / "markers_world.json", mk)
         write_json_atomic(out / "similarity.json", {k: v for k, v in plan.sim.to_json().items()
                                                     if k in ("scale", "rotation", "translation", "maps")})
         record = {**base, "complete": True, "frame": "COLMAP world in mm: x_mm = x_colmap / scale; cam_t_w2c = "
-                  "t_cam_from_world / scale", "similarity": plan.sim.to_json(), "cameras": cameras,
+                  "t_cam_from_world / scale", "similarity": plan.sim.to_json(), "new_camera": plan.camera_mode,
+                  "cameras": cameras,
                   "images": listing, "skipped_unregistered": plan.skipped, "depth": options["depth"] is not None,
                   "markers": {"static": len(plan.world_scenes), "per_image_entries": len(plan.world_images),
                               "radius": plan.markers.radius},
@@ -716,13 +852,17 @@ def add_parser(sub, command) -> argparse.ArgumentParser:
                    help="mm per unit of the input depth PNGs")
     p.add_argument("--depth-scale", type=float, default=0.1, metavar="MM",
                    help="mm per unit of the written uint16 depth")
-    p.add_argument("--new-camera", choices=NEW_CAMERAS, default="colmap",
-                   help="pinhole camera of the undistorted images: colmap (pycolmap.undistort_camera, as COLMAP's "
-                        "image_undistorter) or same (the input camera's focal lengths, principal point and size)")
+    p.add_argument("--new-camera", choices=NEW_CAMERAS, default="auto",
+                   help="pinhole camera of the undistorted images: colmap (pycolmap.undistort_camera of each "
+                        "camera, as COLMAP's image_undistorter), common (one camera for all images, each resampled "
+                        "to it with its own distortion removed), same (the input camera's focal lengths, principal "
+                        "point and size); auto (default): colmap when the model's cameras all give the same "
+                        "pinhole camera, common otherwise (a BOP dataset has one image size)")
     p.add_argument("--blank-pixels", type=float, default=0.0, metavar="F",
-                   help="--new-camera colmap: fraction of blank pixels allowed at the border (0: crop to valid)")
+                   help="--new-camera colmap/common: fraction of blank pixels allowed at the border of any image "
+                        "(0: crop to valid)")
     p.add_argument("--max-image-size", type=int, default=-1, metavar="PX",
-                   help="--new-camera colmap: longest side of the undistorted images (-1: no limit)")
+                   help="--new-camera colmap/common: longest side of the undistorted images (-1: no limit)")
     p.add_argument("--interpolation", choices=sorted(INTERPOLATIONS), default="linear",
                    help="image resampling (depth is always resampled nearest-neighbour)")
     p.add_argument("--fit-max-rms", type=float, default=10.0, metavar="MM",

@@ -27,6 +27,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from datagen.bop.validate import validate
 from datagen.capture import capture_dataset
 from datagen.cli import build_parser
 from datagen.errors import DatagenError
@@ -62,6 +63,36 @@ def interior(m):
     return m
 
 
+def distortion_maps(cam, K):
+    """Forward distortion: each pixel of the distorted camera `cam` looks up the render (pinhole K)
+    pixel of its ray."""
+    W, H = cam.width, cam.height
+    gx, gy = np.meshgrid(np.arange(W), np.arange(H))
+    xy = np.asarray(cam.cam_from_img(np.stack([gx.ravel() + 0.5, gy.ravel() + 0.5], 1).astype(float)))
+    mx = (K[0, 0] * xy[:, 0] + K[0, 2]).reshape(H, W).astype(np.float32)
+    my = (K[1, 1] * xy[:, 1] + K[1, 2]).reshape(H, W).astype(np.float32)
+    return mx, my
+
+
+A_CR = make_pose(SCALE * R_CM @ R_MW, SCALE * R_CM @ T_MW + T_CM)          # COLMAP from render world
+
+
+def colmap_pose(cam_entry):
+    """A render view's world-to-camera pose (mm) as COLMAP's cam_from_world (COLMAP units)."""
+    Tcw = make_pose(np.array(cam_entry["cam_R_w2c"]).reshape(3, 3), cam_entry["cam_t_w2c"])   # mm
+    # camera in COLMAP units: x_cam_colmap = SCALE * (Tcw @ x_world) with x_world = A^-1 x_colmap
+    M = Tcw @ np.linalg.inv(A_CR)       # camera mm from COLMAP
+    M[:3] *= SCALE                      # camera COLMAP units from COLMAP: a rigid transform
+    assert np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-9)
+    return pycolmap.Rigid3d(M[:3])
+
+
+def markers_mocap(cam_entry, smk_entry):
+    """The view's marker centres in the mocap frame (mm)."""
+    Twc = invert_pose(make_pose(np.array(cam_entry["cam_R_w2c"]).reshape(3, 3), cam_entry["cam_t_w2c"]))
+    return [R_MW @ (Twc[:3, :3] @ m["center_cam"] + Twc[:3, 3]) + T_MW for m in smk_entry["marker"]]
+
+
 def build_capture(ds, root, depth_kind="png"):
     """Write a COLMAP model, distorted images (+ depth), the mocap markers file and the similarity."""
     sd = ds / "train_pbr" / "000000"
@@ -71,28 +102,16 @@ def build_capture(ds, root, depth_kind="png"):
     H, W = cv2.imread(str(sd / "rgb_marker" / "000000.png")).shape[:2]
     cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", float(K[0, 0]), W, H)
     cam.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *DIST]
-    # forward distortion: each distorted pixel looks up the render (pinhole) pixel of its ray
-    gx, gy = np.meshgrid(np.arange(W), np.arange(H))
-    xy = np.asarray(cam.cam_from_img(np.stack([gx.ravel() + 0.5, gy.ravel() + 0.5], 1).astype(float)))
-    mx = (K[0, 0] * xy[:, 0] + K[0, 2]).reshape(H, W).astype(np.float32)
-    my = (K[1, 1] * xy[:, 1] + K[1, 2]).reshape(H, W).astype(np.float32)
-    A = make_pose(SCALE * R_CM @ R_MW, SCALE * R_CM @ T_MW + T_CM)          # COLMAP from render world
+    mx, my = distortion_maps(cam, K)
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(cam)
     (root / "images").mkdir(parents=True)
     (root / "depth").mkdir()
     ims = sorted(cams, key=int)
-    world = None
     for i in ims:
-        Tcw = make_pose(np.array(cams[i]["cam_R_w2c"]).reshape(3, 3), cams[i]["cam_t_w2c"])   # mm
-        # camera in COLMAP units: x_cam_colmap = SCALE * (Tcw @ x_world) with x_world = A^-1 x_colmap
-        M = Tcw @ np.linalg.inv(A)          # camera mm from COLMAP
-        M[:3] *= SCALE                      # camera COLMAP units from COLMAP: a rigid transform
-        R_c, t_c = M[:3, :3], M[:3, 3]
-        assert np.allclose(R_c @ R_c.T, np.eye(3), atol=1e-9)
         name = f"frame_{int(i):04d}.png"
         rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=int(i) + 1),
-                                         pycolmap.Rigid3d(np.hstack([R_c, t_c[:, None]])))
+                                         colmap_pose(cams[i]))
         rgb = cv2.imread(str(sd / "rgb_marker" / f"{int(i):06d}.png"))
         cv2.imwrite(str(root / "images" / name), cv2.remap(rgb, mx, my, cv2.INTER_LINEAR,
                                                            borderMode=cv2.BORDER_REPLICATE))
@@ -103,12 +122,9 @@ def build_capture(ds, root, depth_kind="png"):
         else:   # COLMAP .bin depth maps are in COLMAP units
             z = (dd.astype(np.float32) * 0.1 * SCALE)
             pycolmap.DepthMap.from_array(z, 0.0, float(z.max())).write(str(root / "depth" / f"{name}.geometric.bin"))
-        if world is None:
-            world = [(invert_pose(Tcw)[:3, :3] @ m["center_cam"] + invert_pose(Tcw)[:3, 3])
-                     for m in smk[i]["marker"]]
     (root / "sparse").mkdir()
     rec.write_binary(str(root / "sparse"))
-    mocap = [R_MW @ p + T_MW for p in world]
+    mocap = markers_mocap(cams[ims[0]], smk[ims[0]])      # static markers: the same in every view of a scene
     (root / "mocap.json").write_text(json.dumps({"frame": "world", "radius": 6.0,
                                                  "scenes": {"0": [p.tolist() for p in mocap]}}))
     (root / "transform.json").write_text(json.dumps({"scale": SCALE, "rotation": R_CM.tolist(),
@@ -137,6 +153,7 @@ def test_given_transform_undistorts_to_the_render_camera_and_masks_match_exact_m
     rec = _run(root, new_camera="same", input_depth_scale=0.1)
     assert rec["made"] and rec["similarity"]["source"] == "given" and len(rec["images"]) == 2
     out = root / "out"
+    assert validate(out).problems == []          # one camera: a valid BOP dataset as written
     cam = json.loads((out / "camera.json").read_text())
     assert (cam["width"], cam["height"]) == (info["W"], info["H"]) and cam["depth_scale"] == 0.1
     K_out = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
@@ -197,6 +214,47 @@ def _observations(info, noise_px, seed=0):
     return obs
 
 
+def render_pixels(cam, Kr, Wr, Hr):
+    """For each pixel of the written pinhole camera (camera.json), the render pixel of the same ray
+    (both are pinhole with the same rotation: an affine map), rounded, and whether it lies in the render."""
+    gx, gy = np.meshgrid(np.arange(cam["width"]), np.arange(cam["height"]))
+    ur = Kr[0, 0] * (gx - cam["cx"]) / cam["fx"] + Kr[0, 2]
+    vr = Kr[1, 1] * (gy - cam["cy"]) / cam["fy"] + Kr[1, 2]
+    ui, vi = np.rint(ur).astype(int), np.rint(vr).astype(int)
+    return ur, vr, ui, vi, (ui >= 0) & (ui < Wr) & (vi >= 0) & (vi < Hr)
+
+
+def m0_against_exact(od, im_id, sd, render_id, ur, vr, ui, vi, inside) -> float:
+    """IoU of the capture's M0 with the render's exact marker mask resampled to the capture camera
+    (nearest), after checking marker by marker, without resampling, that each exact marker blob
+    (mask_marker_id, >= 20 px, clear of both images' borders) has an M0 blob whose centroid, taken back to render
+    pixels, lies within 1 px of it: the fit from 0.3 px observations in two views moves projections by
+    up to 0.55 px (measured); a 20+ px blob's centroid adds ~0.2."""
+    m0 = interior(read_mask(od / "mask_marker_proj" / f"{im_id:06d}.png"))
+    exact = read_mask(sd / "mask_marker" / f"{render_id:06d}.png")
+    ex = np.zeros_like(m0)
+    ex[inside] = exact[vi[inside], ui[inside]]
+    ex = interior(ex)
+    ids = cv2.imread(str(sd / "mask_marker_id" / f"{render_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+    n, lab = cv2.connectedComponents(m0.astype(np.uint8))
+    blobs = [np.array([ur[lab == k].mean(), vr[lab == k].mean()]) for k in range(1, n)]
+    checked = 0
+    seen = interior(np.ones_like(m0))          # the render pixels the capture image's interior sees
+    lo, hi = (ur[seen].min(), vr[seen].min()), (ur[seen].max(), vr[seen].max())
+    for mid in np.unique(ids[ids > 0]):
+        ys, xs = np.nonzero(ids == mid)
+        if len(xs) < 20 or not interior(ids == mid).all() == (ids == mid).all() or \
+                xs.min() < lo[0] or ys.min() < lo[1] or xs.max() > hi[0] or ys.max() > hi[1]:
+            continue
+        c = np.array([xs.mean(), ys.mean()])
+        assert min(np.linalg.norm(b - c) for b in blobs) < 1.0, (mid, c, blobs)
+        checked += 1
+    assert checked >= 3
+    # the same marker area (15 % covers the half-pixel edge moves of nearest resampling)
+    assert 0.85 < m0.sum() / ex.sum() < 1.15
+    return iou(m0, ex)
+
+
 def test_fitted_transform_colmap_camera_and_colmap_depth_maps(tiny_dataset_320, tmp_path):
     """--observations (0.3 px noise) + COLMAP .bin depth + COLMAP's own undistorted camera."""
     ds, root = tiny_dataset_320, tmp_path / "cap"
@@ -218,38 +276,10 @@ def test_fitted_transform_colmap_camera_and_colmap_depth_maps(tiny_dataset_320, 
     assert np.allclose([cam["fx"], cam["fy"], cam["cx"], cam["cy"]], [fx, fy, cx - 0.5, cy - 0.5], atol=1e-9)
     make_masks(out, markers_file=out / "markers_world.json", progress=False)
     sd, od = ds / "train_pbr" / "000000", out / "train_pbr" / "000000"
-    Kr = info["K"]
-    H, W = cam["height"], cam["width"]
-    gx, gy = np.meshgrid(np.arange(W), np.arange(H))
-    # the same ray in the render's pinhole (both cameras are pinhole with the same rotation: affine)
-    ur = Kr[0, 0] * (gx - cam["cx"]) / cam["fx"] + Kr[0, 2]
-    vr = Kr[1, 1] * (gy - cam["cy"]) / cam["fy"] + Kr[1, 2]
-    ui, vi = np.rint(ur).astype(int), np.rint(vr).astype(int)
-    inside = (ui >= 0) & (ui < info["W"]) & (vi >= 0) & (vi < info["H"])
+    ur, vr, ui, vi, inside = render_pixels(cam, info["K"], info["W"], info["H"])
     ious = []
     for i in sorted(info["cams"], key=int):
-        m0 = interior(read_mask(od / "mask_marker_proj" / f"{int(i):06d}.png"))
-        exact = read_mask(sd / "mask_marker" / f"{int(i):06d}.png")
-        ex = np.zeros_like(m0)
-        ex[inside] = exact[vi[inside], ui[inside]]
-        ex = interior(ex)
-        ious.append(iou(m0, ex))
-        # sub-pixel check without resampling: each marker's M0 blob, its centroid taken back to render
-        # pixels, on the exact blob of that marker (mask_marker_id). The fit from 0.3 px observations in
-        # two views moves projections by up to 0.55 px (measured); a 20+ px blob's centroid adds ~0.2.
-        ids = cv2.imread(str(sd / "mask_marker_id" / f"{int(i):06d}.png"), cv2.IMREAD_UNCHANGED)
-        n, lab = cv2.connectedComponents(m0.astype(np.uint8))
-        blobs = [np.array([ur[lab == k].mean(), vr[lab == k].mean()]) for k in range(1, n)]
-        checked = 0
-        for mid in np.unique(ids[ids > 0]):
-            ys, xs = np.nonzero(ids == mid)
-            if len(xs) < 20 or not interior(ids == mid).all() == (ids == mid).all():
-                continue
-            c = np.array([xs.mean(), ys.mean()])
-            assert min(np.linalg.norm(b - c) for b in blobs) < 1.0, (mid, c, blobs)
-            checked += 1
-        assert checked >= 3
-        assert 0.85 < m0.sum() / exact.sum() < 1.15
+        ious.append(m0_against_exact(od, int(i), sd, int(i), ur, vr, ui, vi, inside))
         # COLMAP depth (COLMAP units) came out in mm through the fitted scale
         d_out = cv2.imread(str(od / "depth" / f"{int(i):06d}.png"), cv2.IMREAD_UNCHANGED) * 0.1
         d_ref = cv2.imread(str(sd / "depth_marker" / f"{int(i):06d}.png"), cv2.IMREAD_UNCHANGED) * 0.1
@@ -262,6 +292,110 @@ def test_fitted_transform_colmap_camera_and_colmap_depth_maps(tiny_dataset_320, 
     # which alone costs about 0.2 of IoU (measured 0.72 and 0.84); the centroid check above is the
     # sub-pixel one.
     assert min(ious) >= 0.6
+
+
+# One camera per image, as a COLMAP model of photos from different devices or zooms: different sizes,
+# intrinsics and distortion models (COLMAP's pixel convention: principal points at pixel edges).
+MIXED = [("PINHOLE", 296, 222, [330.0, 327.0, 149.0, 112.0]),
+         ("OPENCV", 320, 240, None),                               # the render's K with DIST
+         ("SIMPLE_RADIAL", 336, 252, [318.0, 170.0, 125.0, 0.06]),
+         ("OPENCV_FISHEYE", 304, 228, [312.0, 314.0, 151.0, 113.5, 0.03, -0.01, 0.0, 0.0])]
+
+
+def build_mixed_capture(ds, root):
+    """The four views of the render (two scenes of two) as one COLMAP model with a camera each (MIXED),
+    images distorted by their camera, depth PNGs, and each view's markers as per-image mocap markers
+    (the two scenes hold different markers)."""
+    (root / "images").mkdir(parents=True)
+    (root / "depth").mkdir()
+    rec = pycolmap.Reconstruction()
+    views, markers = [], {}
+    for cid, (model, W, H, params) in enumerate(MIXED, start=1):
+        sid, i = divmod(cid - 1, 2)
+        sd = ds / "train_pbr" / f"{sid:06d}"
+        cams = json.loads((sd / "scene_camera.json").read_text())
+        smk = json.loads((sd / "scene_markers.json").read_text())
+        K = np.array(cams[str(i)]["cam_K"]).reshape(3, 3)
+        cam = pycolmap.Camera.create_from_model_name(cid, model, 300.0, W, H)
+        cam.params = params or [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *DIST]
+        rec.add_camera_with_trivial_rig(cam)
+        name = f"cam{cid}_{model.lower()}.png"
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=cid, image_id=cid),
+                                         colmap_pose(cams[str(i)]))
+        mx, my = distortion_maps(cam, K)
+        rgb = cv2.imread(str(sd / "rgb_marker" / f"{i:06d}.png"))
+        cv2.imwrite(str(root / "images" / name), cv2.remap(rgb, mx, my, cv2.INTER_LINEAR,
+                                                           borderMode=cv2.BORDER_REPLICATE))
+        d = cv2.imread(str(sd / "depth_marker" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(root / "depth" / name), cv2.remap(d, mx, my, cv2.INTER_NEAREST,
+                                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0))
+        markers[name] = [p.tolist() for p in markers_mocap(cams[str(i)], smk[str(i)])]
+        views.append({"sd": sd, "i": i, "cam": cam, "name": name, "K": K, "entry": cams[str(i)],
+                      "exact_cam": np.array([m["center_cam"] for m in smk[str(i)]["marker"]])})
+    (root / "sparse").mkdir()
+    rec.write_binary(str(root / "sparse"))
+    (root / "mocap.json").write_text(json.dumps({"frame": "world", "radius": 6.0, "images": markers}))
+    (root / "transform.json").write_text(json.dumps({"scale": SCALE, "rotation": R_CM.tolist(),
+                                                     "translation": T_CM.tolist()}))
+    return views
+
+
+def test_cameras_of_different_sizes_and_models_give_one_common_camera(tiny_dataset_320, tmp_path):
+    """A model with one camera per image (PINHOLE, OPENCV, SIMPLE_RADIAL, OPENCV_FISHEYE, four sizes):
+    by default every image is resampled to one common pinhole camera, the capture validates, its poses
+    put each view's markers where the render had them, M0 lies on the exact masks, and masks, inpaint
+    and variants (II, III) run on it."""
+    from conftest import datagen
+    ds, root = tiny_dataset_320, tmp_path / "cap"
+    views = build_mixed_capture(ds, root)
+    rec = _run(root, input_depth_scale=0.1)
+    assert rec["options"]["new_camera"] == "auto" and rec["new_camera"] == "common"
+    out = root / "out"
+    od = out / "train_pbr" / "000000"
+    assert validate(out).problems == []
+    cam = json.loads((out / "camera.json").read_text())
+    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+    # the common camera: the largest focal length of the cameras (330, PINHOLE), and a field of view inside
+    # every camera's (COLMAP's no-blank choice of each): no image has a blank border
+    assert cam["fx"] == 330.0 and cam["fy"] == 327.0
+    assert all(c["blank_fraction"] == 0.0 for c in rec["cameras"].values()), rec["cameras"]
+    sc = json.loads((od / "scene_camera.json").read_text())
+    world = json.loads((out / "markers_world.json").read_text())["images"]
+    for im_id, v in enumerate(views):           # image ids follow the names: cam1, cam2, ...
+        rgb = cv2.imread(str(od / "rgb" / f"{im_id:06d}.png"))
+        assert rgb.shape[:2] == (cam["height"], cam["width"])
+        assert (rgb.max(2) == 0).mean() < 0.001                       # no blank (black) border
+        c = sc[str(im_id)]
+        assert np.array_equal(np.array(c["cam_K"]).reshape(3, 3), K)
+        # the poses and markers are exact: each view's markers land in its camera where the render had them
+        R, t = np.array(c["cam_R_w2c"]).reshape(3, 3), np.array(c["cam_t_w2c"])
+        assert np.abs(np.array(world[f"0/{im_id}"]) @ R.T + t - v["exact_cam"]).max() < 1e-6       # mm
+        assert np.abs(R @ R_CM @ R_MW - np.array(v["entry"]["cam_R_w2c"]).reshape(3, 3)).max() < 1e-9
+    make_masks(out, markers_file=out / "markers_world.json", progress=False)
+    ious = []
+    for im_id, v in enumerate(views):
+        ur, vr, ui, vi, inside = render_pixels(cam, v["K"], 320, 240)
+        assert inside.all()                  # the common camera sees only what the render saw
+        ious.append(m0_against_exact(od, im_id, v["sd"], v["i"], ur, vr, ui, vi, inside))
+    print("M0 IoU per image vs the exact marker masks resampled to the common camera:", ious)
+    # as in the fitted-transform test: the common camera's pixel grid is another than the render's
+    # (focal 330 vs 300), and nearest resampling of the exact mask costs about 0.2 of IoU on 15-50 px
+    # markers; the centroid check in m0_against_exact is the sub-pixel one
+    assert min(ious) >= 0.6
+    datagen("inpaint", out, "--backend", "telea", "--no-progress")
+    assert sorted(p.name for p in (od / "rgb_inpaint").iterdir()) == [f"{i:06d}.png" for i in range(len(views))]
+    assert validate(out).problems == []
+    # --new-camera colmap keeps each camera's own size: refused, naming the fix
+    _error(lambda: _run(root, "colmap_out", new_camera="colmap"), root / "sparse" / "cameras.bin",
+           "4 sizes", "--new-camera common")
+    # a dataset whose images differ in size: validate says so first, and what to do
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    p = bad / "train_pbr" / "000000" / "rgb" / "000001.png"
+    cv2.imwrite(str(p), cv2.resize(cv2.imread(str(p)), (cam["width"] + 3, cam["height"])))
+    problems = validate(bad).problems
+    assert "2 different sizes" in problems[0] and "--new-camera common" in problems[0] and str(p) in problems[0]
+    assert any(q.startswith(str(p)) and "camera.json says" in q for q in problems[1:])
 
 
 def _model_with(root, name, camera_model="OPENCV", images=True):

@@ -25,6 +25,7 @@ class Report:
     def __init__(self):
         self.problems: list[str] = []
         self.checked = {"splits": 0, "scenes": 0, "images": 0, "instances": 0, "models": 0}
+        self.sizes: dict[tuple[int, int], list[Path]] = {}     # (width, height) -> the per-image files of it
 
     def add(self, where, msg):
         self.problems.append(f"{where}: {msg}")
@@ -135,6 +136,7 @@ def _check_image(sd: Path, folder: str, im: int, W, H, rep: Report) -> np.ndarra
     if a is None:
         rep.add(path, "unreadable or truncated image")
         return None
+    rep.sizes.setdefault((a.shape[1], a.shape[0]), []).append(path)
     if a.shape[:2] != (H, W):
         rep.add(path, f"size {a.shape[1]}x{a.shape[0]} but camera.json says {W}x{H}")
         return None
@@ -301,7 +303,21 @@ def validate(root: str | Path, splits: list[str] | None = None) -> Report:
                         rep.add(tfile, f"entry {i}: needs integer scene_id, im_id, obj_id, inst_count")
                     elif not (sdir / f"{t['scene_id']:06d}").is_dir():
                         rep.add(tfile, f"entry {i}: scene {t['scene_id']} not in {split}/")
+    if len(rep.sizes) > 1:
+        rep.problems.insert(0, mixed_sizes(root, rep.sizes, cam))
     return rep
+
+
+def mixed_sizes(root: Path, sizes: dict[tuple[int, int], list[Path]], cam: dict) -> str:
+    """One line for a dataset whose images have different sizes: which sizes, where, and what to do."""
+    listed = ", ".join(f"{w}x{h} ({len(ps)} file(s), e.g. {ps[0]})"
+                       for (w, h), ps in sorted(sizes.items(), key=lambda kv: -len(kv[1]))[:4])
+    more = f" and {len(sizes) - 4} more sizes" if len(sizes) > 4 else ""
+    return (f"{root}: images of this dataset have {len(sizes)} different sizes: {listed}{more}; camera.json says "
+            f"{cam.get('width')}x{cam.get('height')}. A BOP dataset has one image size (camera.json width, "
+            f"height). For a COLMAP capture, rerun `datagen capture` with --new-camera common (the default "
+            f"when the model's cameras differ): one pinhole camera for all images, each resampled to it; "
+            f"otherwise resample every image to one size and scale cam_K in scene_camera.json to match")
 
 
 def require_valid(root: str | Path, splits: list[str] | None = None, why: str = "") -> None:
