@@ -141,9 +141,8 @@ def cmd_export(a) -> int:
 
 def cmd_variants(a) -> int:
     from .variants import build_variants
-    from .variants import VARIANTS
     s = build_variants(a.render_dir, a.out, a.mix, a.inpaint_backend, a.inpaint_mode, a.seed,
-                       a.variants or VARIANTS, progress=not a.no_progress)
+                       a.variants, progress=not a.no_progress)
     for v, m in s["variants"].items():
         print(f"{v:>3}: {m['description']}: {m['counts']['images']} images -> {Path(a.out) / v}")
     d = s["disk"]
@@ -344,13 +343,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     vr = _command(sub, "variants", "training variants I-V as BOP datasets",
                   "datagen variants output/default --out output/variants --mix 0.5", cmd_variants)
-    vr.add_argument("render_dir", help="a datagen render (train_pbr/, optional test/)")
+    vr.add_argument("render_dir", help="a datagen render (train_pbr/, optional test/) or a `datagen capture`")
     vr.add_argument("--out", required=True, help="folder of the variants I..V")
     vr.add_argument("--mix", type=float, default=0.5, help="fraction of V's scenes taken from II (rest from IV)")
     vr.add_argument("--inpaint-backend", help="backend for III (default: the inpaint default)")
     vr.add_argument("--inpaint-mode", help="second-pass mode for III (default: the inpaint default)")
     vr.add_argument("--seed", type=int, default=0, help="seed of V's scene choice")
-    vr.add_argument("--variants", type=lambda s: s.split(","), help="subset, e.g. I,II,III (default: all)")
+    vr.add_argument("--variants", type=lambda s: s.split(","), help="subset, e.g. I,II,III (default: all; a "
+                    "`datagen capture` gives II,III)")
     _progress(vr)
 
     pe = _command(sub, "perturb", "Gaussian label noise (one dataset, or a sigma_R x sigma_t grid)",

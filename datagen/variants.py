@@ -11,6 +11,10 @@ and gt_info are shared by all variants (the twins have identical labels). A mark
 split (rendered with `datagen render --split test`) is shared by every variant, with
 `test_targets_bop19.json`; `test_marker/` holds the same test views with fixed markers (the paper's
 Table 3 check). Files are hardlinked where the filesystem allows, copied otherwise.
+
+A real capture (`datagen capture`: rgb/ holds the images as taken, with markers) gives II (rgb/ <- rgb/,
+depth/ <- depth/) and III (rgb/ <- rgb_inpaint/, depth/ <- depth/), its masks made from the capture's
+markers_world.json; I, IV and V need a render's markerless twins and random-marker images.
 """
 from __future__ import annotations
 
@@ -36,6 +40,17 @@ DESCRIPTIONS = {"I": "no markers", "II": "fixed markers", "III": "fixed markers 
 SHARED = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_markers.json")
 SHARED_DIRS = ("mask", "mask_visib")
 VARIANTS = ("I", "II", "III", "IV", "V")
+CAPTURE_SOURCES = {"II": ("rgb", "depth"), "III": ("rgb_inpaint", "depth")}
+CAPTURE_MARKERS = "markers_world.json"
+
+
+def is_capture(root: Path) -> bool:
+    """A dataset written by `datagen capture` (its record says so)."""
+    from .capture import RECORD, STAGE
+    try:
+        return read_json(Path(root) / RECORD).get("stage") == STAGE
+    except (DatagenError, AttributeError):
+        return False
 
 
 def _link_scene(src: Path, dst: Path, rgb: str, depth: str) -> None:
@@ -59,16 +74,18 @@ def mix_choice(scene_ids: list[int], mix: float, seed: int) -> set[int]:
     return {scene_ids[i] for i in order[:k]}
 
 
-def _sources(v: str, sd: Path, from_ii: set[int]) -> tuple[str, str]:
+def _sources(v: str, sd: Path, from_ii: set[int], capture: bool = False) -> tuple[str, str]:
     """The rgb and depth folders a variant takes from a scene (V: II's or IV's, by the seeded choice)."""
+    if capture:
+        return CAPTURE_SOURCES[v]
     return SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
 
 
-def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[int]) -> str:
+def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[int], capture: bool = False) -> str:
     """Identity of every source file a variant links (name, size, mtime), checked on each rerun."""
     paths = []
     for sd in train:
-        rgb, depth = _sources(v, sd, from_ii)
+        rgb, depth = _sources(v, sd, from_ii, capture)
         paths += [sd / rgb, sd / depth, *(sd / d for d in SHARED_DIRS), *(sd / f for f in SHARED)]
     for sd in tests:
         paths += [sd / "rgb", sd / "depth", sd / "rgb_marker", sd / "depth_marker",
@@ -76,55 +93,65 @@ def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[i
     return fingerprint(*paths)
 
 
-def _inpaint_for_iii(render_dir: Path, backend: str, mode: str, progress: bool) -> dict:
+def _inpaint_for_iii(render_dir: Path, backend: str, mode: str, progress: bool, capture: bool = False) -> dict:
     """Masks and inpainting for III, each resumed or redone scene by scene as their records say, so III
-    is never built from a mix of old and new images. Masks made earlier keep their settings."""
+    is never built from a mix of old and new images. Masks made earlier keep their settings; a capture's
+    come from its markers_world.json."""
     from .inpaint.driver import inpaint_dataset
     from .markers.stage import make_masks
     mpath = render_dir / "masks.json"
     prev = (read_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
     o = prev.get("options") if prev.get("complete") else None
-    if o and o["markers_source"] == "scene_markers.json":
-        make_masks(render_dir, "train_pbr", "marker", o["dilations"], o["element"], None, o["depth_tol_rel"],
+    markers = (render_dir / CAPTURE_MARKERS).resolve() if capture else None
+    if o and o["markers_source"] == (str(markers) if capture else "scene_markers.json"):
+        make_masks(render_dir, "train_pbr", "marker", o["dilations"], o["element"], markers, o["depth_tol_rel"],
                    progress=progress)
     else:
-        make_masks(render_dir, "train_pbr", "marker", progress=progress)
+        make_masks(render_dir, "train_pbr", "marker", markers_file=markers, progress=progress)
     return inpaint_dataset(render_dir, "train_pbr", "marker", backend, "rgb_inpaint", mode, progress=progress)
 
 
 def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, inpaint_backend: str | None = None,
-                   inpaint_mode: str | None = None, seed: int = 0, variants=VARIANTS, progress: bool = True) -> dict:
-    """Build (or reuse) each variant. A variant already in OUT is reused only when it was built with the
-    same options from unchanged inputs; otherwise the command stops and says how to rebuild it."""
+                   inpaint_mode: str | None = None, seed: int = 0, variants=None, progress: bool = True) -> dict:
+    """Build (or reuse) each variant (default: all a render or a capture gives). A variant already in OUT
+    is reused only when it was built with the same options from unchanged inputs; otherwise the command
+    stops and says how to rebuild it."""
     from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     render_dir = Path(render_dir)
     backend, mode = inpaint_backend or DEFAULT_BACKEND, inpaint_mode or DEFAULT_MODE
     if not 0.0 <= mix <= 1.0:
         raise DatagenError(f"--mix must be in [0, 1], got {mix}")
     out = check_out(out, "--out", inputs=(render_dir,))
+    capture = is_capture(render_dir)
+    variants = tuple(variants or (CAPTURE_SOURCES if capture else VARIANTS))
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise DatagenError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+    if capture and set(variants) - set(CAPTURE_SOURCES):
+        raise DatagenError(f"{render_dir}: a capture (capture.json) holds the images as taken: it gives variants "
+                           f"{list(CAPTURE_SOURCES)} (as captured, inpainted); {sorted(set(variants) - set(CAPTURE_SOURCES))} "
+                           f"need a render's markerless twins and random-marker images: pass --variants II,III")
     train = list_scenes(render_dir / "train_pbr")
     if not train:
         raise DatagenError(f"{render_dir / 'train_pbr'}: no scenes; render with `datagen render` first")
     for sd in train:
-        for d in ("rgb", "rgb_marker", "rgb_markeraug"):
+        for d in (("rgb",) if capture else ("rgb", "rgb_marker", "rgb_markeraug")):
             if not (sd / d).is_dir():
                 raise DatagenError(f"{sd / d}: missing; variants need a datagen render with marker twins "
-                                   f"(rgb/, rgb_marker/, rgb_markeraug/)")
+                                   f"(rgb/, rgb_marker/, rgb_markeraug/) or a `datagen capture` (rgb/)")
     test_dir = render_dir / "test"
     splits = ["train_pbr"] + (["test"] if test_dir.is_dir() else [])
     require_valid(render_dir, splits, why="; variants are built from it")
     with output_lock(out):
-        return _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir)
+        return _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir,
+                             capture)
 
 
-def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir) -> dict:
+def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir, capture) -> dict:
     clean_stale(out, (".*.tmp", *(f".{v}.tmp_*" for v in VARIANTS)))
     recipe = render_dir / "recipe.yaml"
     recipe_hash = hashlib.sha256(recipe.read_bytes()).hexdigest()[:16] if recipe.is_file() else None
-    inpaint_rec = _inpaint_for_iii(render_dir, backend, mode, progress) if "III" in variants else None
+    inpaint_rec = _inpaint_for_iii(render_dir, backend, mode, progress, capture) if "III" in variants else None
     tests = list_scenes(test_dir) if test_dir.is_dir() else []
     targets = test_targets(test_dir) if tests else None
     ids = [int(sd.name) for sd in train]
@@ -136,7 +163,7 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
         options = {"variant": v, "source": str(render_dir.resolve()), "recipe_hash": recipe_hash,
                    "mix": mix if v == "V" else None, "seed": seed if v == "V" else None,
                    "inpaint": inpaint_rec["options"] if v == "III" else None}
-        inputs = _variant_inputs(train, tests, v, from_ii)
+        inputs = _variant_inputs(train, tests, v, from_ii, capture)
         if dst.exists():
             m = read_json(dst / "manifest.json") if (dst / "manifest.json").is_file() else {}
             if m.get("options") == options and m.get("inputs") == inputs:
@@ -162,7 +189,7 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
                 write_models_eval(tmp / "models")
             images = instances = 0
             for sd in train:
-                rgb, depth = _sources(v, sd, from_ii)
+                rgb, depth = _sources(v, sd, from_ii, capture)
                 _link_scene(sd, tmp / "train_pbr" / sd.name, rgb, depth)
                 gt = read_json(sd / "scene_gt.json")
                 images += len(gt)

@@ -385,6 +385,17 @@ def test_cameras_of_different_sizes_and_models_give_one_common_camera(tiny_datas
     datagen("inpaint", out, "--backend", "telea", "--no-progress")
     assert sorted(p.name for p in (od / "rgb_inpaint").iterdir()) == [f"{i:06d}.png" for i in range(len(views))]
     assert validate(out).problems == []
+    # variants: a capture gives II (as captured) and III (inpainted), both valid BOP datasets
+    from datagen.variants import build_variants
+    summary = build_variants(out, tmp_path / "V", inpaint_backend="telea", progress=False)
+    assert list(summary["variants"]) == ["II", "III"]
+    for v, src in (("II", "rgb"), ("III", "rgb_inpaint")):
+        assert validate(tmp_path / "V" / v).problems == []
+        for i in range(len(views)):
+            got = tmp_path / "V" / v / "train_pbr" / "000000" / "rgb" / f"{i:06d}.png"
+            assert got.read_bytes() == (od / src / f"{i:06d}.png").read_bytes()
+    _error(lambda: build_variants(out, tmp_path / "V1", variants=["I"], progress=False), "capture",
+           "--variants II,III")
     # --new-camera colmap keeps each camera's own size: refused, naming the fix
     _error(lambda: _run(root, "colmap_out", new_camera="colmap"), root / "sparse" / "cameras.bin",
            "4 sizes", "--new-camera common")
