@@ -313,7 +313,7 @@ def common_camera(cams: dict, users: dict[int, str], blank_pixels: float, max_im
     if lo[1] - lo[0] < 1 / fx or lo[3] - lo[2] < 1 / fy:
         raise DatagenError(f"{cameras_file}: cameras {sorted(cams)} share no field of view (their undistorted "
                            f"images do not overlap on the image plane), so no one pinhole camera holds them all; "
-                           f"use --new-camera colmap with separate captures per camera, or raise --blank-pixels")
+                           f"make one capture per group of cameras that share a view (a sparse model each)")
 
     def blank(s: float, exact: bool = False) -> tuple[NewCamera, dict[int, float]]:
         nc = _camera_on(lo + s * (hi - lo), fx, fy, max_image_size)

@@ -127,10 +127,11 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise DatagenError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
-    if capture and set(variants) - set(CAPTURE_SOURCES):
+    other = sorted(set(variants) - set(CAPTURE_SOURCES)) if capture else []
+    if other:
         raise DatagenError(f"{render_dir}: a capture (capture.json) holds the images as taken: it gives variants "
-                           f"{list(CAPTURE_SOURCES)} (as captured, inpainted); {sorted(set(variants) - set(CAPTURE_SOURCES))} "
-                           f"need a render's markerless twins and random-marker images: pass --variants II,III")
+                           f"{list(CAPTURE_SOURCES)} (as captured, inpainted); {other} need a render's markerless "
+                           f"twins and random-marker images: pass --variants II,III")
     train = list_scenes(render_dir / "train_pbr")
     if not train:
         raise DatagenError(f"{render_dir / 'train_pbr'}: no scenes; render with `datagen render` first")

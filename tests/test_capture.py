@@ -14,7 +14,9 @@ centres and exact marker masks. From it the test writes what a user would bring 
 - the similarity mocap mm -> COLMAP (given), or marker pixel observations to fit it from.
 
 Then `capture_dataset` undistorts it, `make_masks` runs on the result with the written markers file,
-and M0 is compared with the render's exact marker masks.
+and M0 is compared with the render's exact marker masks. A second model (build_mixed_capture) gives
+each of the render's four views its own camera (four sizes, intrinsics and distortion models), as a
+COLMAP model with one camera per image has them.
 """
 from __future__ import annotations
 
@@ -396,6 +398,14 @@ def test_cameras_of_different_sizes_and_models_give_one_common_camera(tiny_datas
             assert got.read_bytes() == (od / src / f"{i:06d}.png").read_bytes()
     _error(lambda: build_variants(out, tmp_path / "V1", variants=["I"], progress=False), "capture",
            "--variants II,III")
+    # --blank-pixels widens the common view as far as no image gets more than that fraction blank
+    wide = _run(root, "wide", input_depth_scale=0.1, blank_pixels=0.05)
+    fractions = [c["blank_fraction"] for c in wide["cameras"].values()]
+    print("blank fractions with --blank-pixels 0.05:", fractions)
+    wcam = json.loads((root / "wide" / "camera.json").read_text())
+    assert max(fractions) <= 0.05 and max(fractions) > 0
+    assert wcam["width"] > cam["width"] and wcam["height"] > cam["height"] and wcam["fx"] == cam["fx"]
+    assert validate(root / "wide").problems == []
     # --new-camera colmap keeps each camera's own size: refused, naming the fix
     _error(lambda: _run(root, "colmap_out", new_camera="colmap"), root / "sparse" / "cameras.bin",
            "4 sizes", "--new-camera common")
