@@ -443,10 +443,10 @@ def _power(comparisons: list[dict]) -> list[str]:
     lines = ["", "### What scale would decide each ordering", "",
              "| ordering | metric | Δ | SE | Var from test instances | Var from seeds | test instances to decide "
              "(at these seeds) | seeds per variant to decide (at these instances) |", "|---|---|---|---|---|---|---|---|"]
-    borrowed = False
+    sources = set()
     for c, m in rows:
         p = c[m]["power"]
-        borrowed |= not p["seeds_estimated"]
+        sources.add(p["seed_part"])
         if not p.get("decidable", True):
             need_n = need_s = "never: no difference" if c["relation"] == ">" else "never: the difference exceeds the margin"
         else:
@@ -460,7 +460,9 @@ def _power(comparisons: list[dict]) -> list[str]:
               "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
               "part falls only with more trained models, the instance part with more test views."
               + (" A variant with one seed is given the mean seed variance of the variants with several."
-                 if borrowed else "")]
+                 if "borrowed" in sources else "")
+              + (" No variant has several seeds, so the seed part is unknown and taken as 0 where a variant has "
+                 "one: those scales are lower bounds (run --seeds 2 or more)." if "unknown" in sources else "")]
     return lines
 
 

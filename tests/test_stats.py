@@ -103,8 +103,8 @@ def test_power_components_and_needed_scale_match_the_analytic_values():
     u = rng.normal(0, 30, n)
     a = _simulate(rng, n, S, 52.0, u, 3.0, 20.0)
     b = _simulate(rng, n, S, 50.0, np.zeros(n), 2.0, 20.0)
-    c, estimated = components(a, b)
-    assert estimated
+    c, source = components(a, b)
+    assert source == "estimated"
     truth = dict(su2=900.0, svA=9.0, seA=400.0, svB=4.0, seB=400.0)
     for k, v in truth.items():
         assert abs(getattr(c, k) / v - 1) < 0.2, (k, getattr(c, k), v)
@@ -155,4 +155,5 @@ def test_power_of_an_equivalence_and_of_no_difference():
     q = power(a, a + 1.0, relation="~", margin=5.0)  # 1 point apart, margin 5: decided at some scale
     assert q.need_instances is not None and q.need_seeds is not None
     one = power(a[:1], a[:1] + 1.0, seed_var=((4.0, 100.0), (4.0, 100.0)))
-    assert not one.seeds_estimated and one.var_seeds == pytest.approx(8.0)
+    assert one.seed_part == "borrowed" and one.var_seeds == pytest.approx(8.0)
+    assert power(a[:1], a[:1] + 1.0).seed_part == "unknown"

@@ -65,21 +65,25 @@ class Components:
 
 def components(a: np.ndarray, b: np.ndarray,
                seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None)
-               ) -> tuple[Components, bool]:
-    """The components of a - b, and whether both variants' seed terms were estimated from their own seeds
-    (a one-seed variant takes seed_var's (sv2, se2), e.g. the mean of the study's other variants, or 0)."""
+               ) -> tuple[Components, str]:
+    """The components of a - b, and where the seed terms came from: 'estimated' (both variants' own
+    seeds), 'borrowed' (a one-seed variant took seed_var's (sv2, se2), e.g. the mean of the study's other
+    variants) or 'unknown' (a one-seed variant with nothing to borrow: taken as 0, so the scale needed
+    is a lower bound)."""
     a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
-    comps, estimated = [], True
+    comps, source = [], "estimated"
     for x, fallback in ((a, seed_var[0]), (b, seed_var[1])):
         sv2, se2 = seed_components(x)
         if sv2 is None:
-            estimated = False
-            sv2, se2 = fallback if fallback is not None else (0.0, 0.0)
+            if fallback is None:
+                source, (sv2, se2) = "unknown", (0.0, 0.0)
+            else:
+                source, (sv2, se2) = ("borrowed" if source != "unknown" else source), fallback
         comps.append((sv2, se2))
     (svA, seA), (svB, seB) = comps
     d = a.mean(0) - b.mean(0)
     su2 = max(0.0, (float(d.var(ddof=1)) if d.size > 1 else 0.0) - seA / len(a) - seB / len(b))
-    return Components(su2, svA, seA, svB, seB), estimated
+    return Components(su2, svA, seA, svB, seB), source
 
 
 def decision_variance(diff: float, relation: str = ">", margin: float = 5.0) -> float:
@@ -104,7 +108,7 @@ class Power:
     seeds: tuple[int, int]
     need_instances: int | None  # at these seeds: test instances that decide it (None: no number does)
     need_seeds: int | None      # at these instances: seeds per variant that decide it (None: no number does)
-    seeds_estimated: bool       # False: a variant had one seed and its seed variance was borrowed
+    seed_part: str              # estimated | borrowed | unknown (see components)
     decidable: bool             # False: no scale decides it (no difference for '>', one beyond the margin for '~')
 
     def as_dict(self) -> dict:
@@ -116,10 +120,10 @@ def power(a: np.ndarray, b: np.ndarray, relation: str = ">", margin: float = 5.0
     """a, b: (seeds, instances) per-instance values of two variants on the same instances."""
     a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
     (Sa, n), Sb = a.shape, b.shape[0]
-    c, estimated = components(a, b, seed_var)
+    c, source = components(a, b, seed_var)
     diff = float(a.mean() - b.mean())
     vi, vs = c.parts(n, Sa, Sb)
     target = decision_variance(diff, relation, margin)
     need_n = c.need_instances(target, Sa, Sb) if target > 0 else None
     need_s = c.need_seeds(target, n) if target > 0 else None
-    return Power(diff, math.sqrt(vi + vs), vi, vs, n, (Sa, Sb), need_n, need_s, estimated, target > 0)
+    return Power(diff, math.sqrt(vi + vs), vi, vs, n, (Sa, Sb), need_n, need_s, source, target > 0)
