@@ -183,9 +183,13 @@ def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int
         sx, sy, sz = world["room_size"]
         room = trimesh.creation.box(extents=(sx, sy, sz))  # the inside faces are the room's floor, walls, ceiling
         room.apply_translation((0, 0, sz / 2))
-        panel = scene_lights(world["room_size"], world["point_location"], world["point_radius"])[0]
-        lamp = trimesh.creation.box(extents=(2 * panel["half_size"][0], 2 * panel["half_size"][1], 1e-3))
-        lamp.apply_translation(panel["center"])  # the emitting ceiling panel, seen by camera rays
+        if world.get("hdri"):  # an open scene under an HDRI: only a wide floor
+            from .scene import OPEN_FLOOR
+            room = trimesh.creation.box(extents=(sx * OPEN_FLOOR, sy * OPEN_FLOOR, 1e-3))
+        lamps = []
+        for panel in (x for x in scene_lights(world) if x["kind"] == "rect"):
+            lamp = trimesh.creation.box(extents=(2 * panel["half_size"][0], 2 * panel["half_size"][1], 1e-3))
+            lamps.append(lamp.apply_translation(panel["center"]))  # the emitting ceiling panel, seen by camera rays
         objs = [o for o in world["objects"] if o["in_room"]]
         meshes = []
         for o in objs:
@@ -206,8 +210,8 @@ def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int
             depth_png = read_depth_mm(find_image(sd, "depth", im), ds)
             shape = depth_png.shape
             t0 = time.perf_counter()
-            parts = [m.copy().apply_transform(T) for m in meshes] + [room.copy().apply_transform(T),
-                                                                      lamp.copy().apply_transform(T)]
+            parts = [m.copy().apply_transform(T) for m in meshes] + [room.copy().apply_transform(T)] + \
+                [lamp.copy().apply_transform(T) for lamp in lamps]
             depth, index = cast_scene(parts, K, shape)
             full = {k: cast_scene([parts[k]], K, shape)[1] == 0 for k in targets}
             twins = {}

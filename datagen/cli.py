@@ -43,6 +43,15 @@ def cmd_render(a) -> int:
     return 0
 
 
+def cmd_sheet_materials(a) -> int:
+    from .guard import check_out
+    from .render.sheet import render_sheet
+    out = check_out(a.out, "--out")
+    res = render_sheet(out, a.size, a.samples, a.seed, a.threads)
+    print(f"{len(res['tiles'])} tiles in {out}; sheet: {res['sheet']}")
+    return 0
+
+
 def cmd_objects(a) -> int:
     from .objects import build_shipped_library
     out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
@@ -432,6 +441,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .capture import add_parser as add_capture
     add_capture(sub, _command)
+
+    sm = _command(sub, "sheet-materials", "render every material family and bundled HDRI into a labelled sheet",
+                  "datagen sheet-materials --out output/materials --size 320x240", cmd_sheet_materials)
+    sm.add_argument("--out", required=True, help="folder for the tiles and materials_sheet.png")
+    sm.add_argument("--size", type=_resolution, default=(160, 120), help="WxH of each tile")
+    sm.add_argument("--samples", type=int, default=16, help="Cycles samples per tile")
+    sm.add_argument("--seed", type=int, default=0, help="seed of the families' parameters and of Cycles")
+    sm.add_argument("--threads", type=int, default=0, help="CPU threads (0: all cores)")
 
     o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
                  "datagen objects --out objects", cmd_objects)

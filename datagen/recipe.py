@@ -38,11 +38,28 @@ class TargetSpec(Strict):
     count: int = Field(1, ge=1, le=20)
 
 
+def _check_families(v):
+    from .appearance import FAMILIES
+    bad = [f for f in v if f not in FAMILIES]
+    if bad:
+        raise ValueError(f"unknown material famil{'y' if len(bad) == 1 else 'ies'} {bad}; choose from {list(FAMILIES)}")
+    if not v:
+        raise ValueError(f"at least one material family is needed; choose from {list(FAMILIES)}")
+    return v
+
+
 class DistractorSpec(Strict):
     count: IntRange = (3, 6)
     primitives: list[str] = ["box", "sphere", "cylinder", "cone", "torus", "capsule"]
     library: list[str | int] = Field(default_factory=list, description="library objects used as distractors")
     size_mm: Range = (30.0, 120.0)
+    families: list[str] = Field(["plastic", "metal", "wood", "paper", "fabric", "concrete"], description=(
+        "material families of the primitive distractors in the realistic style (room.style)"))
+
+    @field_validator("families")
+    @classmethod
+    def _f(cls, v):
+        return _check_families(v)
 
     @field_validator("count")
     @classmethod
@@ -79,10 +96,25 @@ class ObjectsCfg(Strict):
 
 class RoomCfg(Strict):
     size_mm: tuple[float, float, float] = (3000.0, 3000.0, 2500.0)
-    texture_dir: Optional[Path] = Field(None, description="folder of images used for floor and walls")
-    texture_prob: float = Field(0.5, ge=0, le=1, description="chance a surface uses an image when texture_dir is set")
-    pattern_scale: Range = (2.0, 30.0)
-    roughness: Range = (0.3, 1.0)
+    style: Literal["realistic", "randomised"] = Field("realistic", description=(
+        "realistic: physically based procedural families (wood, concrete, plaster, tiles, fabric, metal, "
+        "plastic, paper) with low-saturation palettes for floor, walls and primitive distractors; randomised: "
+        "saturated noise/checker/stripe patterns (domain randomisation, the look before realistic)"))
+    floor_families: list[str] = Field(["wood", "concrete", "tiles", "fabric"], description=(
+        "material families of the floor (realistic style)"))
+    wall_families: list[str] = Field(["plaster", "plaster", "concrete", "tiles", "wood", "paper"], description=(
+        "material families of the walls (realistic style); a family listed twice is drawn twice as often"))
+    texture_dir: Optional[Path] = Field(None, description=(
+        "folder of images (colour only) and/or PBR texture folders (one per material: basecolor/albedo, "
+        "roughness, normal, optional metallic and AO maps, ambientCG or Poly Haven naming) for floor and walls"))
+    texture_prob: float = Field(0.5, ge=0, le=1, description="chance a surface uses a texture when texture_dir is set")
+    pattern_scale: Range = Field((2.0, 30.0), description="randomised style: pattern frequency per metre")
+    roughness: Range = Field((0.3, 1.0), description="randomised style: surface roughness")
+
+    @field_validator("floor_families", "wall_families")
+    @classmethod
+    def _f(cls, v):
+        return _check_families(v)
 
     @field_validator("size_mm")
     @classmethod
@@ -98,17 +130,38 @@ class RoomCfg(Strict):
 
 
 class LightsCfg(Strict):
-    ceiling_strength: Range = (1.0, 4.0)
-    ceiling_color: tuple[Range, Range, Range] = ((0.8, 1.0), (0.8, 1.0), (0.8, 1.0))
-    point_strength_w: Range = (50.0, 300.0)
-    point_color: tuple[Range, Range, Range] = ((0.7, 1.0), (0.7, 1.0), (0.7, 1.0))
+    ceiling_strength: Range = Field((1.0, 4.0), description="emission strength of the ceiling panel")
+    ceiling_color: tuple[Range, Range, Range] = Field(((0.8, 1.0), (0.8, 1.0), (0.8, 1.0)), description=(
+        "RGB ranges of the ceiling panel when the lights' colour is rgb"))
+    point_strength_w: Range = Field((50.0, 300.0), description="point light power (W)")
+    point_color: tuple[Range, Range, Range] = Field(((0.7, 1.0), (0.7, 1.0), (0.7, 1.0)), description=(
+        "RGB ranges of the point light when the lights' colour is rgb"))
     point_height_mm: Range = (800.0, 2000.0)
-    point_radius_mm: Range = (0.0, 1200.0)
+    point_radius_mm: Range = Field((0.0, 1200.0), description="distance of the point light from the room's axis")
+    color: Literal["auto", "temperature", "rgb"] = Field("auto", description=(
+        "colour of the ceiling and point lights: temperature (black body, temperature_k), rgb (ceiling_color, "
+        "point_color), auto: temperature in the realistic style, rgb in the randomised one"))
+    temperature_k: Range = Field((3500.0, 6500.0), description=(
+        "colour temperature range (K), warm-white lamps to daylight; 2700 K lamps look orange with no camera "
+        "white balance (none yet)"))
+    ceiling_prob: float = Field(1.0, ge=0, le=1, description="chance a scene has the ceiling panel")
+    point_prob: float = Field(1.0, ge=0, le=1, description="chance a scene has the point light")
+    hdri_prob: Optional[float] = Field(None, ge=0, le=1, description=(
+        "chance a scene is lit by an HDRI: an open scene (a floor 8 times the room's, no walls or ceiling) under "
+        "the map's sky, sun and lamps, its surroundings as the background; null: 0.5 in the realistic style, 0 "
+        "in the randomised one. A scene drawn with no light at all keeps the ceiling panel"))
+    hdri_dir: Optional[Path] = Field(None, description=(
+        "folder of equirectangular .exr/.hdr maps (2:1); default: the eight CC0 maps shipped with bpy"))
+    hdri_strength: Range = Field((0.5, 2.0), description=(
+        "HDRI strength relative to its own mean upper-hemisphere radiance: 1 lights like a uniform sky of "
+        "radiance 1 (the ceiling panel's strength unit), whatever the map's exposure"))
+    hdri_rotation_deg: Range = Field((0.0, 360.0), description="HDRI turn about the vertical axis (deg)")
 
     @model_validator(mode="after")
     def _ranges(self):
-        for name in ("ceiling_strength", "point_strength_w", "point_height_mm", "point_radius_mm"):
+        for name in ("ceiling_strength", "point_strength_w", "point_height_mm", "point_radius_mm", "hdri_strength"):
             _check_range(getattr(self, name), 0)
+        _check_range(self.temperature_k, 1000.0, 20000.0)
         return self
 
 
@@ -319,6 +372,8 @@ def load_recipe(path: str | Path, overrides: dict | None = None) -> Recipe:
         upd["objects"] = recipe.objects.model_copy(update={"models_dir": (base / recipe.objects.models_dir).resolve()})
     if recipe.room.texture_dir and not recipe.room.texture_dir.is_absolute():
         upd["room"] = recipe.room.model_copy(update={"texture_dir": (base / recipe.room.texture_dir).resolve()})
+    if recipe.lights.hdri_dir and not recipe.lights.hdri_dir.is_absolute():
+        upd["lights"] = recipe.lights.model_copy(update={"hdri_dir": (base / recipe.lights.hdri_dir).resolve()})
     if recipe.render.camera_json and not recipe.render.camera_json.is_absolute():
         upd["render"] = recipe.render.model_copy(update={"camera_json": (base / recipe.render.camera_json).resolve()})
     return recipe.model_copy(update=upd) if upd else recipe

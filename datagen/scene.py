@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from . import appearance
 from .geometry import look_at_cv, make_pose
 from .objects import ObjectLibrary
 from .procedural import primitive_mesh
@@ -37,7 +38,7 @@ def uniform(rng: np.random.Generator, r) -> float:
 
 @dataclass
 class Material:
-    kind: str                       # "pattern", "image", "flat", "texture", "vertex_color"
+    kind: str                       # "pattern", "image", "flat", "texture", "family", "pbr"
     color_a: tuple = (0.5, 0.5, 0.5)
     color_b: tuple = (0.5, 0.5, 0.5)
     pattern: str = "noise"
@@ -45,6 +46,9 @@ class Material:
     roughness: float = 0.5
     specular: float = 0.5
     image: str | None = None
+    family: str | None = None       # kind "family": appearance.FAMILIES, its parameters in `params`
+    params: dict | None = None
+    maps: dict | None = None        # kind "pbr": map paths by role (appearance.pbr_maps)
 
 
 @dataclass
@@ -86,6 +90,12 @@ class SceneDesc:
     point_radius: float
     objects: list[ObjectInstance] = field(default_factory=list)
     cycles_seed: int = 0
+    style: str = "randomised"
+    ceiling_on: bool = True
+    point_on: bool = True
+    ceiling_temperature: float | None = None  # K; None: ceiling_color is the colour
+    point_temperature: float | None = None
+    hdri: dict | None = None  # {"path", "rotation_deg", "strength", "mean_up", "suns"}: an open scene
 
     @property
     def targets(self) -> list[ObjectInstance]:
@@ -95,23 +105,46 @@ class SceneDesc:
         return asdict(self)
 
     def lights(self) -> list[dict]:
-        return scene_lights(self.room_size, self.point_location, self.point_radius)
+        return scene_lights(self.to_json())
 
 
-def scene_lights(room_size, point_location, point_radius) -> list[dict]:
-    """The emitters' geometry (world, mm): what the renderer builds and the twins' influence region
-    casts shadows from. The ceiling panel faces down, into the room; the point light is a sphere."""
-    sx, sy, sz = room_size
-    return [{"kind": "rect", "center": (0.0, 0.0, sz - CEILING_LIGHT_DROP_MM),
-             "half_size": (CEILING_LIGHT_FRACTION * sx, CEILING_LIGHT_FRACTION * sy), "normal": (0.0, 0.0, -1.0)},
-            {"kind": "sphere", "center": tuple(point_location), "radius": float(point_radius)}]
+OPEN_FLOOR = 8.0  # under an HDRI the scene is open: a floor this many times the room's, no walls or ceiling
+DISTANT_MM = 1e7  # a distant light (an HDRI's sun) stands in as a sphere this far away
 
 
-def _surface_material(rng, cfg) -> Material:
-    images = []
-    if cfg.texture_dir is not None:
-        images = sorted(p for p in Path(cfg.texture_dir).iterdir()
-                        if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff"))
+def scene_lights(world: dict) -> list[dict]:
+    """The emitters' geometry (world, mm) from a SceneDesc's JSON (scene_world.json): what the renderer
+    builds and the twins' influence region casts shadows from. The ceiling panel faces down, into the
+    room; the point light is a sphere; an HDRI's bright spots (appearance.hdri_stats) are distant lights,
+    given as spheres DISTANT_MM away in their direction, of their angular radius, and `distant: True`."""
+    sx, sy, sz = world["room_size"]
+    out = []
+    if world.get("ceiling_on", True):
+        out.append({"kind": "rect", "center": (0.0, 0.0, sz - CEILING_LIGHT_DROP_MM),
+                    "half_size": (CEILING_LIGHT_FRACTION * sx, CEILING_LIGHT_FRACTION * sy), "normal": (0.0, 0.0, -1.0)})
+    if world.get("point_on", True):
+        out.append({"kind": "sphere", "center": tuple(world["point_location"]), "radius": float(world["point_radius"])})
+    hdri = world.get("hdri")
+    for sun in (hdri or {}).get("suns", []):
+        d = appearance.rotate_z(sun["direction"], hdri["rotation_deg"])
+        out.append({"kind": "sphere", "center": tuple(DISTANT_MM * d), "distant": True,
+                    "radius": float(DISTANT_MM * np.tan(np.radians(min(sun["radius_deg"], 80.0))))})
+    return out
+
+
+def _surface_material(rng, cfg, families=None, textures=None) -> Material:
+    """A floor or wall material: randomised patterns, or (`families` given, realistic style) a material
+    family; either may instead use `room.texture_dir` (`textures`: its loose images and PBR folders)."""
+    images, folders = textures if textures is not None else appearance.room_textures(cfg.texture_dir)
+    if families is not None:
+        if (images or folders) and rng.random() < cfg.texture_prob:
+            k = int(rng.integers(len(images) + len(folders)))
+            if k < len(folders):
+                return Material(kind="pbr", maps=folders[k], scale=float(rng.uniform(0.5, 2.0)))
+            return Material(kind="image", image=images[k - len(folders)], scale=float(rng.uniform(5, 20)),
+                            roughness=float(rng.uniform(0.4, 0.9)))
+        fam = str(families[int(rng.integers(len(families)))])
+        return Material(kind="family", family=fam, params=appearance.sample_family(rng, fam, on_room=True))
     use_image = bool(images) and rng.random() < cfg.texture_prob
     m = Material(kind="image" if use_image else "pattern",
                  color_a=tuple(rng.uniform(0.05, 0.9, 3).round(4)),
@@ -124,6 +157,29 @@ def _surface_material(rng, cfg) -> Material:
     return m
 
 
+def _sample_light_mix(desc: SceneDesc, rl, L, real: bool) -> None:
+    """Which lights a scene has, their colour temperatures and its HDRI, drawn after the draws the
+    randomised style always made (so its scenes keep their values)."""
+    desc.style = "realistic" if real else "randomised"
+    hdri_prob = (0.5 if real else 0.0) if L.hdri_prob is None else L.hdri_prob
+    use_temp = L.color == "temperature" or (L.color == "auto" and real)
+    if not (use_temp or hdri_prob > 0 or L.ceiling_prob < 1 or L.point_prob < 1):
+        return  # today's randomised lights: no further draw
+    desc.ceiling_on = bool(rl.random() < L.ceiling_prob)
+    desc.point_on = bool(rl.random() < L.point_prob)
+    if use_temp:
+        desc.ceiling_temperature = round(uniform(rl, L.temperature_k), 1)
+        desc.point_temperature = round(uniform(rl, L.temperature_k), 1)
+    if rl.random() < hdri_prob:
+        files = appearance.hdri_files(L.hdri_dir)
+        path = files[int(rl.integers(len(files)))]
+        st = appearance.hdri_stats(path)
+        desc.hdri = {"path": path, "rotation_deg": round(uniform(rl, L.hdri_rotation_deg), 3),
+                     "strength": round(uniform(rl, L.hdri_strength), 4), "mean_up": st["mean_up"], "suns": st["suns"]}
+    if not (desc.ceiling_on or desc.point_on or desc.hdri):
+        desc.ceiling_on = True
+
+
 def _random_rotation(rng) -> np.ndarray:
     return Rotation.random(random_state=rng).as_matrix()
 
@@ -133,10 +189,13 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
     """Everything random about a scene except camera views and random markers."""
     rngs = scene_rngs(recipe.render.seed if seed is None else seed, split, scene_id)
     ro, rm, rl, rp = rngs["objects"], rngs["materials"], rngs["lights"], rngs["physics"]
-    L = recipe.lights
+    L, room = recipe.lights, recipe.room
+    real = room.style == "realistic"
+    tex = appearance.room_textures(room.texture_dir)
     desc = SceneDesc(
-        scene_id=scene_id, split=split, room_size=tuple(recipe.room.size_mm),
-        floor=_surface_material(rm, recipe.room), walls=_surface_material(rm, recipe.room),
+        scene_id=scene_id, split=split, room_size=tuple(room.size_mm),
+        floor=_surface_material(rm, room, room.floor_families if real else None, tex),
+        walls=_surface_material(rm, room, room.wall_families if real else None, tex),
         ceiling_strength=uniform(rl, L.ceiling_strength),
         ceiling_color=tuple(uniform(rl, r) for r in L.ceiling_color),
         point_strength=uniform(rl, L.point_strength_w),
@@ -146,6 +205,7 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
     )
     ang, rad = rl.uniform(0, 2 * np.pi), uniform(rl, L.point_radius_mm)
     desc.point_location = (float(rad * np.cos(ang)), float(rad * np.sin(ang)), uniform(rl, L.point_height_mm))
+    _sample_light_mix(desc, rl, L, real)
 
     entries: list[tuple[str, int | None, dict | None, Material]] = []
     for spec in recipe.objects.targets:
@@ -162,6 +222,11 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
         elif D.primitives:
             kind = str(ro.choice(D.primitives))
             dims = [uniform(ro, D.size_mm) for _ in range(3)]
+            if real:
+                fam = str(D.families[int(rm.integers(len(D.families)))])
+                mat = Material(kind="family", family=fam, params=appearance.sample_family(rm, fam, on_room=False))
+                entries.append(("distractor", None, {"kind": kind, "dims": [round(d, 3) for d in dims]}, mat))
+                continue
             mat = Material(kind="pattern" if rm.random() < 0.5 else "flat",
                            color_a=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
                            color_b=tuple(rm.uniform(0.02, 0.95, 3).round(4)),

@@ -185,7 +185,7 @@ def view_region(scene_dir, im_id: int, variant: str) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = np.reshape(cams[key]["cam_R_w2c"], (3, 3))
     T[:3, 3] = cams[key]["cam_t_w2c"]
-    lights = camera_lights(scene_lights(world["room_size"], world["point_location"], world["point_radius"]), T)
+    lights = camera_lights(scene_lights(world), T)
     ms = read_json(sd / "scene_markers.json")[key][variant]
     sil = read_image(sd / f"mask_{variant}" / f"{im_id:06d}.png", unchanged=True) > 0
     return influence_region(depth, K, np.reshape([m["center_cam"] for m in ms], (-1, 3)),

@@ -21,7 +21,9 @@ from ..fileio import read_image
 from ..geometry import Intrinsics, blender_camera_from_K, opencv_cam_world_to_blender
 from ..objects import ObjectLibrary
 from ..ply import MeshData
-from ..scene import Material, SceneDesc
+from ..scene import OPEN_FLOOR, Material, SceneDesc
+from .lights import build_lights, build_world
+from .materials import build_family, build_pbr
 
 log = logging.getLogger("datagen.render")
 MM = 0.001
@@ -71,6 +73,16 @@ def mesh_from_data(name: str, md: MeshData) -> bpy.types.Mesh:
     me.update()
     me.validate(clean_customdata=False)
     return me
+
+
+def _quad_uv(q) -> np.ndarray:
+    """UV of a room quad's corners: metres along its first edge (u) and across it (v)."""
+    q = np.asarray(q, float)
+    e_u = q[1] - q[0]
+    e_u /= np.linalg.norm(e_u)
+    e_n = np.cross(q[1] - q[0], q[3] - q[0])
+    e_v = np.cross(e_n / np.linalg.norm(e_n), e_u)
+    return np.stack([(q - q[0]) @ e_u, (q - q[0]) @ e_v], 1).astype(np.float32)
 
 
 def _repeatable_output(sc) -> None:
@@ -137,18 +149,16 @@ class BlenderScene:
         sc.render.resolution_x, sc.render.resolution_y = self.intr.width, self.intr.height
         sc.render.resolution_percentage = 100
         _repeatable_output(sc)
-        sc.view_settings.view_transform = "Standard"
+        # realistic: AgX, a film-like tone curve (highlights roll off, as a camera's do); randomised: Standard
+        sc.view_settings.view_transform = "AgX" if desc.style == "realistic" else "Standard"
         sc.view_settings.look = "None"
         sc.cycles.use_animated_seed = False
-        world = bpy.data.worlds.new("world")
-        world.use_nodes = True
-        world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.02, 0.02, 0.02, 1)
-        sc.world = world
+        build_world(sc, desc)
         vl = sc.view_layers[0]
         vl.use_pass_z = True
         vl.use_pass_object_index = True
         self._build_room(desc)
-        self._build_lights(desc)
+        build_lights(sc, desc, ROOM_INDEX)
         for k, inst in enumerate(desc.objects):
             md = inst.mesh(self.library)
             ob = bpy.data.objects.new(inst.name, mesh_from_data(inst.name, md))
@@ -163,21 +173,29 @@ class BlenderScene:
         self._build_camera()
 
     def _build_room(self, desc: SceneDesc) -> None:
+        """Floor, walls and ceiling, each quad with a UV of its in-plane metres (u horizontal, v up the
+        wall): the families' planks and tiles and the PBR maps lie on it. Under an HDRI the room is open:
+        a floor OPEN_FLOOR times wider and no walls or ceiling, so the map's sky, sun and lamps light the
+        scene unblocked and its surroundings are the background (the physics walls stay)."""
         sx, sy, sz = (s * MM for s in desc.room_size)
         hx, hy = sx / 2, sy / 2
-        floor = [(-hx, -hy, 0), (hx, -hy, 0), (hx, hy, 0), (-hx, hy, 0)]
+        fx, fy = (hx * OPEN_FLOOR, hy * OPEN_FLOOR) if desc.hdri else (hx, hy)
+        floor = [(-fx, -fy, 0), (fx, -fy, 0), (fx, fy, 0), (-fx, fy, 0)]
         walls = [
             [(-hx, -hy, 0), (-hx, hy, 0), (-hx, hy, sz), (-hx, -hy, sz)],
             [(hx, hy, 0), (hx, -hy, 0), (hx, -hy, sz), (hx, hy, sz)],
             [(hx, -hy, 0), (-hx, -hy, 0), (-hx, -hy, sz), (hx, -hy, sz)],
             [(-hx, hy, 0), (hx, hy, 0), (hx, hy, sz), (-hx, hy, sz)],
-            [(-hx, hy, sz), (hx, hy, sz), (hx, -hy, sz), (-hx, -hy, sz)],  # ceiling, facing down
         ]
-        for name, quads, mat in (("floor", [floor], desc.floor), ("walls", walls, desc.walls)):
+        walls.append([(-hx, hy, sz), (hx, hy, sz), (hx, -hy, sz), (-hx, -hy, sz)])  # ceiling, facing down
+        surfaces = [("floor", [floor], desc.floor)] + ([] if desc.hdri else [("walls", walls, desc.walls)])
+        for name, quads, mat in surfaces:
             verts = [p for q in quads for p in q]
             faces = [tuple(range(4 * i, 4 * i + 4)) for i in range(len(quads))]
             me = bpy.data.meshes.new(name)
             me.from_pydata(verts, [], faces)
+            uvl = me.uv_layers.new(name="UVMap")
+            uvl.uv.foreach_set("vector", np.concatenate([_quad_uv(q) for q in quads]).ravel())
             me.update()
             ob = bpy.data.objects.new(name, me)
             self.sc.collection.objects.link(ob)
@@ -187,33 +205,6 @@ class BlenderScene:
         # the floor and walls also exist as thick passive boxes for physics (planes tunnel)
         self._room_colliders = (hx, hy, sz)
 
-    def _build_lights(self, desc: SceneDesc) -> None:
-        panel, point = desc.lights()
-        hx, hy = (h * MM for h in panel["half_size"])
-        me = bpy.data.meshes.new("ceiling_light")  # wound to face down, into the room
-        me.from_pydata([(-hx, -hy, 0), (-hx, hy, 0), (hx, hy, 0), (hx, -hy, 0)], [], [(0, 1, 2, 3)])
-        ob = bpy.data.objects.new("ceiling_light", me)
-        ob.location = tuple(np.asarray(panel["center"]) * MM)
-        self.sc.collection.objects.link(ob)
-        mat = bpy.data.materials.new("ceiling_light")
-        mat.use_nodes = True
-        nt = mat.node_tree
-        nt.nodes.clear()
-        em = nt.nodes.new("ShaderNodeEmission")
-        em.inputs["Color"].default_value = (*desc.ceiling_color, 1)
-        em.inputs["Strength"].default_value = desc.ceiling_strength
-        out = nt.nodes.new("ShaderNodeOutputMaterial")
-        nt.links.new(em.outputs["Emission"], out.inputs["Surface"])
-        me.materials.append(mat)
-        ob.pass_index = ROOM_INDEX
-        light = bpy.data.lights.new("point", "POINT")
-        light.energy = desc.point_strength
-        light.color = desc.point_color
-        light.shadow_soft_size = point["radius"] * MM
-        lo = bpy.data.objects.new("point", light)
-        lo.location = tuple(np.asarray(point["center"]) * MM)
-        self.sc.collection.objects.link(lo)
-
     def _material(self, name: str, m: Material, md: MeshData | None) -> bpy.types.Material:
         mat = bpy.data.materials.new(name)
         mat.use_nodes = True
@@ -222,7 +213,11 @@ class BlenderScene:
         bsdf.inputs["Roughness"].default_value = m.roughness
         bsdf.inputs["Specular IOR Level"].default_value = m.specular
         base = bsdf.inputs["Base Color"]
-        if m.kind == "texture" and md is not None and md.uv is not None and md.texture is not None:
+        if m.kind == "family":
+            build_family(mat, m)
+        elif m.kind == "pbr":
+            build_pbr(mat, m)
+        elif m.kind == "texture" and md is not None and md.uv is not None and md.texture is not None:
             tex = nt.nodes.new("ShaderNodeTexImage")
             tex.image = bpy.data.images.load(str(md.texture), check_existing=True)
             tex.interpolation = "Linear"

@@ -143,7 +143,10 @@ def _differing(a: dict, b: dict, prefix: str = "") -> list[str]:
 def _migrate(old: dict) -> dict:
     """A recipe written by an older version, as this version reads it: renders from before
     `render.twins` rendered every twin in full (or in a box, `twin_margin_px`, which stays a difference),
-    and before `markers.indirect` every ray saw the markers."""
+    before `markers.indirect` every ray saw the markers, and before `room.style` rooms were randomised."""
+    room = old.get("room")
+    if isinstance(room, dict) and "style" not in room:  # before room.style every room was randomised
+        old = {**old, "room": {**room, "style": "randomised"}}
     m = old.get("markers")
     if isinstance(m, dict) and "indirect" not in m:  # markers were seen by every ray
         old = {**old, "markers": {**m, "indirect": True}}
