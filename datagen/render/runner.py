@@ -595,6 +595,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     target_ids = [library.resolve(t.object) for t in recipe.objects.targets]
     for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
         library.get(oid).mesh  # fail early on a missing or broken model file
+    _check_appearance(recipe)
     from .devices import choose  # bpy: the device is checked before anything is written
     dev = choose(recipe.render.device, gpus)
     if recipe.render.denoiser == "optix" and dev.type != "OPTIX":
@@ -604,6 +605,17 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
         return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
                               workers, max_scenes_per_worker, executor, address, dev, gpus)
+
+
+def _check_appearance(recipe: Recipe) -> None:
+    """Every texture map and HDRI the recipe may draw, decoded once before anything is written: a bad
+    one fails here naming its file, not in the middle of a render."""
+    from .. import appearance
+    appearance.room_textures(recipe.room.texture_dir)
+    L = recipe.lights
+    if L.hdri_prob is None and recipe.room.style == "realistic" or (L.hdri_prob or 0) > 0:
+        for f in appearance.hdri_files(L.hdri_dir):
+            appearance.hdri_stats(f)
 
 
 def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet, workers,
