@@ -295,6 +295,26 @@ class MarkersCfg(Strict):
         return _check_range(v, 0, 50)
 
 
+class SensorCfg(Strict):
+    depth: Literal["exact", "kinect_azure"] = Field("exact", description=(
+        "exact: only the exact depth/; kinect_azure: also depth_sensor/ (and depth_sensor_marker/, "
+        "depth_sensor_markeraug/), a time-of-flight model (datagen/sensors.py): lateral shifts, distance-"
+        "dependent axial noise, holes on dark and grazing surfaces and outside the range; labels stay exact"))
+    lateral_sigma_px: float = Field(0.25, ge=0, le=5, description="Gaussian lateral shift of each depth pixel (px)")
+    axial_sigma_mm: tuple[float, float, float] = Field((0.5, 0.233, 0.267), description=(
+        "axial noise sigma = a + b z + c z^2 (mm, z in m): 0.6 mm at 0.4 m, 1 mm at 1 m, 3.6 mm at 3 m"))
+    dark_below: float = Field(0.04, ge=0, le=1, description="no depth where the image's grey level is below this (0-1)")
+    grazing_deg: float = Field(80.0, gt=0, le=90, description="no depth where the surface is seen this far off its normal")
+    range_mm: Range = Field((250.0, 5460.0), description="working range (mm); no depth outside it")
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        _check_range(self.range_mm, 0)
+        if min(self.axial_sigma_mm) < 0:
+            raise ValueError("axial_sigma_mm coefficients must be >= 0")
+        return self
+
+
 class OutputCfg(Strict):
     rgb_format: Literal["png", "jpg"] = "png"
     jpg_quality: int = Field(95, ge=1, le=100)
@@ -311,6 +331,7 @@ class Recipe(Strict):
     cameras: CamerasCfg = CamerasCfg()
     render: RenderCfg = RenderCfg()
     markers: MarkersCfg = MarkersCfg()
+    sensor: SensorCfg = SensorCfg()
     output: OutputCfg = OutputCfg()
 
     @model_validator(mode="after")

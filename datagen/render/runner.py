@@ -34,6 +34,7 @@ from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
+from ..sensors import sensor_depth
 
 log = logging.getLogger("datagen.render")
 VARIANTS = ("marker", "markeraug")
@@ -221,6 +222,10 @@ class SceneRenderer:
 
         dirs = ["rgb", "rgb_marker", "rgb_markeraug", "depth", "depth_marker", "depth_markeraug", "mask",
                 "mask_visib", "mask_marker", "mask_markeraug", "mask_marker_id", "mask_markeraug_id"]
+        sensing = R.sensor.depth != "exact"
+        if sensing:  # the depth sensor's view of each twin, beside the exact depths
+            dirs += ["depth_sensor", "depth_sensor_marker", "depth_sensor_markeraug"]
+        srng = rngs["sensor"]
         for d in dirs:
             (folder / d).mkdir(parents=True, exist_ok=True)
         scene_gt, scene_camera, scene_info, scene_markers, cams, twin_boxes = {}, {}, {}, {}, [], {}
@@ -228,6 +233,7 @@ class SceneRenderer:
         C = R.cameras
         for im_id in range(C.views_per_scene):
             view_seed = desc.cycles_seed + im_id
+            sensor_seed = int(srng.integers(0, 2**63 - 1))  # one per view, the same for its three twins
             # ---- camera: sample until the looked-at target is visible enough
             t0 = time.perf_counter()
             lab_time = 0.0
@@ -305,7 +311,7 @@ class SceneRenderer:
                     plain, dt = self.bs.render_beauty(rc, view_seed)
             t["render_rgb"] += dt
             write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
-            variant_passes = {}
+            variant_passes, variant_rgb = {}, {}
             lights = camera_lights(desc.lights(), Tcw) if rc.twins == "influence" else []
             for variant, spec in (("marker", fixed), ("markeraug", aug)):
                 self.bs.show_markers(variant)
@@ -342,6 +348,7 @@ class SceneRenderer:
                         img, dt_d = self.bs.denoise(img)
                     t["denoise"] += dt_d
                 write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
+                variant_rgb[variant] = img
                 twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
                 variant_passes[variant] = (d_v, i_v, spec, centers)
             self.bs.show_markers(None)
@@ -368,6 +375,11 @@ class SceneRenderer:
                                    vis.astype(np.uint8) * 255)
             ds = R.output.depth_scale
             write_image_atomic(folder / "depth" / f"{im_id:06d}.png", depth_to_png(depth, ds))
+            if sensing:
+                for sub, d_exact, rgb in [("", depth, plain)] + [(f"_{v}", variant_passes[v][0], variant_rgb[v])
+                                                                  for v in variant_passes]:
+                    noisy = sensor_depth(R.sensor.depth, d_exact, rgb, K, sensor_seed, R.sensor)
+                    write_image_atomic(folder / f"depth_sensor{sub}" / f"{im_id:06d}.png", depth_to_png(noisy, ds))
             markers_json = {}
             for variant, (d_v, i_v, spec, centers) in variant_passes.items():
                 write_image_atomic(folder / f"depth_{variant}" / f"{im_id:06d}.png", depth_to_png(d_v, ds))
