@@ -222,3 +222,60 @@ np.savez({str(tmp_path / 'd.npz')!r}, own=own, ours=ours, noisy=noisy)
     def roughness(x):
         return np.abs(cv2.Laplacian(x.astype(np.float64).mean(-1), cv2.CV_64F)).mean()
     assert roughness(d["ours"]) < 0.8 * roughness(d["noisy"])
+
+
+# ---- HDRI light: the map's sun casts marker shadows like a distant light
+
+@pytest.fixture(scope="module")
+def hdri_sun_pair(tmp_path_factory):
+    """One tiny open scene lit by sunrise.exr alone (one sun with 57 % of the map's light, low in the
+    sky: long shadows), 2 views, influence and full twins."""
+    import shutil
+
+    from datagen.appearance import hdri_files
+    root = tmp_path_factory.mktemp("hdri_sun")
+    (root / "maps").mkdir()
+    shutil.copy([f for f in hdri_files(None) if f.endswith("sunrise.exr")][0], root / "maps")
+    data = yaml.safe_load(TINY.read_text())
+    data.update(scenes=1)
+    data["lights"] = {"hdri_prob": 1.0, "ceiling_prob": 0.0, "point_prob": 0.0, "hdri_dir": str(root / "maps"),
+                      "hdri_strength": [1.5, 1.5]}
+    data["render"]["samples"] = 32
+    recipe = root / "recipe.yaml"
+    recipe.write_text(yaml.safe_dump(data))
+    out = {}
+    for mode in ("influence", "full"):
+        out[mode] = root / mode
+        datagen("render", recipe, "--out", out[mode], "--resolution", "160x120", "--twins", mode, "--no-progress")
+    return out["influence"], out["full"]
+
+
+def test_hdri_twins_keep_labels_and_meet_the_bound(hdri_sun_pair):
+    """Under an HDRI the influence twins keep every label byte-identical to full twins, meet the twins
+    bound (outside the borders mean <= 0.1/255, 99.99th percentile <= 4/255, no blob > 4 px above
+    8/255; inside identical), every pixel a marker changes by more than 8/255 lies in the region, and
+    some lie more than 12 px from the marker: the sun's shadows are in the test."""
+    from datagen.bench import twin_bound
+    inf, full = hdri_sun_pair
+    for f in sorted(p.relative_to(inf) for p in inf.rglob("*") if p.is_file()):
+        if f.name.endswith(".json") and f.name not in ("scene_timings.json", "scene_twins.json"):
+            assert (inf / f).read_bytes() == (full / f).read_bytes(), f
+    b = twin_bound(inf, full)
+    assert b["meets_bound"], b
+    far = 0
+    for sd in scenes(inf):
+        world = json.loads((sd / "scene_world.json").read_text())
+        assert world["hdri"] and not world["ceiling_on"] and not world["point_on"]
+        for im_key in json.loads((sd / "scene_twins.json").read_text())["boxes"]:
+            im = int(im_key)
+            for v in ("marker", "markeraug"):
+                name = f"{im:06d}.png"
+                b_ = cv2.imread(str(full / "train_pbr" / sd.name / f"rgb_{v}" / name)).astype(int)
+                plain = cv2.imread(str(sd / "rgb" / name)).astype(int)
+                changed = np.abs(b_ - plain).max(-1) > 8
+                region = view_region(sd, im, v)
+                assert not (changed & ~region).any(), f"{sd.name}/{im} {v}: {(changed & ~region).sum()} px outside"
+                sil = cv2.imread(str(sd / f"mask_{v}" / name), cv2.IMREAD_UNCHANGED) > 0
+                dist = cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, 3)
+                far += int((changed & (dist > 12)).sum())
+    assert far > 0, "no marker shadow landed away from its marker"
