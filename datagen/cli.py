@@ -69,7 +69,7 @@ def _int_list(s: str) -> list[int]:
 def cmd_masks(a) -> int:
     from .markers.stage import make_masks
     rec = make_masks(a.dataset, a.split, a.variant, a.dilations, a.element, a.markers, a.depth_tol_rel,
-                     progress=not a.no_progress)
+                     progress=not a.no_progress, depth=a.depth)
     print(f"masks: {rec['images']} images, {rec['markers']} markers -> {', '.join(rec['folders'])} "
           f"({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
           f"{Path(a.dataset) / 'masks.json'})")
@@ -285,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--markers", type=Path, help="markers file for datasets not rendered by datagen (README)")
     m.add_argument("--depth-tol-rel", type=float, default=0.5,
                    help="visibility tolerance in marker radii (plus depth_scale)")
+    m.add_argument("--depth", default="exact", choices=["exact", "sensor"],
+                   help="depth the visibility test reads: the twin's exact depth, or the depth sensor's "
+                        "(depth_sensor_<variant>/, a render with sensor.depth: kinect_azure), as on a real capture")
     _progress(m)
 
     from .inpaint.backends import BACKENDS

@@ -191,7 +191,9 @@ def test_denoised_influence_twins_agree_with_denoised_full_twins(denoised_pair):
 
 def test_denoising_the_passes_is_cycles_own_denoiser(denoised_pair, tmp_path):
     """The compositor's OIDN on a full frame's passes writes the bytes Cycles' built-in OIDN writes
-    (same guides, prefilter, quality and view transform), and it removes noise."""
+    (same guides, prefilter, quality and view transform) up to the view transform's rounding, and it
+    removes noise. Under Standard (randomised style) they were byte-identical; under AgX (realistic)
+    1 of 14,400 values differs, by 1/255: the bound allows 1/255 on 0.1 % of the values."""
     inf, _ = denoised_pair
     code = f"""
 import numpy as np, sys
@@ -217,7 +219,8 @@ np.savez({str(tmp_path / 'd.npz')!r}, own=own, ours=ours, noisy=noisy)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-3000:]
     d = np.load(tmp_path / "d.npz")
-    assert np.array_equal(d["ours"], d["own"]), np.abs(d["ours"].astype(int) - d["own"]).max()
+    diff = np.abs(d["ours"].astype(int) - d["own"])
+    assert diff.max() <= 1 and (diff > 0).mean() <= 0.001, (diff.max(), (diff > 0).mean())
 
     def roughness(x):
         return np.abs(cv2.Laplacian(x.astype(np.float64).mean(-1), cv2.CV_64F)).mean()

@@ -1,8 +1,12 @@
 """Depth-sensor models: the noise they claim on planes the tests make, and twins that share it."""
 from __future__ import annotations
 
+import json
+import shutil
+
 import cv2
 import numpy as np
+import pytest
 import yaml
 
 from datagen.geometry import Intrinsics
@@ -70,30 +74,64 @@ def test_lateral_shift_moves_edges_by_about_its_sigma():
     assert not np.array_equal(d, kinect_azure(exact, grey, K, 6, cfg)[2:-2])
 
 
-def test_twins_share_the_sensor_noise_except_near_their_markers(tmp_path):
-    """A tiny render with sensor.depth kinect_azure: depth_sensor*/ of the three twins are identical
-    wherever neither the exact depth nor the image differ within 2 px (the lateral shift reaches 2 px
-    with probability ~1e-9 per pixel at 0.25 px sigma); they do differ at the markers, and the noisy
-    depth is not the exact one."""
+@pytest.fixture(scope="module")
+def sensor_dataset(tmp_path_factory):
+    """One tiny scene (2 views, 160x120) rendered with sensor.depth: kinect_azure."""
+    root = tmp_path_factory.mktemp("sensor")
     data = yaml.safe_load(TINY.read_text())
     data.update(scenes=1)
     data["sensor"] = {"depth": "kinect_azure"}
-    rec = tmp_path / "recipe.yaml"
+    rec = root / "recipe.yaml"
     rec.write_text(yaml.safe_dump(data))
-    out = tmp_path / "ds"
+    out = root / "ds"
     datagen("render", rec, "--out", out, "--resolution", "160x120", "--no-progress")
-    sd = scenes(out)[0]
-    read = lambda d, n: cv2.imread(str(sd / d / n), cv2.IMREAD_UNCHANGED).astype(np.int64)
+    return out
+
+
+def _read(sd, d, n):
+    return cv2.imread(str(sd / d / n), cv2.IMREAD_UNCHANGED).astype(np.int64)
+
+
+def test_twins_share_the_sensor_noise_except_near_their_markers(sensor_dataset):
+    """depth_sensor*/ of the three twins are identical wherever neither the exact depth nor the image
+    differ within 2 px (the lateral shift reaches 2 px with probability ~1e-9 per pixel at 0.25 px
+    sigma); they do differ at the markers, and the noisy depth is not the exact one."""
+    sd = scenes(sensor_dataset)[0]
     differ_at_markers = 0
     for p in sorted((sd / "depth").iterdir()):
-        exact, noisy = read("depth", p.name), read("depth_sensor", p.name)
+        exact, noisy = _read(sd, "depth", p.name), _read(sd, "depth_sensor", p.name)
         ok = (exact > 0) & (noisy > 0)
         assert ok.mean() > 0.5 and np.abs(noisy - exact)[ok].std() > 0
-        rgb = read("rgb", p.name)
+        rgb = _read(sd, "rgb", p.name)
         for v in ("marker", "markeraug"):
-            changed = (read(f"depth_{v}", p.name) != exact) | (np.abs(read(f"rgb_{v}", p.name) - rgb).max(-1) > 0)
+            changed = (_read(sd, f"depth_{v}", p.name) != exact) | (np.abs(_read(sd, f"rgb_{v}", p.name) - rgb).max(-1) > 0)
             near = cv2.dilate(changed.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-            twin = read(f"depth_sensor_{v}", p.name)
+            twin = _read(sd, f"depth_sensor_{v}", p.name)
             assert np.array_equal(twin[~near], noisy[~near]), (p.name, v)
             differ_at_markers += int((twin != noisy).sum())
     assert differ_at_markers > 0
+
+
+def test_masks_against_the_sensor_depth(sensor_dataset):
+    """`datagen masks --depth sensor` tests visibility against depth_sensor_marker/ as on a real capture:
+    its M0 is the exact-depth M0 up to a few edge pixels (noise of ~0.6 mm is well inside the 3 mm
+    tolerance; holes keep a pixel; a lateral shift onto an occluder drops one): IoU >= 0.8. Without
+    sensor depth the option exits 2 naming the folder."""
+    sd = scenes(sensor_dataset)[0]
+    datagen("masks", sensor_dataset, "--variant", "marker", "--no-progress")
+    exact = {p.name: cv2.imread(str(p), cv2.IMREAD_UNCHANGED) > 0 for p in (sd / "mask_marker_proj").iterdir()
+             if p.suffix == ".png"}
+    datagen("masks", sensor_dataset, "--variant", "marker", "--depth", "sensor", "--no-progress")
+    rec = json.loads((sensor_dataset / "masks.json").read_text())["train_pbr/marker"]
+    assert rec["depth"] == "sensor" and rec["options"]["depth"] == "sensor"
+    inter = union = 0
+    for name, m in exact.items():
+        s = cv2.imread(str(sd / "mask_marker_proj" / name), cv2.IMREAD_UNCHANGED) > 0
+        inter += int((m & s).sum())
+        union += int((m | s).sum())
+    assert union > 0 and inter / union >= 0.8, inter / union
+    plain = sensor_dataset.parent / "plain"
+    shutil.copytree(sensor_dataset, plain)
+    shutil.rmtree(scenes(plain)[0] / "depth_sensor_marker")
+    p = datagen("masks", plain, "--variant", "marker", "--depth", "sensor", "--no-progress", check=False)
+    assert p.returncode == 2 and "depth_sensor_marker" in p.stderr and "kinect_azure" in p.stderr, p.stderr

@@ -43,11 +43,19 @@ def image_folder(scene_dir: Path, variant: str) -> str:
     return f"rgb_{variant}" if (scene_dir / f"rgb_{variant}").is_dir() else "rgb"
 
 
-def depth_folder(scene_dir: Path, variant: str) -> str:
+DEPTHS = ("exact", "sensor")
+
+
+def depth_folder(scene_dir: Path, variant: str, depth: str = "exact") -> str:
+    """The depth the visibility test reads: the twin's exact depth (or plain depth/ for a user's capture),
+    or with `depth` "sensor" the depth sensor's (`sensor.depth` of the render), as a real capture has."""
+    if depth == "sensor":
+        return f"depth_sensor_{variant}"
     return f"depth_{variant}" if (scene_dir / f"depth_{variant}").is_dir() else "depth"
 
 
-def plan_masks(dataset: Path, split: str, variant: str, markers_file: Path | None) -> list[ImageJob]:
+def plan_masks(dataset: Path, split: str, variant: str, markers_file: Path | None,
+               depth: str = "exact") -> list[ImageJob]:
     """Read and check every input; raise a DatagenError naming the file before anything is written."""
     dataset = Path(dataset)
     check_dataset_camera(dataset)
@@ -73,10 +81,11 @@ def plan_masks(dataset: Path, split: str, variant: str, markers_file: Path | Non
             img = find_image(sd, image_folder(sd, variant), im_id)
             if img is None:
                 raise DatagenError(f"{sd / image_folder(sd, variant)}: image {im_id:06d} missing")
-            dpath = find_image(sd, depth_folder(sd, variant), im_id)
+            dpath = find_image(sd, depth_folder(sd, variant, depth), im_id)
             if dpath is None:
-                raise DatagenError(f"{sd / depth_folder(sd, variant)}: depth {im_id:06d} missing; the depth "
-                                   f"image is needed to test marker visibility")
+                hint = " (--depth sensor needs a render with sensor.depth: kinect_azure)" if depth == "sensor" else ""
+                raise DatagenError(f"{sd / depth_folder(sd, variant, depth)}: depth {im_id:06d} missing; the depth "
+                                   f"image is needed to test marker visibility{hint}")
             if mf is None:
                 try:
                     lst = smarkers[im_key][variant]
@@ -158,7 +167,7 @@ def _replaceable(sd: Path, f: str, made_here_before: bool) -> bool:
 
 def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
                element: str = "cross", markers_file: Path | None = None, depth_tol_rel: float = 0.5,
-               progress: bool = True) -> dict:
+               progress: bool = True, depth: str = "exact") -> dict:
     """Masks for every image; scenes already made with the same options and inputs are kept (resume),
     scenes made with other options are rebuilt; the settings go to masks.json when all are done."""
     check_name(variant, "--variant")
@@ -170,17 +179,21 @@ def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker",
         raise DatagenError(f"--dilations must be non-negative, got {dilations}")
     if not (depth_tol_rel >= 0 and np.isfinite(depth_tol_rel)):
         raise DatagenError(f"--depth-tol-rel must be a finite number >= 0, got {depth_tol_rel}")
+    if depth not in DEPTHS:
+        raise DatagenError(f"--depth must be one of {list(DEPTHS)}, got '{depth}'")
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise DatagenError(f"{dataset}: dataset folder not found")
     with output_lock(dataset):
-        return _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress)
+        return _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress,
+                                  depth)
 
 
-def _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress) -> dict:
+def _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress,
+                       depth="exact") -> dict:
     clean_stale(dataset, (".*.tmp", f"{split}/*/.mask_{variant}_*.tmp_*", f"{split}/*/.mask_{variant}_*.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
-    jobs = plan_masks(dataset, split, variant, markers_file)
+    jobs = plan_masks(dataset, split, variant, markers_file, depth)
     # sizes: image, depth must agree (checked before writing anything)
     for j in jobs:
         (iw, ih), (dw, dh) = image_size(j.image_path), image_size(j.depth_path)
@@ -192,6 +205,8 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
                "depth_tol_rel": depth_tol_rel,
                "markers_source": str(Path(markers_file).resolve()) if markers_file else "scene_markers.json",
                "markers_file": fingerprint(Path(markers_file)) if markers_file else None}
+    if depth != "exact":  # recorded only when set: masks made before the option stay current
+        options["depth"] = depth
     by_scene: dict[Path, list[ImageJob]] = {}
     for j in jobs:
         by_scene.setdefault(j.scene_dir, []).append(j)
@@ -223,7 +238,7 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
     record = {"variant": variant, "split": split, "dilations": dilations, "element": element,
               "folders": folders, "depth_tolerance": f"{depth_tol_rel} * radius + depth_scale",
               "depth_tol_rel": depth_tol_rel, "markers_source": options["markers_source"],
-              "options": options, "complete": True, "scenes_made": made, **stats}
+              "depth": depth, "options": options, "complete": True, "scenes_made": made, **stats}
     existing = read_json(path) if path.is_file() else {}
     existing[key] = record
     write_json_atomic(path, existing)
