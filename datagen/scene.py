@@ -7,7 +7,6 @@ Units: millimetres, world frame z up with the floor at z = 0.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation

@@ -9,7 +9,6 @@ import sys
 
 import cv2
 import numpy as np
-import pytest
 import yaml
 
 from datagen import appearance
