@@ -43,6 +43,15 @@ def cmd_render(a) -> int:
     return 0
 
 
+def cmd_sheet_materials(a) -> int:
+    from .guard import check_out
+    from .render.sheet import render_sheet
+    out = check_out(a.out, "--out")
+    res = render_sheet(out, a.size, a.samples, a.seed, a.threads)
+    print(f"{len(res['tiles'])} tiles in {out}; sheet: {res['sheet']}")
+    return 0
+
+
 def cmd_objects(a) -> int:
     from .objects import build_shipped_library
     out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
@@ -60,7 +69,7 @@ def _int_list(s: str) -> list[int]:
 def cmd_masks(a) -> int:
     from .markers.stage import make_masks
     rec = make_masks(a.dataset, a.split, a.variant, a.dilations, a.element, a.markers, a.depth_tol_rel,
-                     progress=not a.no_progress)
+                     progress=not a.no_progress, depth=a.depth)
     print(f"masks: {rec['images']} images, {rec['markers']} markers -> {', '.join(rec['folders'])} "
           f"({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
           f"{Path(a.dataset) / 'masks.json'})")
@@ -280,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--markers", type=Path, help="markers file for datasets not rendered by datagen (README)")
     m.add_argument("--depth-tol-rel", type=float, default=0.5,
                    help="visibility tolerance in marker radii (plus depth_scale)")
+    m.add_argument("--depth", default="exact", choices=["exact", "sensor"],
+                   help="depth the visibility test reads: the twin's exact depth, or the depth sensor's "
+                        "(depth_sensor_<variant>/, a render with sensor.depth: kinect_azure), as on a real capture")
     _progress(m)
 
     from .inpaint.backends import BACKENDS
@@ -440,6 +452,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .capture import add_parser as add_capture
     add_capture(sub, _command)
+
+    sm = _command(sub, "sheet-materials", "render every material family and bundled HDRI into a labelled sheet",
+                  "datagen sheet-materials --out output/materials --size 320x240", cmd_sheet_materials)
+    sm.add_argument("--out", required=True, help="folder for the tiles and materials_sheet.png")
+    sm.add_argument("--size", type=_resolution, default=(160, 120), help="WxH of each tile")
+    sm.add_argument("--samples", type=int, default=16, help="Cycles samples per tile")
+    sm.add_argument("--seed", type=int, default=0, help="seed of the families' parameters and of Cycles")
+    sm.add_argument("--threads", type=int, default=0, help="CPU threads (0: all cores)")
 
     o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
                  "datagen objects --out objects", cmd_objects)
