@@ -64,11 +64,29 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2)
     write_bytes_atomic(path, (dumps_json(obj, indent) + "\n").encode())
 
 
-def read_json(path: str | os.PathLike, what: str = "") -> Any:
+# A BOP label file of 1000 images with 50 instances each is about 10 MB; a JSON file 25x that is no
+# label file, and parsing it would take minutes and gigabytes before saying so.
+JSON_MAX_BYTES = 256 << 20
+
+
+def check_size(path: str | os.PathLike, max_bytes: int, what: str) -> None:
+    """Refuse a file larger than any real `what` before it is parsed (a missing file is left to the
+    caller's own message)."""
+    try:
+        size = os.stat(path).st_size
+    except OSError:
+        return
+    if size > max_bytes:
+        raise DatagenError(f"{path}: {size / 2**20:.1f} MiB, larger than any {what} datagen reads (at most "
+                           f"{max_bytes / 2**20:.0f} MiB); check that this is the right file, or split it")
+
+
+def read_json(path: str | os.PathLike, what: str = "", max_bytes: int = JSON_MAX_BYTES) -> Any:
     """A JSON file, or a DatagenError naming it (`what`: the option it came from, for the message)."""
     path = Path(path)
     if not path.is_file():
         raise DatagenError(f"{path}: {what + ' ' if what else ''}file not found")
+    check_size(path, max_bytes, f"{what} file" if what else "JSON file")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:

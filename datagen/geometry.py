@@ -127,3 +127,26 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Geodesic angle between two rotations in degrees."""
     c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+# BOP labels are written from double or float32 matrices (errors ~1e-6); 1e-4 also passes labels
+# rounded to 6 decimals, and a rotation that fails it is wrong by far more than any label noise.
+ROTATION_TOL = 1e-4
+
+
+def rotation_problem(R, tol: float = ROTATION_TOL) -> str | None:
+    """Why R is not a rotation matrix (wrong size, non-finite, not orthonormal, a reflection), or None.
+    Metrics computed from a non-rotation are numbers with no meaning, so readers refuse them."""
+    R = np.asarray(R, float)
+    if R.size != 9:
+        return f"has {R.size} numbers instead of 9 (row-major 3x3)"
+    R = R.reshape(3, 3)
+    if not np.isfinite(R).all():
+        return "is not finite (NaN or inf)"
+    err = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if err > tol or abs(det - 1) > tol:
+        kind = "a reflection" if det < 0 else "not orthonormal"
+        return (f"is not a rotation, {kind} (|R R^T - I| = {err:.2e}, det {det:.4f}; the tolerance is "
+                f"{tol:g}): it must be orthonormal with det +1")
+    return None

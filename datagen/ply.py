@@ -13,7 +13,11 @@ import numpy as np
 import trimesh
 
 from .errors import DatagenError
-from .fileio import write_bytes_atomic
+from .fileio import check_size, write_bytes_atomic
+
+# BOP's largest models (T-LESS reconstructions, ITODD) are tens of MiB; a PLY 10x the largest is no
+# object model, and trimesh would read all of it before any check.
+PLY_MAX_BYTES = 512 << 20
 
 
 @dataclass
@@ -72,14 +76,17 @@ def read_ply(path: str | Path) -> MeshData:
     path = Path(path)
     if not path.is_file():
         raise DatagenError(f"{path}: model file not found")
+    check_size(path, PLY_MAX_BYTES, "object model (PLY)")
     try:
         tm = trimesh.load(path, process=False, force="mesh")
     except Exception as e:  # trimesh raises many types for bad files
         raise DatagenError(f"{path}: cannot read PLY ({e})") from None
-    if len(tm.faces) == 0:
-        raise DatagenError(f"{path}: PLY has no faces; BOP models must be triangle meshes")
+    problem = mesh_problem(tm)
+    if problem:
+        raise DatagenError(f"{path}: {problem}")
     colors = uv = texture = None
-    header = path.read_bytes()[:4096].split(b"end_header")[0].decode("latin-1")
+    with open(path, "rb") as f:  # the header only
+        header = f.read(4096).split(b"end_header")[0].decode("latin-1")
     tex_name = None
     for line in header.splitlines():
         parts = line.split()
@@ -98,3 +105,18 @@ def read_ply(path: str | Path) -> MeshData:
     if "vertex_normals" in tm._cache:
         normals = np.asarray(tm.vertex_normals, float)
     return MeshData(np.asarray(tm.vertices, float), np.asarray(tm.faces, np.int64), normals, colors, uv, texture)
+
+
+def mesh_problem(tm: trimesh.Trimesh) -> str | None:
+    """Why a loaded mesh cannot be a model (no faces, a non-finite vertex, a face naming no vertex),
+    or None: sampling, ray casting and rendering all fail on these, far from the file."""
+    v, f = np.asarray(tm.vertices), np.asarray(tm.faces)
+    if len(f) == 0:
+        return "PLY has no faces; BOP models must be triangle meshes"
+    bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
+    if len(bad):
+        return (f"vertex {bad[0]} is {v[bad[0]].tolist()} ({len(bad)} non-finite vertex(es)); every vertex "
+                f"needs three finite coordinates in mm: fix or remove them in your mesh tool and export again")
+    if f.min() < 0 or f.max() >= len(v):
+        return f"a face refers to vertex {int(f.max() if f.max() >= len(v) else f.min())} of {len(v)}; export the mesh again"
+    return None

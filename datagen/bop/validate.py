@@ -14,6 +14,9 @@ from PIL import Image
 
 from ..labels import bbox_xywh
 from ..errors import DatagenError
+from ..fileio import JSON_MAX_BYTES, check_size
+from ..geometry import rotation_problem
+from ..ply import PLY_MAX_BYTES, mesh_problem
 from .reader import find_image, list_splits
 from .writer import targets_file
 
@@ -39,10 +42,15 @@ def _load_json(path: Path, rep: Report):
         rep.add(path, "missing")
         return None
     try:
+        check_size(path, JSON_MAX_BYTES, "BOP label file")
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         rep.add(path, f"invalid JSON (line {e.lineno}: {e.msg})")
-        return None
+    except DatagenError as e:
+        rep.add(path, str(e).removeprefix(f"{path}: "))
+    except (OSError, UnicodeDecodeError) as e:
+        rep.add(path, f"unreadable ({e})")
+    return None
 
 
 def _floats(v, n) -> bool:
@@ -50,7 +58,8 @@ def _floats(v, n) -> bool:
 
 
 def ply_header(path: Path) -> tuple[list[str], int]:
-    head = path.read_bytes()[:8192].split(b"end_header")[0].decode("latin-1")
+    with open(path, "rb") as f:  # the header only: a model may be large
+        head = f.read(8192).split(b"end_header")[0].decode("latin-1")
     types = []
     for line in head.splitlines():
         p = line.split()
@@ -75,6 +84,11 @@ def check_models(root: Path, rep: Report) -> dict:
             rep.add(ply, "missing (listed in models_info.json)")
             continue
         rep.checked["models"] += 1
+        try:
+            check_size(ply, PLY_MAX_BYTES, "object model (PLY)")
+        except DatagenError as e:
+            rep.add(ply, str(e).removeprefix(f"{ply}: "))
+            continue
         types, _ = ply_header(ply)
         bad = sorted(set(types) - PLY_TYPES)
         if bad:
@@ -84,6 +98,10 @@ def check_models(root: Path, rep: Report) -> dict:
             tm = trimesh.load(ply, process=False, force="mesh")
         except Exception as e:
             rep.add(ply, f"unreadable PLY ({e})")
+            continue
+        problem = mesh_problem(tm)
+        if problem:
+            rep.add(ply, problem)
             continue
         v = np.asarray(tm.vertices, float)
         lo, hi = v.min(0), v.max(0)
@@ -207,9 +225,9 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
                 continue
             R = np.array(inst["cam_R_m2c"]).reshape(3, 3)
             t = np.array(inst["cam_t_m2c"], float)
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
-                rep.add(where, f"cam_R_m2c is not a rotation (|R R^T - I| = {np.abs(R @ R.T - np.eye(3)).max():.2e}, "
-                               f"det {np.linalg.det(R):.4f})")
+            problem = rotation_problem(R)
+            if problem:
+                rep.add(where, f"cam_R_m2c {problem}")
             oid = inst["obj_id"]
             if models and oid not in models:
                 rep.add(where, f"obj_id {oid} is not in models/models_info.json")

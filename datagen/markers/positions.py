@@ -13,25 +13,32 @@ World positions are mapped into each camera with cam_R_w2c / cam_t_w2c from scen
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ..errors import DatagenError
+from ..fileio import read_json
 
 Point = tuple[float, float, float]
+# A tracked object carries a few to a few dozen markers (the renderer places at most 50); 1000 per
+# entry is far above any real layout. 16 MiB holds ~400k positions as tools write them (~40 bytes
+# each), 20 markers for each of 20k images: a larger file is not a markers file, and parsing it
+# would take minutes before any check could speak.
+MAX_MARKERS_PER_ENTRY = 1000
+MARKERS_MAX_BYTES = 16 << 20
+Points = Annotated[list[Point], Field(max_length=MAX_MARKERS_PER_ENTRY)]
 
 
 class MarkerFile(BaseModel):
     model_config = ConfigDict(extra="forbid")
     frame: Literal["object", "world"]
-    radius: float = Field(6.0, gt=0)
-    objects: dict[str, list[Point]] = Field(default_factory=dict)
-    scenes: dict[str, list[Point]] = Field(default_factory=dict)
-    images: dict[str, list[Point]] = Field(default_factory=dict)
+    radius: float = Field(6.0, gt=0, le=100, description="mm; the markers the paper tracks are 6-12 mm spheres")
+    objects: dict[str, Points] = Field(default_factory=dict)
+    scenes: dict[str, Points] = Field(default_factory=dict)
+    images: dict[str, Points] = Field(default_factory=dict)
 
     @field_validator("objects", "scenes", "images")
     @classmethod
@@ -45,12 +52,7 @@ class MarkerFile(BaseModel):
 
 def load_marker_file(path: Path) -> MarkerFile:
     path = Path(path)
-    if not path.is_file():
-        raise DatagenError(f"{path}: markers file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DatagenError(f"{path}: invalid JSON at line {e.lineno}: {e.msg}") from None
+    data = read_json(path, "markers (--markers)", MARKERS_MAX_BYTES)
     try:
         mf = MarkerFile.model_validate(data)
     except ValidationError as e:
