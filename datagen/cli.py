@@ -7,6 +7,13 @@ import sys
 from pathlib import Path
 
 from .errors import DatagenError
+from .guard import float_in, int_in
+
+MAX_IDS = 1_000_000  # BOP scene and image ids have six digits
+MAX_SEED = 2**32 - 1
+EPOCHS = int_in(1, 10_000, " epochs")
+SEED = int_in(0, MAX_SEED, " (a 32-bit seed)")
+IMAGES = int_in(1, 10**9, " images")
 
 
 def _resolution(s: str) -> tuple[int, int]:
@@ -20,9 +27,13 @@ def _resolution(s: str) -> tuple[int, int]:
 def _shard(s: str) -> tuple[int, int]:
     try:
         i, n = s.split("/")
-        return int(i), int(n)
+        i, n = int(i), int(n)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--shard must look like 0/4, got '{s}'") from None
+    if not (0 <= i < n <= MAX_IDS):
+        raise argparse.ArgumentTypeError(f"--shard I/N needs 0 <= I < N <= {MAX_IDS} (scene ids have six digits), "
+                                         f"got {s}")
+    return i, n
 
 
 def cmd_render(a) -> int:
@@ -50,11 +61,18 @@ def cmd_objects(a) -> int:
     return 0
 
 
-def _int_list(s: str) -> list[int]:
-    try:
-        return [int(x) for x in s.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers like 4,8, got '{s}'") from None
+def _int_list(lo: int, hi: int, what: str):
+    """An argparse type: comma-separated integers like 4,8, each in lo..hi, at most 64 of them."""
+    def parse(s: str) -> list[int]:
+        try:
+            vals = [int(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated integers like 4,8, got '{s}'") from None
+        bad = [v for v in vals if not lo <= v <= hi]
+        if bad or not 1 <= len(vals) <= 64:
+            raise argparse.ArgumentTypeError(f"expected 1 to 64 {what}, each in {lo}..{hi}, got '{s}'")
+        return vals
+    return parse
 
 
 def cmd_masks(a) -> int:
@@ -252,15 +270,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, help="recipe seed (default: render.seed)")
     r.add_argument("--resolution", type=_resolution, help="WxH, K is scaled (default: render.resolution)")
     r.add_argument("--samples", type=int, help="Cycles samples (default: render.samples)")
-    r.add_argument("--threads", type=int, default=0, help="Cycles threads (0: all cores)")
-    r.add_argument("--workers", type=int, default=1, help="scenes rendered in this many processes")
-    r.add_argument("--max-scenes-per-worker", type=int, help="restart a worker after this many scenes (flat memory)")
+    r.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0, help="Cycles threads (0: all cores)")
+    r.add_argument("--workers", type=int_in(1, 256, " processes"), default=1,
+                   help="scenes rendered in this many processes")
+    r.add_argument("--max-scenes-per-worker", type=int_in(1, MAX_IDS, " scenes"),
+                   help="restart a worker after this many scenes (flat memory)")
     r.add_argument("--executor", default="local", help="local or ray")
     r.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
     r.add_argument("--shard", type=_shard, help="I/N: render scenes with id %% N == I (job arrays, e.g. SLURM)")
     r.add_argument("--device", help="Cycles device: auto (OptiX, CUDA, HIP, oneAPI, Metal, then CPU), cpu, cuda, "
                    "optix, hip, oneapi, metal (default: render.device, auto)")
-    r.add_argument("--gpus", type=_int_list, help="GPUs of that type to use, e.g. 0,1 (default: all; with "
+    r.add_argument("--gpus", type=_int_list(0, 63, "GPU indices"), help="GPUs of that type to use, e.g. 0,1 (default: all; with "
                    "--workers, one per worker)")
     r.add_argument("--twins", choices=["influence", "full"], help="marker twins rendered only where their markers "
                    "can change the image, or in full (default: render.twins, influence)")
@@ -271,10 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("dataset", help="BOP dataset root")
     m.add_argument("--split", default="train_pbr", help="split folder")
     m.add_argument("--variant", default="marker", help="marker (fixed layout) or markeraug; names the output")
-    m.add_argument("--dilations", type=_int_list, default=[4, 8], help="dilation counts")
+    m.add_argument("--dilations", type=_int_list(0, 100, "dilation counts"), default=[4, 8],
+                   help="dilation counts (one pixel each)")
     m.add_argument("--element", default="cross", help="structuring element: cross (4-neighbour), square, disk")
     m.add_argument("--markers", type=Path, help="markers file for datasets not rendered by datagen (README)")
-    m.add_argument("--depth-tol-rel", type=float, default=0.5,
+    m.add_argument("--depth-tol-rel", type=float_in(0, 100, " marker radii"), default=0.5,
                    help="visibility tolerance in marker radii (plus depth_scale)")
     _progress(m)
 
@@ -295,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--report", help="also write the fidelity report to this folder")
     i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report "
                    "(default: --backend)")
-    i.add_argument("--max-images", type=int, help="images measured in the report (default: all)")
+    i.add_argument("--max-images", type=IMAGES, help="images measured in the report (default: all)")
     _progress(i)
 
     f = _command(sub, "fidelity", "inpainting fidelity against the markerless twin",
@@ -306,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--variant", default="marker", help="marker twin measured")
     f.add_argument("--backends", type=lambda s: s.split(","), default=["telea", "ns", "biharmonic", "fsr"],
                    help="comma-separated backends")
-    f.add_argument("--max-images", type=int, help="images measured (default: all)")
+    f.add_argument("--max-images", type=IMAGES, help="images measured (default: all)")
     f.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
     f.add_argument("--device", default="auto", help="torch device for lama")
 
@@ -314,9 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
                   "datagen bench-pose study/variants/I --out output/bench_pose --epochs 40", cmd_bench_pose)
     bp.add_argument("dataset", help="a BOP dataset with train_pbr/ and test/ (e.g. a study's variant I)")
     bp.add_argument("--out", required=True, help="report folder (runs, CSVs, bench_pose.md)")
-    bp.add_argument("--epochs", type=int, default=40, help="gdr training epochs")
-    bp.add_argument("--regress-epochs", type=int, help="regress training epochs (default: --epochs)")
-    bp.add_argument("--seed", type=int, default=0, help="training seed")
+    bp.add_argument("--epochs", type=EPOCHS, default=40, help="gdr training epochs")
+    bp.add_argument("--regress-epochs", type=EPOCHS, help="regress training epochs (default: --epochs)")
+    bp.add_argument("--seed", type=SEED, default=0, help="training seed")
     bp.add_argument("--device", default="auto", help="auto, cpu, cuda")
     _progress(bp)
 
@@ -330,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                   "datagen validate output/default --split train_pbr", cmd_validate)
     va.add_argument("dataset", help="BOP dataset root")
     va.add_argument("--split", action="append", help="split(s) to check (default: all)")
-    va.add_argument("--max-problems", type=int, default=200, help="problems printed")
+    va.add_argument("--max-problems", type=int_in(0, MAX_IDS, " lines"), default=200, help="problems printed")
 
     ex = _command(sub, "export", "a dataset laid out for GDR-Net, GDRNPP or ZebraPose, with their targets",
                   "datagen export study/variants/III --for gdrnpp --out export/dgiii", cmd_export)
@@ -367,11 +388,12 @@ def build_parser() -> argparse.ArgumentParser:
                   "datagen train output/variants/I --out runs/I --epochs 150", cmd_train)
     tr.add_argument("dataset", help="a BOP dataset with train_pbr/")
     tr.add_argument("--out", required=True, help="run folder (checkpoints, model.pt, run.json)")
-    tr.add_argument("--epochs", type=int, default=30, help="training epochs")
-    tr.add_argument("--seed", type=int, default=0, help="training seed")
+    tr.add_argument("--epochs", type=EPOCHS, default=30, help="training epochs")
+    tr.add_argument("--seed", type=SEED, default=0, help="training seed")
     tr.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
-    tr.add_argument("--batch", type=int, default=32, help="batch size")
-    tr.add_argument("--lr", type=float, default=1e-3, help="learning rate")
+    tr.add_argument("--batch", type=int_in(1, 4096, " crops"), default=32, help="batch size")
+    tr.add_argument("--lr", type=float_in(0, 1, " (AdamW learning rate)", low_open=True), default=1e-3,
+                    help="learning rate")
     tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
     tr.add_argument("--estimator", default="gdr", choices=["gdr", "regress"],
                     help="gdr: dense coordinates + mask, then PnP (GDR-Net family); regress: direct pose regression")
@@ -399,7 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--split", default="test", help="split folder")
     ev.add_argument("--results", required=True, help="BOP results CSV (ours, GDR-Net's, ZebraPose's)")
     ev.add_argument("--out", help="write OUT.json and OUT.md")
-    ev.add_argument("--symmetric", type=int, action="append", help="treat this obj_id as symmetric (override)")
+    ev.add_argument("--symmetric", type=int_in(0, MAX_IDS - 1, " (an obj_id)"), action="append",
+                    help="treat this obj_id as symmetric (override)")
 
     st = _command(sub, "study", "the whole marker study: render, variants, noise, train, evaluate, report",
                   "datagen study blender_scenes/default.yaml --out study --scale small", cmd_study)

@@ -1,6 +1,7 @@
 """What keeps outputs safe: argument rules, one writer per output folder, and stage records.
 
-- Names and output folders are checked before anything is written (`check_name`, `check_out`).
+- Names, output folders and numbers are checked before anything is written (`check_name`, `check_out`,
+  `int_in`, `float_in`: every number a user gives has a bound that means something).
 - `output_lock(folder)` is an advisory file lock held for the whole run (released by the kernel
   on exit or crash); a second writer gets a DatagenError naming the process that holds it.
   Worker processes and Ray tasks run under their parent's lock and take none of their own.
@@ -12,9 +13,11 @@
 """
 from __future__ import annotations
 
+import argparse
 import fcntl
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -41,6 +44,35 @@ def check_name(value: str, option: str, reserved: tuple[str, ...] = ()) -> str:
             raise DatagenError(f"{option} '{value}' names an input folder of the dataset; choose a new name "
                                f"(e.g. rgb_inpaint)")
     return value
+
+
+def int_in(lo: int, hi: int, note: str = ""):
+    """An argparse type: an integer in lo..hi (`note` says what the bound means). argparse prints the
+    flag with the message and exits 2 before anything runs."""
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer in {lo}..{hi}, got '{s}'") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}{note}, got {v}")
+        return v
+    return parse
+
+
+def float_in(lo: float, hi: float, note: str = "", low_open: bool = False):
+    """An argparse type: a finite number in [lo, hi] (or (lo, hi] with low_open)."""
+    shown = f"{'(' if low_open else '['}{lo:g}, {hi:g}]"
+
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number in {shown}, got '{s}'") from None
+        if not (math.isfinite(v) and (lo < v if low_open else lo <= v) and v <= hi):
+            raise argparse.ArgumentTypeError(f"must be a number in {shown}{note}, got {s}")
+        return v
+    return parse
 
 
 def check_out(out: str | Path, option: str, inputs: tuple = (), allow_existing: bool = True) -> Path:

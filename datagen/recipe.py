@@ -2,6 +2,10 @@
 
 Units: millimetres and degrees everywhere in a recipe (Blender's metres appear only inside
 `datagen.render`). Ranges are `[low, high]` and sampled uniformly.
+
+Every number has a bound that means something (a BOP id has six digits, a colour is in 0..1, a
+room fits in a building), so an absurd value stops before anything is rendered or allocated, with a
+message naming the field.
 """
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import DatagenError
+from .fileio import check_size
 
 Range = tuple[float, float]
 IntRange = tuple[int, int]
@@ -29,8 +34,15 @@ def _check_range(v, lo=None, hi=None):
     return v
 
 
+MAX_SCENES = 1_000_000  # BOP scene folders are {scene_id:06d}
+MAX_VIEWS = 1000  # one scene's views share one Blender process and one label file per scene
+MAX_MM = 100_000.0  # 100 m: larger than any room the renderer is meant for
+MAX_SEED = 2**32 - 1
+RECIPE_MAX_BYTES = 1 << 20  # a recipe is a page of YAML; a larger file is not one
+
+
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class TargetSpec(Strict):
@@ -40,8 +52,9 @@ class TargetSpec(Strict):
 
 class DistractorSpec(Strict):
     count: IntRange = (3, 6)
-    primitives: list[str] = ["box", "sphere", "cylinder", "cone", "torus", "capsule"]
-    library: list[str | int] = Field(default_factory=list, description="library objects used as distractors")
+    primitives: list[str] = Field(["box", "sphere", "cylinder", "cone", "torus", "capsule"], max_length=100)
+    library: list[str | int] = Field(default_factory=list, max_length=100,
+                                     description="library objects used as distractors")
     size_mm: Range = (30.0, 120.0)
 
     @field_validator("count")
@@ -52,7 +65,7 @@ class DistractorSpec(Strict):
     @field_validator("size_mm")
     @classmethod
     def _s(cls, v):
-        return _check_range(v, 1.0)
+        return _check_range(v, 1.0, 2000.0)
 
     @field_validator("primitives")
     @classmethod
@@ -66,7 +79,7 @@ class DistractorSpec(Strict):
 
 class ObjectsCfg(Strict):
     models_dir: Optional[Path] = Field(None, description="BOP models folder; default: the shipped objects/models")
-    targets: list[TargetSpec]
+    targets: list[TargetSpec] = Field(max_length=50)
     distractors: DistractorSpec = DistractorSpec()
 
     @field_validator("targets")
@@ -87,14 +100,21 @@ class RoomCfg(Strict):
     @field_validator("size_mm")
     @classmethod
     def _s(cls, v):
-        if min(v) <= 500:
-            raise ValueError("each room dimension must exceed 500 mm")
+        if min(v) <= 500 or max(v) > MAX_MM:
+            raise ValueError(f"each room dimension must exceed 500 mm and be at most {MAX_MM:.0f} mm")
         return v
 
     @field_validator("roughness")
     @classmethod
     def _r(cls, v):
         return _check_range(v, 0, 1)
+
+    @field_validator("pattern_scale")
+    @classmethod
+    def _p(cls, v):
+        if v[0] <= 0:
+            raise ValueError("pattern scales must be positive")
+        return _check_range(v, 0, 1000)
 
 
 class LightsCfg(Strict):
@@ -105,11 +125,27 @@ class LightsCfg(Strict):
     point_height_mm: Range = (800.0, 2000.0)
     point_radius_mm: Range = (0.0, 1200.0)
 
-    @model_validator(mode="after")
-    def _ranges(self):
-        for name in ("ceiling_strength", "point_strength_w", "point_height_mm", "point_radius_mm"):
-            _check_range(getattr(self, name), 0)
-        return self
+    @field_validator("ceiling_strength")
+    @classmethod
+    def _cs(cls, v):
+        return _check_range(v, 0, 1000)  # emission strength; 1-4 lights a room
+
+    @field_validator("point_strength_w")
+    @classmethod
+    def _ps(cls, v):
+        return _check_range(v, 0, 100_000)
+
+    @field_validator("point_height_mm", "point_radius_mm")
+    @classmethod
+    def _pp(cls, v):
+        return _check_range(v, 0, MAX_MM)
+
+    @field_validator("ceiling_color", "point_color")
+    @classmethod
+    def _col(cls, v):
+        for channel in v:
+            _check_range(channel, 0, 1)  # linear RGB reflectance-like factors
+        return v
 
 
 class PhysicsCfg(Strict):
@@ -120,33 +156,53 @@ class PhysicsCfg(Strict):
     angular_damping: Range = (0.05, 0.2)
     fps: int = Field(60, ge=10, le=1000)
     substeps: int = Field(10, ge=1, le=100)
-    max_time_s: float = Field(8.0, gt=0)
-    min_time_s: float = Field(0.5, ge=0)
-    settle_linear_mm_s: float = Field(2.0, gt=0, description="absolute speed below which an object is at rest")
-    settle_angular_deg_s: float = Field(2.0, gt=0)
-    settle_frames: int = Field(10, ge=1, description="consecutive frames at rest")
-    sleep_linear_mm_s: float = Field(20.0, ge=0, description="Bullet deactivation: slower than this for 2 s sleeps")
-    sleep_angular_deg_s: float = Field(20.0, ge=0)
-    settle_after_s: float = Field(1.5, gt=0, description="when strong damping starts (Bullet has no rolling friction)")
+    max_time_s: float = Field(8.0, gt=0, le=120, description="simulated seconds per scene at most")
+    min_time_s: float = Field(0.5, ge=0, le=120)
+    settle_linear_mm_s: float = Field(2.0, gt=0, le=10_000, description="absolute speed below which an object is at rest")
+    settle_angular_deg_s: float = Field(2.0, gt=0, le=36_000)
+    settle_frames: int = Field(10, ge=1, le=10_000, description="consecutive frames at rest")
+    sleep_linear_mm_s: float = Field(20.0, ge=0, le=10_000, description="Bullet deactivation: slower than this for 2 s sleeps")
+    sleep_angular_deg_s: float = Field(20.0, ge=0, le=36_000)
+    settle_after_s: float = Field(1.5, gt=0, le=120, description="when strong damping starts (Bullet has no rolling friction)")
     settle_damping: float = Field(0.99, ge=0, le=1, description="linear and angular damping from settle_after_s on")
 
+    @field_validator("drop_region_mm")
+    @classmethod
+    def _dr(cls, v):
+        if min(v) <= 0:
+            raise ValueError("both sides must be positive")
+        return v
+
+    @field_validator("drop_height_mm")
+    @classmethod
+    def _dh(cls, v):
+        return _check_range(v, 0, MAX_MM)
+
+    @field_validator("friction")
+    @classmethod
+    def _f(cls, v):
+        return _check_range(v, 0, 10)  # Bullet's friction coefficient; real materials are below 2
+
+    @field_validator("linear_damping", "angular_damping")
+    @classmethod
+    def _d(cls, v):
+        return _check_range(v, 0, 1)
+
     @model_validator(mode="after")
-    def _ranges(self):
-        _check_range(self.drop_height_mm, 0)
-        _check_range(self.friction, 0)
-        _check_range(self.linear_damping, 0, 1)
-        _check_range(self.angular_damping, 0, 1)
+    def _times(self):
+        if self.min_time_s > self.max_time_s:
+            raise ValueError(f"physics.min_time_s {self.min_time_s} is above physics.max_time_s {self.max_time_s}")
         return self
 
 
 class CamerasCfg(Strict):
-    views_per_scene: int = Field(5, ge=1)
+    views_per_scene: int = Field(5, ge=1, le=MAX_VIEWS)
     distance_mm: Range = (400.0, 900.0)
     elevation_deg: Range = (15.0, 80.0)
     inplane_deg: Range = (-20.0, 20.0)
-    lookat_jitter_mm: float = Field(40.0, ge=0)
+    lookat_jitter_mm: float = Field(40.0, ge=0, le=MAX_MM)
     min_visib_fract: float = Field(0.3, ge=0, le=1, description="the looked-at target must be at least this visible")
-    max_tries: int = Field(50, ge=1)
+    max_tries: int = Field(50, ge=1, le=10_000)
 
     @field_validator("distance_mm")
     @classmethod
@@ -158,12 +214,17 @@ class CamerasCfg(Strict):
     def _e(cls, v):
         return _check_range(v, -89.0, 89.9)
 
+    @field_validator("inplane_deg")
+    @classmethod
+    def _i(cls, v):
+        return _check_range(v, -180.0, 180.0)
+
 
 class IntrinsicsCfg(Strict):
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
+    fx: float = Field(gt=0, le=1e6)
+    fy: float = Field(gt=0, le=1e6)
+    cx: float = Field(ge=-1e5, le=1e5)
+    cy: float = Field(ge=-1e5, le=1e5)
 
 
 class RenderCfg(Strict):
@@ -171,16 +232,16 @@ class RenderCfg(Strict):
     intrinsics: Optional[IntrinsicsCfg] = None
     hfov_deg: float = Field(60.0, gt=1, lt=179, description="used when intrinsics and camera_json are unset")
     camera_json: Optional[Path] = Field(None, description="a BOP camera.json to take K and resolution from")
-    samples: int = Field(8, ge=1)
-    adaptive_threshold: float = Field(0.0, ge=0, description="Cycles noise threshold; 0 disables adaptive sampling")
+    samples: int = Field(8, ge=1, le=65_536)
+    adaptive_threshold: float = Field(0.0, ge=0, le=1, description="Cycles noise threshold; 0 disables adaptive sampling")
     denoiser: Literal["none", "oidn", "optix"] = Field("none", description=(
         "denoiser with albedo and normal guides, the same for the three twins: oidn (OpenImageDenoise, "
         "on the CPU or the rendering GPU; each twin is composited from its noisy borders first and then "
         "denoised whole, so influence twins agree with full ones) or optix (Cycles' own, --device optix, "
         "full twins only)"))
-    max_bounces: int = Field(2, ge=0)
+    max_bounces: int = Field(2, ge=0, le=1024)  # Cycles' own limit
     light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
-    threads: int = Field(0, ge=0, description="0: all cores")
+    threads: int = Field(0, ge=0, le=1024, description="0: all cores")
     persistent_data: bool = Field(True, description=(
         "Cycles persistent data: keep the scene's BVH and images between the renders of a scene (see "
         "`make bench`: 5 % faster, identical output; off re-syncs the scene for every render)"))
@@ -188,7 +249,7 @@ class RenderCfg(Strict):
         "influence: render each marker twin only inside the pixels its markers can change (silhouette, "
         "shadows from every light, surfaces within 12 marker radii) and composite it onto the markerless "
         "render; full: render every twin in full (see README, `make bench`)"))
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     device: Literal["auto", "cpu", "cuda", "optix", "hip", "oneapi", "metal"] = Field("auto", description=(
         "Cycles device: auto takes OptiX, then CUDA, HIP, oneAPI, Metal, then the CPU; a run option, "
         "not part of the dataset's identity (a render may resume on another device)"))
@@ -216,13 +277,18 @@ class MarkerMaterialCfg(Strict):
     roughness: Range = (0.15, 0.5)
     specular: Range = (0.3, 0.8)
 
+    @field_validator("grey", "roughness", "specular")
+    @classmethod
+    def _unit(cls, v):
+        return _check_range(v, 0, 1)  # Principled BSDF factors
+
 
 class MarkersCfg(Strict):
     fixed: bool = True
     random_count: IntRange = (1, 5)
-    radius_mm: float = Field(6.0, description="sphere radius; the paper's scripts used 12 mm spheres")
-    min_gap_mm: float = Field(2.0, ge=0, description="clearance between random markers and anything else")
-    max_tries: int = Field(200, ge=1)
+    radius_mm: float = Field(6.0, le=100, description="sphere radius; the paper's scripts used 12 mm spheres")
+    min_gap_mm: float = Field(2.0, ge=0, le=100, description="clearance between random markers and anything else")
+    max_tries: int = Field(200, ge=1, le=10_000)
     material: MarkerMaterialCfg = MarkerMaterialCfg()
     indirect: bool = Field(False, description=(
         "markers seen by diffuse and glossy rays too (their reflections, bounced light and indirect "
@@ -245,12 +311,13 @@ class MarkersCfg(Strict):
 class OutputCfg(Strict):
     rgb_format: Literal["png", "jpg"] = "png"
     jpg_quality: int = Field(95, ge=1, le=100)
-    depth_scale: float = Field(0.1, gt=0, description="depth PNG value x depth_scale = mm")
+    depth_scale: float = Field(0.1, ge=0.001, le=10, description=(
+        "depth PNG value x depth_scale = mm (uint16: 0.001 reaches 65 mm, 10 reaches 655 m)"))
 
 
 class Recipe(Strict):
-    name: str = "dataset"
-    scenes: int = Field(4, ge=1)
+    name: str = Field("dataset", max_length=200)
+    scenes: int = Field(4, ge=1, le=MAX_SCENES, description="scene folders are six-digit ids")
     objects: ObjectsCfg
     room: RoomCfg = RoomCfg()
     lights: LightsCfg = LightsCfg()
@@ -275,24 +342,28 @@ class Recipe(Strict):
         return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:16]
 
 
-def format_errors(path: str, e: ValidationError) -> str:
+def format_errors(path: str, e: ValidationError, flags: dict[str, str] | None = None) -> str:
+    """One line per problem, naming the field (and the command-line flag that set it, from `flags`)."""
     lines = [f"{path}: invalid recipe"]
     for err in e.errors():
         loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        name = f"field '{loc}'" + (f" (set by {flags[loc]})" if flags and loc in flags else "")
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown field (check the spelling; see blender_scenes/default.yaml for the fields)"
         val = err.get("input")
         shown = "" if isinstance(val, dict) else f" (got {val!r})"
-        lines.append(f"  field '{loc}': {msg}{shown}")
+        lines.append(f"  {name}: {msg}{shown}")
     return "\n".join(lines)
 
 
-def load_recipe(path: str | Path, overrides: dict | None = None) -> Recipe:
-    """Read and validate a recipe; `overrides` is a nested dict applied on top (CLI options)."""
+def load_recipe(path: str | Path, overrides: dict | None = None, flags: dict[str, str] | None = None) -> Recipe:
+    """Read and validate a recipe; `overrides` (field -> value) are applied on top (CLI options; `flags`
+    names the option that set each field, for the messages)."""
     path = Path(path)
     if not path.is_file():
         raise DatagenError(f"{path}: recipe file not found")
+    check_size(path, RECIPE_MAX_BYTES, "recipe")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except UnicodeDecodeError:
@@ -312,7 +383,7 @@ def load_recipe(path: str | Path, overrides: dict | None = None) -> Recipe:
     try:
         recipe = Recipe.model_validate(data)
     except ValidationError as e:
-        raise DatagenError(format_errors(str(path), e)) from None
+        raise DatagenError(format_errors(str(path), e, flags)) from None
     # relative paths in a recipe are relative to the recipe file
     upd = {}
     if recipe.objects.models_dir and not recipe.objects.models_dir.is_absolute():

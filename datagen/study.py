@@ -115,10 +115,10 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
     seeds = sc["seeds"] if seeds is None else seeds
-    if seeds < 1:
-        raise DatagenError(f"--seeds must be >= 1, got {seeds}")
-    if jobs is not None and jobs < 1:
-        raise DatagenError(f"--jobs must be >= 1, got {jobs}")
+    if not 1 <= seeds <= 100:  # each seed trains every dataset of the study once more
+        raise DatagenError(f"--seeds must be >= 1 and at most 100 (training seeds per dataset), got {seeds}")
+    if jobs is not None and not 1 <= jobs <= 256:
+        raise DatagenError(f"--jobs must be >= 1 and at most 256 (models trained at once), got {jobs}")
     out = check_out(out, "--out")
     steps = _Steps(out / "study_steps.json")
     render_dir = out / "render"

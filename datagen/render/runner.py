@@ -6,6 +6,7 @@ A scene folder that exists is complete; re-running the same command skips it. Se
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import os
@@ -465,38 +466,53 @@ def _worker_init(sys_path: list[str], counter=None) -> None:
 def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     """Scenes in `workers` spawned processes (each its own bpy), each replaced after `max_scenes`.
 
-    A worker that dies (killed, out of memory) breaks the pool; the scenes not yet finished are
-    submitted again to a new pool, up to `retries` times.
+    Jobs are taken from the iterable as workers free up (2 per worker in flight), so memory stays flat
+    however many scenes the split has. A worker that dies (killed, out of memory) breaks the pool; the
+    scenes in flight are submitted again to a new pool, up to `retries` times.
     """
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
     from .. import SYS_PATH_BEFORE_BPY
-    pending = {j["scene_id"]: j for j in jobs}
+    jobs = iter(jobs)
+    retry: list[dict] = []  # the unfinished jobs of a pool that broke, submitted first
     tries = 0
     ctx = mp.get_context("spawn")
     counter = ctx.Value("i", 0)
-    while pending:
+    while True:
         broken = False
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=max_scenes,
                                  initializer=_worker_init, initargs=(SYS_PATH_BEFORE_BPY, counter)) as pool:
-            futs = {pool.submit(_render_job, j): sid for sid, j in pending.items()}
-            for f in as_completed(futs):
-                sid = futs[f]
-                try:
-                    res = f.result()
-                except BrokenProcessPool:
-                    broken = True
-                    continue
-                pending.pop(sid, None)
-                on_done(res)
-        if broken:
-            tries += 1
-            if tries > retries:
-                raise DatagenError(f"render workers kept dying; scenes {sorted(pending)} not rendered after "
-                                   f"{retries} retries (out of memory? try fewer --workers)")
-            log.warning("a render worker died; retrying %d unfinished scene(s) (attempt %d of %d)", len(pending),
-                        tries, retries)
+            inflight: dict = {}
+
+            def fill():
+                while not broken and len(inflight) < 2 * workers:
+                    j = retry.pop() if retry else next(jobs, None)
+                    if j is None:
+                        return
+                    inflight[pool.submit(_render_job, j)] = j
+            fill()
+            while inflight:
+                finished, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    j = inflight.pop(f)
+                    try:
+                        res = f.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        retry.append(j)
+                        continue
+                    on_done(res)
+                fill()
+        if not broken:
+            return
+        tries += 1
+        if tries > retries:
+            raise DatagenError(f"render workers kept dying; scenes {sorted(j['scene_id'] for j in retry)} (and any "
+                               f"not started) not rendered after {retries} retries (out of memory? try fewer "
+                               f"--workers)")
+        log.warning("a render worker died; retrying %d unfinished scene(s) (attempt %d of %d)", len(retry),
+                    tries, retries)
 
 
 def _run_ray(jobs, address, max_scenes, on_done, retries=3):
@@ -507,14 +523,27 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
                            "pip install -e '.[ray]')") from None
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
              **({} if address else {"include_dashboard": False}))
-    gpu = bool(jobs) and jobs[0]["device"] != "cpu"
+    jobs = iter(jobs)
+    first = next(jobs, None)
+    if first is None:
+        return
+    gpu = first["device"] != "cpu"
     task = ray.remote(max_retries=retries, max_calls=max_scenes or 0, num_gpus=1 if gpu else 0)(_render_job)
-    refs = [task.remote(dict(j, gpus=None)) for j in jobs]  # Ray picks each task's GPU (CUDA_VISIBLE_DEVICES)
+    # tasks in flight: twice what the cluster runs at once, so memory stays flat however many scenes
+    window = 2 * max(1, int(ray.cluster_resources().get("GPU" if gpu else "CPU", 1)))
+    pending = itertools.chain([first], jobs)
+    refs: list = []
+
+    def fill():
+        for j in itertools.islice(pending, max(0, window - len(refs))):
+            refs.append(task.remote(dict(j, gpus=None)))  # Ray picks each task's GPU (CUDA_VISIBLE_DEVICES)
     with interrupt.on_interrupt(lambda: [ray.cancel(r, force=True) for r in refs]):
+        fill()
         while refs:
-            done, refs = ray.wait(refs, num_returns=1)
+            done, refs[:] = ray.wait(refs, num_returns=1)
             for d in done:
                 on_done(ray.get(d))
+            fill()
 
 
 def _dispatch(jobs, executor, workers, max_scenes, address, on_done) -> None:
@@ -535,6 +564,10 @@ def _dispatch_now(jobs, executor, workers, max_scenes, address, on_done) -> None
             for r in _WORKER.values():
                 r.bs.close()
             _WORKER.clear()
+
+
+RENDER_FLAGS = {"scenes": "--scenes", "cameras.views_per_scene": "--views", "render.seed": "--seed",
+                "render.samples": "--samples", "render.device": "--device", "render.twins": "--twins"}
 
 
 def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "train_pbr", scenes: int | None = None,
@@ -575,7 +608,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         overrides["render.device"] = device
     if twins is not None:
         overrides["render.twins"] = twins
-    recipe = load_recipe(recipe_path, overrides)
+    recipe = load_recipe(recipe_path, overrides, RENDER_FLAGS)
     if recipe.markers.indirect and recipe.render.twins == "influence":
         log.warning("markers.indirect: true with render.twins: influence: the markers' bounced light and "
                     "reflections reach beyond their influence region, so these twins differ from full twins "
@@ -609,15 +642,17 @@ def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads
     split_dir = out / split
     split_dir.mkdir(parents=True, exist_ok=True)
     clean_stale(out, (".*.tmp", "models/.*.tmp", "models_eval/.*.tmp", f"{split}/.tmp_*", f"{split}/.*.old_*"))
-    mine = [s for s in range(recipe.scenes) if shard is None or s % shard[1] == shard[0]]
-    todo = [s for s in mine if not scene_complete(split_dir / f"{s:06d}")]
+    # a range and a generator, not lists: memory stays flat however many scenes the recipe asks for
+    mine = range(recipe.scenes) if shard is None else range(shard[0], recipe.scenes, shard[1])
+    finished = sum(1 for s in mine if scene_complete(split_dir / f"{s:06d}"))
     rj = recipe.model_dump_json()
-    jobs = [{"key": recipe.hash() + str(intr), "recipe": rj, "intr": [intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
-                                                                       intr.height],
-             "threads": threads, "split": split, "seed": recipe.render.seed, "split_dir": str(split_dir),
-             "scene_id": s, "device": dev.type.lower(), "gpus": gpus} for s in todo]
+    base = {"key": recipe.hash() + str(intr), "recipe": rj, "intr": [intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
+                                                                      intr.height],
+            "threads": threads, "split": split, "seed": recipe.render.seed, "split_dir": str(split_dir),
+            "device": dev.type.lower(), "gpus": gpus}
+    jobs = (dict(base, scene_id=s) for s in mine if not scene_complete(split_dir / f"{s:06d}"))
     from tqdm import tqdm
-    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"render {split}", unit="scene",
+    bar = tqdm(total=len(mine), initial=finished, desc=f"render {split}", unit="scene",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
     done: list[dict] = []
 
@@ -637,7 +672,7 @@ def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads
     complete = all(scene_complete(split_dir / f"{s:06d}") for s in range(recipe.scenes))
     if split.startswith("test") and complete:
         write_json_atomic(targets_file(out, split), test_targets(split_dir), indent=None)
-    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(todo), "device": dev.record(),
+    summary = {"out": str(out), "split": split, "scenes": recipe.scenes, "rendered": len(done), "device": dev.record(),
                "workers": {str(r["pid"]): sum(1 for x in done if x["pid"] == r["pid"]) for r in done}}
     timings = [r["timings"] for r in sorted(done, key=lambda r: r["scene_id"])]
     if timings:
