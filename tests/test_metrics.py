@@ -1,10 +1,14 @@
 """Pose metrics against hand-computed cases, and results-CSV handling."""
+import time
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from datagen.errors import DatagenError
-from datagen.pose.evaluate import read_results_csv, write_results_csv
+from datagen.bop.reader import label_pose
+from datagen.geometry import rotation_problem
+from datagen.pose.evaluate import RESULTS_ROTATION_TOL, read_results_csv, write_results_csv
 from datagen.pose.metrics import add, adds, auc, recall, rotation_error_deg, symmetry_rotations, translation_error_mm
 from datagen.objects import ObjectLibrary
 
@@ -75,3 +79,65 @@ def test_results_csv_round_trip_and_errors(tmp_path):
     bad.write_text("scene,im\n")
     with pytest.raises(DatagenError, match="line 1: the header"):
         read_results_csv(bad)
+
+
+def _row(R, t=T0):
+    return f"0,3,1,0.9,{' '.join(f'{x:.8f}' for x in np.ravel(R))},{' '.join(map(str, t))},0.01\n"
+
+
+@pytest.mark.parametrize("R, needle", [
+    (1.1 * R0, "not orthonormal"),                          # a scaled rotation
+    (R0 @ np.diag([1.0, 1.0, -1.0]), "a reflection"),       # det -1
+    (np.arange(9.0).reshape(3, 3), "not orthonormal"),      # any matrix
+    (np.zeros((3, 3)), "not orthonormal"),
+])
+def test_results_rows_whose_R_is_no_rotation_are_refused(tmp_path, R, needle):
+    p = tmp_path / "r.csv"
+    p.write_text(",".join(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]) + "\n" + _row(R0) + _row(R))
+    with pytest.raises(DatagenError) as e:
+        read_results_csv(p, {1})
+    msg = str(e.value)
+    assert f"{p}: line 3:" in msg and "is not a rotation" in msg and needle in msg and "orthonormalise" in msg, msg
+
+
+def test_results_rotations_rounded_by_other_writers_are_accepted(tmp_path):
+    """4 decimals (the coarsest rounding seen in trainers' CSVs) leaves R ~1e-4 off orthonormal, inside
+    the 1e-3 tolerance; a 1 % scale (1e-2 off) is far outside it."""
+    p = tmp_path / "r.csv"
+    p.write_text("scene_id,im_id,obj_id,score,R,t,time\n"
+                 f"0,3,1,0.9,{' '.join(f'{x:.4f}' for x in R0.ravel())},1 2 600,0.01\n")
+    assert np.allclose(read_results_csv(p, {1})[0]["R"], R0, atol=1e-4)
+    assert rotation_problem(1.01 * R0, RESULTS_ROTATION_TOL) is not None
+
+
+def test_rotation_problem_on_hand_made_cases():
+    assert rotation_problem(R0) is None and rotation_problem(np.eye(3)) is None
+    assert "9" in rotation_problem(np.eye(2))
+    assert "not finite" in rotation_problem(np.full((3, 3), np.nan))
+    assert "a reflection" in rotation_problem(-np.eye(3))
+
+
+def test_an_oversized_results_csv_is_refused_before_it_is_read(tmp_path):
+    """A sparse 1 GiB file (no disk used): refused from its size at once; reading it first would take
+    minutes and gigabytes. 2 s allows for a slow shared machine."""
+    p = tmp_path / "huge.csv"
+    with open(p, "wb") as f:
+        f.truncate(1 << 30)
+    t0 = time.perf_counter()
+    with pytest.raises(DatagenError, match="larger than any BOP results CSV"):
+        read_results_csv(p, {1})
+    assert time.perf_counter() - t0 < 2
+
+
+@pytest.mark.parametrize("label, needle", [
+    ({"cam_R_m2c": (2 * R0).ravel().tolist(), "cam_t_m2c": [0, 0, 500]}, "cam_R_m2c is not a rotation"),
+    ({"cam_R_m2c": R0.ravel().tolist(), "cam_t_m2c": [0, float("nan"), 500]}, "cam_t_m2c must be 3 finite"),
+    ({"cam_R_m2c": R0.ravel().tolist()[:6], "cam_t_m2c": [0, 0, 500]}, "instead of 9"),
+    ({"cam_t_m2c": [0, 0, 500]}, "needs cam_R_m2c"),
+    ({"cam_R_m2c": "eye", "cam_t_m2c": [0, 0, 500]}, "lists of numbers"),
+])
+def test_label_poses_are_checked_with_the_place_named(label, needle):
+    with pytest.raises(DatagenError) as e:
+        label_pose(label, "x/scene_gt.json: image 4 instance 1")
+    assert str(e.value).startswith("x/scene_gt.json: image 4 instance 1: ") and needle in str(e.value), str(e.value)
+    assert "datagen validate" in str(e.value)

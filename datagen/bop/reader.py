@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import DatagenError
 from ..fileio import read_json
+from ..geometry import rotation_problem
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
@@ -70,3 +71,24 @@ def check_dataset_camera(root: Path) -> None:
             raise DatagenError(f"{cfile}: lens distortion {list(dist)} is not supported; undistort images and depth "
                                f"first (`datagen capture` for a COLMAP reconstruction, or cv2.undistort) and remove "
                                f"the distortion field")
+
+
+def label_pose(label: dict, where: str, rkey: str = "cam_R_m2c", tkey: str = "cam_t_m2c"
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The (R, t) of a scene_gt instance (or, with cam_R_w2c / cam_t_w2c, a scene_camera entry),
+    checked: every reader of poses refuses a label that is no rigid pose rather than compute with it.
+    `where` names the file and the entry (file: image K instance N)."""
+    fix = "fix or drop the label (`datagen validate` lists every such label)"
+    if not isinstance(label, dict) or rkey not in label or tkey not in label:
+        raise DatagenError(f"{where}: needs {rkey} (9 numbers, row-major) and {tkey} (3 numbers, mm); {fix}")
+    try:
+        R = np.array(label[rkey], float)
+        t = np.array(label[tkey], float)
+    except (TypeError, ValueError):
+        raise DatagenError(f"{where}: {rkey} and {tkey} must be lists of numbers; {fix}") from None
+    problem = rotation_problem(R)
+    if problem:
+        raise DatagenError(f"{where}: {rkey} {problem}; {fix}")
+    if t.size != 3 or not np.isfinite(t).all():
+        raise DatagenError(f"{where}: {tkey} must be 3 finite numbers (mm), got {t.ravel().tolist()[:6]}; {fix}")
+    return R.reshape(3, 3), t.reshape(3)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..bop.reader import camera_K, check_dataset_camera, find_image, list_scenes, read_depth_mm
+from ..bop.reader import camera_K, check_dataset_camera, find_image, label_pose, list_scenes, read_depth_mm
 from ..errors import DatagenError
 from ..fileio import image_size, read_json, write_image_atomic, write_json_atomic
 from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
@@ -112,23 +112,18 @@ def _file_markers(mf, mfile, sd, im_key, gts, cam, cam_file, seen_objects, seen_
     scene_key = str(int(sd.name))
     if mf.frame == "object":
         centers = []
-        for g in gts:
+        for n, g in enumerate(gts):
             oid = str(g["obj_id"])
             seen_objects.add(oid)
             pts = mf.objects.get(oid)
             if pts:
-                R = np.array(g["cam_R_m2c"], float).reshape(3, 3)
-                t = np.array(g["cam_t_m2c"], float)
+                R, t = label_pose(g, f"{sd / 'scene_gt.json'}: image {im_key} instance {n}")
                 centers += list(np.asarray(pts, float) @ R.T + t)
         centers = np.array(centers, float).reshape(-1, 3)
     else:
         pts = mf.images.get(f"{scene_key}/{int(im_key)}", mf.scenes.get(scene_key, []))
-        try:
-            R = np.array(cam["cam_R_w2c"], float).reshape(3, 3)
-            t = np.array(cam["cam_t_w2c"], float)
-        except KeyError as e:
-            raise DatagenError(f"{cam_file}: image {im_key}: {e} missing; world-frame markers need cam_R_w2c and "
-                               f"cam_t_w2c") from None
+        R, t = label_pose(cam, f"{cam_file}: image {im_key} (world-frame markers need the camera pose)",
+                          "cam_R_w2c", "cam_t_w2c")
         centers = np.asarray(pts, float).reshape(-1, 3) @ R.T + t
     return centers, np.full(len(centers), mf.radius)
 

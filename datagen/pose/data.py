@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..bop.reader import find_image, list_scenes
+from ..bop.reader import find_image, label_pose, list_scenes
 from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import read_json
@@ -53,11 +53,11 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
                     continue
                 if wanted is not None and (int(sd.name), int(k), inst["obj_id"]) not in wanted:
                     continue
-                R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
-                t = np.array(inst["cam_t_m2c"], float)
-                if need_gt and not (np.isfinite(R).all() and np.isfinite(t).all()):
-                    raise DatagenError(f"{sd / 'scene_gt.json'}: image {k}, instance {n}: non-finite pose label "
-                                       f"(cam_R_m2c / cam_t_m2c); fix or drop the label (`datagen validate` checks)")
+                if need_gt:
+                    R, t = label_pose(inst, f"{sd / 'scene_gt.json'}: image {k} instance {n}")
+                else:  # predicting: the labels are not used
+                    R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
+                    t = np.array(inst["cam_t_m2c"], float)
                 items.append(Item(img, int(sd.name), int(k), inst["obj_id"], K, np.array(inf["bbox_visib"], float),
                                   R, t, n))
     if not items and need_gt:

@@ -12,15 +12,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ..bop.reader import list_scenes
+from ..bop.reader import label_pose, list_scenes
 from ..bop.writer import targets_file
 from ..errors import DatagenError
-from ..fileio import read_json, write_bytes_atomic, write_json_atomic
+from ..fileio import check_size, read_json, write_bytes_atomic, write_json_atomic
+from ..geometry import rotation_problem
 from .metrics import (add, add_or_adds, adds, auc, is_symmetric, model_points, recall, rotation_error_deg,
                       translation_error_mm)
 from ..ply import read_ply
 
 CSV_FIELDS = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+# The largest BOP test sets have ~10^4 targets, ~2 MB of results; 256 MiB holds about a million rows.
+RESULTS_MAX_BYTES = 256 << 20
+# Estimated rotations are written by other tools, often rounded to 4-6 decimals (~1e-4 off
+# orthonormal); 1e-3 passes those and refuses any matrix that is not a rotation.
+RESULTS_ROTATION_TOL = 1e-3
 
 
 def write_results_csv(path: Path, rows: list[dict]) -> None:
@@ -36,6 +42,7 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
     path = Path(path)
     if not path.is_file():
         raise DatagenError(f"{path}: results file not found")
+    check_size(path, RESULTS_MAX_BYTES, "BOP results CSV")
     rows = []
     with open(path, newline="", encoding="utf-8-sig") as f:  # a BOM (their merge_csv.py writes one) is not a header
         reader = csv.reader(f)
@@ -54,6 +61,10 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
                     raise ValueError(f"R needs 9 numbers and t 3 (got {R.size} and {t.size})")
                 if not (np.isfinite(R).all() and np.isfinite(t).all()):
                     raise ValueError("non-finite R or t")
+                problem = rotation_problem(R, RESULTS_ROTATION_TOL)
+                if problem:
+                    raise ValueError(f"R {problem}; write the estimated rotation itself (9 numbers, row-major), "
+                                     f"or orthonormalise it, e.g. with scipy's Rotation.from_matrix")
                 rec = {"scene_id": int(row[0]), "im_id": int(row[1]), "obj_id": int(row[2]),
                        "score": float(row[3]), "R": R.reshape(3, 3), "t": t, "time": float(row[6])}
             except ValueError as e:
@@ -84,15 +95,46 @@ class GroundTruth:
         self.instances = []  # (scene, im, obj, R, t)
         self.images: set[tuple[int, int]] = set()
         for sd in list_scenes(self.dataset / split):
-            gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
-            for k in sorted(gt, key=int):
-                self.images.add((int(sd.name), int(k)))
-                for inst, inf in zip(gt[k], info[k]):
-                    key = (int(sd.name), int(k), inst["obj_id"])
-                    if (wanted is not None and key not in wanted) or inf["visib_fract"] < 0.1:
-                        continue
-                    self.instances.append((*key, np.array(inst["cam_R_m2c"]).reshape(3, 3),
-                                           np.array(inst["cam_t_m2c"], float)))
+            self._read_scene(sd, wanted)
+
+    def _read_scene(self, sd: Path, wanted: set | None) -> None:
+        gfile, ifile = sd / "scene_gt.json", sd / "scene_gt_info.json"
+        gt, info = read_json(gfile), read_json(ifile)
+        if not isinstance(gt, dict) or not isinstance(info, dict):
+            raise DatagenError(f"{gfile if not isinstance(gt, dict) else ifile}: must map image ids to lists of "
+                               f"instances (BOP format); `datagen validate {self.dataset}` lists every problem")
+        for k in sorted(gt, key=_image_key(gfile)):
+            insts, infos = gt[k], info.get(k)
+            if not isinstance(insts, list) or not isinstance(infos, list) or len(infos) != len(insts):
+                raise DatagenError(f"{ifile}: image {k}: needs one entry per instance of {gfile} ({len(insts)}); "
+                                   f"`datagen validate {self.dataset}` lists every problem")
+            self.images.add((int(sd.name), int(k)))
+            for n, (inst, inf) in enumerate(zip(insts, infos)):
+                where = f"{gfile}: image {k} instance {n}"
+                obj = inst.get("obj_id") if isinstance(inst, dict) else None
+                if not isinstance(obj, int):
+                    raise DatagenError(f"{where}: obj_id must be an integer (got {obj!r}); fix the label")
+                if obj not in self.models_info:
+                    raise DatagenError(f"{where}: obj_id {obj} has no model in {self.dataset / 'models'} "
+                                       f"(models_info.json lists {sorted(self.models_info)}); add its "
+                                       f"obj_{obj:06d}.ply and models_info.json entry, or evaluate against the "
+                                       f"dataset these labels belong to")
+                visib = inf.get("visib_fract") if isinstance(inf, dict) else None
+                if not isinstance(visib, (int, float)) or not np.isfinite(visib):
+                    raise DatagenError(f"{ifile}: image {k} instance {n}: visib_fract must be a number in 0..1 "
+                                       f"(got {visib!r}); `datagen validate {self.dataset}` lists every problem")
+                key = (int(sd.name), int(k), obj)
+                if (wanted is not None and key not in wanted) or visib < 0.1:
+                    continue
+                self.instances.append((*key, *label_pose(inst, where)))
+
+
+def _image_key(file: Path):
+    def key(k: str) -> int:
+        if not (isinstance(k, str) and k.isdigit()):
+            raise DatagenError(f"{file}: key '{k}' is not an image id (unpadded integer string, BOP format)")
+        return int(k)
+    return key
 
 
 def check_images(gt: GroundTruth, results: list[dict], source: str) -> None:
