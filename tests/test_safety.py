@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -367,3 +368,136 @@ def test_full_disk_during_inpaint_is_a_message(ds, tmp_path):
         assert not list(small.glob("train_pbr/*/.rgb_inpaint.tmp_*")), "no half folder left behind"
         datagen("inpaint", small, "--no-progress")
         assert all((sd / "rgb_inpaint" / "000001.png").is_file() for sd in scenes(small))
+
+
+# ----------------------------------------------------------------------------- inputs that cannot be scored or read
+
+def _gt_results(ds: Path, path: Path, tamper=None) -> Path:
+    """A results CSV holding the split's own labels (a perfect estimate); `tamper(R)` changes the last row's R."""
+    rows = ["scene_id,im_id,obj_id,score,R,t,time"]
+    for sd in scenes(ds):
+        for k, insts in json.loads((sd / "scene_gt.json").read_text()).items():
+            for g in insts:
+                rows.append([int(sd.name), int(k), g["obj_id"], np.array(g["cam_R_m2c"]), g["cam_t_m2c"]])
+    if tamper is not None:
+        rows[-1][3] = tamper(rows[-1][3])
+    text = [rows[0]] + [f"{s},{i},{o},1.0,{' '.join(map(str, R.ravel()))},{' '.join(map(str, t))},0.1"
+                        for s, i, o, R, t in rows[1:]]
+    path.write_text("\n".join(text) + "\n")
+    return path
+
+
+def test_evaluate_refuses_what_it_cannot_score_with_file_entry_and_fix(ds, tmp_path):
+    ev = ("evaluate", "--dataset", ds, "--split", "train_pbr", "--results")
+    good = _gt_results(ds, tmp_path / "good.csv")
+    assert "| all |" in datagen(*ev, good).stdout
+    # a results row whose R is no rotation (scaled 1.2): it used to be scored
+    bad = _gt_results(ds, tmp_path / "scaled.csv", lambda R: 1.2 * R)
+    n = len(bad.read_text().splitlines())
+    _fails(datagen(*ev, bad, check=False), f"{bad}: line {n}:", "is not a rotation", "orthonormalise")
+    # a label whose obj_id has no model: it used to be a KeyError
+    gt_file = scenes(ds)[0] / "scene_gt.json"
+    original = gt_file.read_text()
+    gt = json.loads(original)
+    gt["0"][0]["obj_id"] = 99
+    gt_file.write_text(json.dumps(gt))
+    _fails(datagen(*ev, good, check=False), f"{gt_file}: image 0 instance 0: obj_id 99 has no model",
+           "obj_000099.ply")
+    # a label whose R is a reflection
+    gt = json.loads(original)
+    gt["0"][0]["cam_R_m2c"] = (-np.array(gt["0"][0]["cam_R_m2c"])).tolist()
+    gt_file.write_text(json.dumps(gt))
+    _fails(datagen(*ev, good, check=False), f"{gt_file}: image 0 instance 0: cam_R_m2c is not a rotation, a reflection")
+    gt_file.write_text(original)
+    # a model with a NaN vertex: it used to be a ValueError from trimesh deep in point sampling
+    from datagen.ply import read_ply, write_ply
+    ply = ds / "models" / "obj_000001.ply"
+    mesh = read_ply(ply)
+    mesh.vertices[3] = [np.nan, 0.0, 0.0]
+    write_ply(ply, mesh)
+    _fails(datagen(*ev, good, check=False), f"{ply}: vertex 3 is [nan, 0.0, 0.0]", "fix or remove")
+    assert any(f"{ply}: vertex 3" in p for p in validate(ds).problems)
+
+
+def test_oversized_inputs_are_refused_before_parsing(ds, tmp_path):
+    """Sparse files (no disk used) and a real 80 MB markers file of 10^7 positions, the tester's case that
+    ran for minutes: each is refused from its size. 30 s covers the CLI's imports on a loaded machine;
+    parsing the markers file alone takes longer than that."""
+    gt_file = scenes(ds)[0] / "scene_gt.json"
+    original = gt_file.read_bytes()
+    with open(gt_file, "r+b") as f:
+        f.truncate(300 << 20)
+    t0 = time.perf_counter()
+    _fails(datagen("evaluate", "--dataset", ds, "--split", "train_pbr", "--results", tmp_path / "x.csv",
+                   check=False), f"{gt_file}: 300.0 MiB, larger than any JSON file")
+    assert time.perf_counter() - t0 < 30
+    assert any(f"{gt_file}: 300.0 MiB" in p for p in validate(ds).problems)
+    gt_file.write_bytes(original)
+    markers = tmp_path / "markers.json"
+    markers.write_bytes(b'{"frame": "object", "objects": {"1": [' + b"[0,0,0]," * (10**7 - 1) + b"[0,0,0]]}}")
+    t0 = time.perf_counter()
+    _fails(datagen("masks", ds, "--markers", markers, "--variant", "user", "--no-progress", check=False),
+           f"{markers}: 76.3 MiB, larger than any markers (--markers) file")
+    assert time.perf_counter() - t0 < 30
+    markers.write_text(json.dumps({"frame": "object", "objects": {"1": [[0, 0, 0]] * 1001}}))
+    _fails(datagen("masks", ds, "--markers", markers, "--variant", "user", "--no-progress", check=False),
+           "field 'objects.1'", "at most 1000")
+    assert not list(scenes(ds)[0].glob("mask_user*")), "nothing was written"
+
+
+# ----------------------------------------------------------------------------- weight files that are not ours
+
+def test_weight_files_torch_loads_but_we_did_not_write_are_named(ds, tmp_path):
+    from datagen.pose.model import PoseNet
+    run = tmp_path / "run"
+    datagen("train", ds, "--out", run, "--epochs", "1", "--no-progress")
+    real_model, real_ckpt = torch.load(run / "model.pt", weights_only=True), torch.load(run / "checkpoint.pt",
+                                                                                         weights_only=True)
+    other_net = PoseNet(7).state_dict()
+    predict = ("predict", run, "--dataset", ds, "--split", "train_pbr", "--out", tmp_path / "r.csv")
+    for planted, needle in (([1, 2], "holds a list, not a datagen model"),
+                            ({}, "'model', 'obj_ids', 'config' missing"),
+                            (real_model["model"], "'model', 'obj_ids', 'config' missing"),  # a bare state dict
+                            ({**real_model, "model": other_net}, "weights of another network")):
+        torch.save(planted, run / "model.pt")
+        _fails(datagen(*predict, check=False), f"{run / 'model.pt'}: ", needle, "retrain")
+        if needle != "holds a list, not a datagen model":
+            continue
+        _fails(datagen("train", ds, "--out", tmp_path / "ft", "--epochs", "1", "--init", run, "--no-progress",
+                       check=False), f"{run / 'model.pt'}: ", needle, "--init")
+    torch.save({**real_model, "model": other_net}, run / "model.pt")
+    _fails(datagen("train", ds, "--out", tmp_path / "ft", "--epochs", "1", "--init", run, "--no-progress",
+                   check=False), "weights of another network", "--init")
+    assert not (tmp_path / "ft" / "model.pt").exists()
+    # resume: an unfinished run (checkpoint only) whose checkpoint is not ours
+    (run / "run.json").unlink()
+    (run / "model.pt").unlink()
+    train = ("train", ds, "--out", run, "--epochs", "1", "--no-progress")
+    for planted, needle in (([1, 2], "holds a list"), ({}, "not a datagen checkpoint"),
+                            ({**real_ckpt, "model": other_net}, "weights of another network"),
+                            ({**real_ckpt, "opt": {"state": {}, "param_groups": []}}, "optimiser, schedule"),
+                            ({**real_ckpt, "epoch": 7}, "epoch 7 with 1 losses")):
+        torch.save(planted, run / "checkpoint.pt")
+        _fails(datagen(*train, check=False), f"{run / 'checkpoint.pt'}: ", needle, "delete it")
+        assert not (run / "model.pt").exists()
+    torch.save(real_ckpt, run / "checkpoint.pt")
+    datagen(*train)  # the real checkpoint resumes: the checks refuse only what is not ours
+    assert (run / "model.pt").is_file()
+
+
+def test_full_disk_during_training_is_a_message_and_leaves_no_temporary(ds, tmp_path):
+    """128 MiB holds a gdr run (11 MB model, 33 MB checkpoint, written beside the old one); the filler
+    leaves 20 kB, less than any checkpoint. It used to be a RuntimeError with checkpoint.pt.tmp left."""
+    with small_disk(tmp_path / "small", "128m") as mnt:
+        run = mnt / "run"
+        train = ("train", ds, "--out", run, "--epochs", "2", "--coords-cache", tmp_path / "coords", "--no-progress")
+        run.mkdir()
+        filler = mnt / "filler"
+        filler.write_bytes(b"\0" * max(0, shutil.disk_usage(mnt).free - 20_000))
+        p = datagen(*train, check=False)
+        _fails(p, "No space left on device", "rerun the same command")
+        assert not [q for q in run.rglob("*") if q.name.endswith(".tmp")], "no temporary file left behind"
+        assert not (run / "model.pt").exists() and not (run / "run.json").exists()
+        filler.unlink()
+        datagen(*train)
+        assert torch.load(run / "model.pt", weights_only=True)["obj_ids"]

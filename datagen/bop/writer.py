@@ -28,8 +28,11 @@ def write_models(library: ObjectLibrary, obj_ids: list[int], out_dir: Path) -> N
             dst = out_dir / src.name
             if not dst.exists() or dst.stat().st_size != src.stat().st_size:
                 tmp = dst.with_name(f".{dst.name}.tmp")
-                shutil.copyfile(src, tmp)
-                tmp.replace(dst)
+                try:
+                    shutil.copyfile(src, tmp)
+                    tmp.replace(dst)
+                finally:
+                    tmp.unlink(missing_ok=True)  # a failed copy (a full disk) leaves no temporary
         info[str(oid)] = model.info
     write_json_atomic(out_dir / "models_info.json", info)
     write_json_atomic(out_dir / "names.json", names)  # ours, beside BOP's files: exporters name objects by it
@@ -47,8 +50,11 @@ def write_models_eval(models_dir: Path) -> Path:
             if not (dst.exists() and os.path.samefile(src, dst)):
                 tmp = dst.with_name(f".{dst.name}.tmp")
                 tmp.unlink(missing_ok=True)
-                link_or_copy(src, tmp)
-                tmp.replace(dst)
+                try:
+                    link_or_copy(src, tmp)
+                    tmp.replace(dst)
+                finally:
+                    tmp.unlink(missing_ok=True)
     return eval_dir
 
 

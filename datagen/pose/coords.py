@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import DatagenError
-from ..fileio import read_json
+from ..fileio import read_json, write_bytes_atomic
 from ..ply import read_ply
 from ..raycast import cast_object
 from .geometry import view_rotation
@@ -155,9 +154,7 @@ class CoordCache:
             if path is not None:
                 buf = io.BytesIO()
                 np.savez(buf, ys=ys, xs=xs, xyz=pts)
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                tmp.write_bytes(buf.getvalue())
-                tmp.replace(path)
+                write_bytes_atomic(path, buf.getvalue())
         out = _patch(ys, xs, pts)
         self.mem[k] = out
         return out

@@ -123,10 +123,11 @@ class GroundTruth:
                 if not isinstance(visib, (int, float)) or not np.isfinite(visib):
                     raise DatagenError(f"{ifile}: image {k} instance {n}: visib_fract must be a number in 0..1 "
                                        f"(got {visib!r}); `datagen validate {self.dataset}` lists every problem")
+                R, t = label_pose(inst, where)  # every label: a wrong one is wrong whether scored or not
                 key = (int(sd.name), int(k), obj)
                 if (wanted is not None and key not in wanted) or visib < 0.1:
                     continue
-                self.instances.append((*key, *label_pose(inst, where)))
+                self.instances.append((*key, R, t))
 
 
 def _image_key(file: Path):

@@ -15,6 +15,7 @@ and cross-entropy on the 64 surface regions.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import pickle
 import sys
@@ -27,9 +28,9 @@ from torch import nn
 
 from ..bop.validate import require_valid
 from ..errors import DatagenError
-from ..guard import check_out, fingerprint, options_diff, output_lock
+from ..guard import check_out, clean_stale, fingerprint, options_diff, output_lock
 from .evaluate import write_results_csv
-from ..fileio import read_json, write_json_atomic
+from ..fileio import read_json, write_bytes_atomic, write_json_atomic
 from .metrics import model_points, symmetry_rotations
 from ..ply import read_ply
 from .data import ImageCache, load_items, make_sample
@@ -41,6 +42,8 @@ from .model import PoseNet
 
 CROP = 64
 ESTIMATORS = ("gdr", "regress")
+MAX_EPOCHS = 10_000  # the paper trains for hundreds; 10k epochs of even 100 images is days of CPU
+MAX_BATCH = 4096  # 64x64 crops: 4096 of them fill a large GPU
 
 
 def dataset_fingerprint(dataset: Path) -> dict:
@@ -86,16 +89,56 @@ def pose_loss(pred: torch.Tensor, target: torch.Tensor, oi: torch.Tensor, tables
     return (lr + lt).mean()
 
 
-def load_weights(path: Path, dev) -> dict:
-    """A checkpoint or model file: tensors and plain data only. torch's weights-only unpickler refuses
-    any other object, so opening someone else's run folder never runs their code."""
+# What `train` writes, key by key: a file that torch loads but that lacks one of these (a list, `{}`,
+# a bare state dict) is someone else's and is refused before any of it is used.
+MODEL_KEYS = {"model": dict, "obj_ids": list, "config": dict}
+CHECKPOINT_KEYS = {"model": dict, "opt": dict, "sched": dict, "epoch": int, "history": list, "config": dict,
+                   "torch_rng": torch.Tensor}
+
+
+def load_weights(path: Path, dev, keys: dict = MODEL_KEYS, fix: str = "retrain with `datagen train`") -> dict:
+    """A checkpoint or model file: tensors and plain data only, with the keys and types `train` writes.
+    torch's weights-only unpickler refuses any other object, so opening someone else's run folder never
+    runs their code; `fix` ends the message of a file that is not ours."""
     try:
-        return torch.load(path, map_location=dev, weights_only=True)
+        obj = torch.load(path, map_location=dev, weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise DatagenError(f"{path}: not a datagen model or checkpoint, or corrupt ({first[:200]}); it is not "
-                           f"loaded (files holding arbitrary Python objects could run code); retrain with "
-                           f"`datagen train`") from None
+                           f"loaded (files holding arbitrary Python objects could run code); {fix}") from None
+    if not isinstance(obj, dict):
+        raise DatagenError(f"{path}: holds a {type(obj).__name__}, not a datagen model or checkpoint (a dict with "
+                           f"{', '.join(keys)}); {fix}")
+    bad = [k for k, t in keys.items() if not isinstance(obj.get(k), t) or (t is int and isinstance(obj[k], bool))]
+    if bad:
+        raise DatagenError(f"{path}: not a datagen {'checkpoint' if 'opt' in keys else 'model'}: "
+                           f"{', '.join(repr(k) for k in bad)} missing or of another type (keys found: "
+                           f"{sorted(map(str, obj))[:8]}); {fix}")
+    return obj
+
+
+def load_state(model: nn.Module, state: dict, path: Path, fix: str) -> None:
+    """Weights into `model` only when every tensor's name and shape is the network's own: a file for
+    another network (or another object count) is named, not half-loaded."""
+    own, theirs = model.state_dict(), state["model"]
+    missing = sorted(set(own) - set(theirs))
+    extra = sorted(set(theirs) - set(own), key=str)
+    shapes = [k for k in own if k in theirs and (not isinstance(theirs[k], torch.Tensor)
+                                                 or theirs[k].shape != own[k].shape)]
+    if missing or extra or shapes:
+        what = (f"{len(missing)} tensor(s) missing (e.g. {missing[0]})" if missing else
+                f"{len(extra)} unknown tensor(s) (e.g. {extra[0]})" if extra else
+                f"{shapes[0]} has shape {list(getattr(theirs[shapes[0]], 'shape', []))}, the network "
+                f"{list(own[shapes[0]].shape)}")
+        raise DatagenError(f"{path}: weights of another network ({what}); {fix}")
+    model.load_state_dict(theirs)
+
+
+def save_torch_atomic(obj, path: Path) -> None:
+    """torch.save through the atomic writer: a full disk or a kill leaves the old file and no temporary."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
@@ -111,8 +154,9 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
                            f"needs the models)")
     if estimator not in ESTIMATORS:
         raise DatagenError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got '{estimator}'")
-    if epochs < 1 or batch < 1 or not (np.isfinite(lr) and lr > 0):
-        raise DatagenError(f"--epochs and --batch must be >= 1 and --lr > 0 (got {epochs}, {batch}, {lr})")
+    if not (1 <= epochs <= MAX_EPOCHS and 1 <= batch <= MAX_BATCH and np.isfinite(lr) and lr > 0):
+        raise DatagenError(f"--epochs must be in 1..{MAX_EPOCHS}, --batch in 1..{MAX_BATCH} and --lr > 0 "
+                           f"(got {epochs}, {batch}, {lr})")
     run = check_out(run, "--out", inputs=(dataset,))
     if coords_cache is not None:
         coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))
@@ -141,9 +185,11 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
     obj_ids = sorted({it.obj_id for it in items})
     cfg["obj_ids"] = obj_ids
     dev = pick_device(device)
+    clean_stale(run, (".*.tmp", "*.pt.tmp"))  # a killed run's half-written model or checkpoint (old or new name)
     c = None
+    ckpt_fix = f"delete it to train {run} from the start, or choose a new --out"
     if ckpt.is_file():
-        c = load_weights(ckpt, dev)
+        c = load_weights(ckpt, dev, CHECKPOINT_KEYS, ckpt_fix)
         if c.get("config") != cfg:
             raise DatagenError(f"{ckpt}: an unfinished run with other settings ({_why(c.get('config') or {}, cfg)}); "
                                f"it is never overwritten: rerun with its settings to resume, choose a new --out, "
@@ -162,22 +208,19 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         src = Path(init) / "model.pt"
         if not src.is_file():
             raise DatagenError(f"{src}: no trained model to start from (--init)")
-        state = load_weights(src, dev)
+        init_fix = "pass --init a finished `datagen train` run folder"
+        state = load_weights(src, dev, MODEL_KEYS, init_fix)
         if state.get("obj_ids") != obj_ids:
             raise DatagenError(f"{src}: trained for objects {state.get('obj_ids')}, this dataset has {obj_ids}")
         if (state.get("config") or {}).get("estimator", "regress") != estimator:
             raise DatagenError(f"{src}: a '{(state.get('config') or {}).get('estimator', 'regress')}' model; --init "
                                f"needs a run of the same --estimator ({estimator})")
-        model.load_state_dict(state["model"])
+        load_state(model, state, src, init_fix)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
     start, history = 0, []
     if c is not None:
-        model.load_state_dict(c["model"])
-        opt.load_state_dict(c["opt"])
-        sched.load_state_dict(c["sched"])
-        start, history = c["epoch"], c["history"]
-        torch.set_rng_state(c["torch_rng"])
+        start, history = _resume(c, ckpt, ckpt_fix, model, opt, sched, epochs)
     cache = ImageCache()
     from tqdm import tqdm
     t0 = time.perf_counter()
@@ -224,16 +267,32 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
         sched.step()
         history.append(float(np.mean(losses)) if losses else float("nan"))
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                    "epoch": epoch + 1, "history": history, "config": cfg, "torch_rng": torch.get_rng_state()},
-                   run / "checkpoint.pt.tmp")
-        (run / "checkpoint.pt.tmp").replace(ckpt)
-    torch.save({"model": model.state_dict(), "obj_ids": obj_ids, "config": cfg}, run / "model.pt.tmp")
-    (run / "model.pt.tmp").replace(run / "model.pt")
+        save_torch_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                           "epoch": epoch + 1, "history": history, "config": cfg,
+                           "torch_rng": torch.get_rng_state()}, ckpt)
+    save_torch_atomic({"model": model.state_dict(), "obj_ids": obj_ids, "config": cfg}, run / "model.pt")
     rec = {"config": cfg, "loss_history": history, "instances": len(items),
            "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
     write_json_atomic(done, rec)
     return rec
+
+
+def _resume(c: dict, ckpt: Path, fix: str, model, opt, sched, epochs: int) -> tuple[int, list]:
+    """Network, optimiser, schedule and RNG from a checkpoint whose every part is checked first."""
+    start, history = c["epoch"], c["history"]
+    if not (0 <= start <= epochs and len(history) == start
+            and all(isinstance(x, float) for x in history)):
+        raise DatagenError(f"{ckpt}: epoch {start} with {len(history)} losses does not fit a run of {epochs} "
+                           f"epochs; {fix}")
+    load_state(model, c, ckpt, fix)
+    try:
+        opt.load_state_dict(c["opt"])
+        sched.load_state_dict(c["sched"])
+        torch.set_rng_state(c["torch_rng"])
+    except (ValueError, KeyError, RuntimeError, TypeError, IndexError) as e:
+        raise DatagenError(f"{ckpt}: optimiser, schedule or random state of another run ({str(e)[:120]}); "
+                           f"{fix}") from None
+    return start, list(history)
 
 
 def gdr_loss(pred, target, oi, tables) -> torch.Tensor:
@@ -301,9 +360,13 @@ def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: st
             per_obj.setdefault(it.obj_id, []).append(make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)[1])
         mean = {o: np.mean(v, axis=0) for o, v in per_obj.items()}
     else:
-        state = load_weights(run / "model.pt", dev)
+        fix = f"retrain {run} with `datagen train`"
+        state = load_weights(run / "model.pt", dev, MODEL_KEYS, fix)
+        if state["obj_ids"] != obj_ids:
+            raise DatagenError(f"{run / 'model.pt'}: trained for objects {state['obj_ids']}, but run.json says "
+                               f"{obj_ids}: the files are of different runs; {fix}")
         model = (GDRNet if estimator == "gdr" else PoseNet)(len(obj_ids)).to(dev)
-        model.load_state_dict(state["model"])
+        load_state(model, state, run / "model.pt", fix)
         model.eval()
     models = load_models(dataset, obj_ids) if estimator == "gdr" and mean is None else None
     rows = []
