@@ -46,7 +46,7 @@ import numpy as np
 
 from .errors import DatagenError
 from .fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
-from .guard import LOCK, check_out, clean_stale, fingerprint, output_lock, replace_dir
+from .guard import LOCK, check_out, clean_stale, fingerprint, float_in, int_in, output_lock, replace_dir
 from .markers.positions import MarkerFile, load_marker_file
 
 STAGE = "capture"
@@ -684,6 +684,11 @@ def cmd_capture(a) -> int:
     return 0
 
 
+def _image_size(s: str) -> int:
+    """--max-image-size: -1 (no limit) or a side of 8..65536 px (the recipe's resolution bounds, with room)."""
+    return -1 if s.strip() == "-1" else int_in(8, 65536, " px (or -1: no limit)")(s)
+
+
 def add_parser(sub, command) -> argparse.ArgumentParser:
     """The `capture` subcommand, made by the CLI's `command` factory (help format, example epilog)."""
     p = command(sub, "capture", "a COLMAP reconstruction of a real capture as the BOP layout masks/inpaint read: "
@@ -712,20 +717,22 @@ def add_parser(sub, command) -> argparse.ArgumentParser:
                    help="depth maps aligned with the input images: NAME.geometric.bin / .photometric.bin (COLMAP, "
                         "its units) or NAME-without-extension.png (uint16); without it depth/ is all 0 (no depth: "
                         "masks then keep every projected marker pixel)")
-    p.add_argument("--input-depth-scale", type=float, default=1.0, metavar="MM",
+    p.add_argument("--input-depth-scale", type=float_in(0, 1e6, " mm per unit", low_open=True), default=1.0,
+                   metavar="MM",
                    help="mm per unit of the input depth PNGs")
-    p.add_argument("--depth-scale", type=float, default=0.1, metavar="MM",
+    p.add_argument("--depth-scale", type=float_in(0.001, 10, " mm per unit (as output.depth_scale)"), default=0.1,
+                   metavar="MM",
                    help="mm per unit of the written uint16 depth")
     p.add_argument("--new-camera", choices=NEW_CAMERAS, default="colmap",
                    help="pinhole camera of the undistorted images: colmap (pycolmap.undistort_camera, as COLMAP's "
                         "image_undistorter) or same (the input camera's focal lengths, principal point and size)")
-    p.add_argument("--blank-pixels", type=float, default=0.0, metavar="F",
+    p.add_argument("--blank-pixels", type=float_in(0, 1, " (a fraction)"), default=0.0, metavar="F",
                    help="--new-camera colmap: fraction of blank pixels allowed at the border (0: crop to valid)")
-    p.add_argument("--max-image-size", type=int, default=-1, metavar="PX",
+    p.add_argument("--max-image-size", type=_image_size, default=-1, metavar="PX",
                    help="--new-camera colmap: longest side of the undistorted images (-1: no limit)")
     p.add_argument("--interpolation", choices=sorted(INTERPOLATIONS), default="linear",
                    help="image resampling (depth is always resampled nearest-neighbour)")
-    p.add_argument("--fit-max-rms", type=float, default=10.0, metavar="MM",
+    p.add_argument("--fit-max-rms", type=float_in(0, 1000, " mm", low_open=True), default=10.0, metavar="MM",
                    help="--observations: largest RMS marker residual (mm) of the fitted similarity accepted")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p

@@ -116,6 +116,7 @@ def test_an_oversized_recipe_is_refused_before_it_is_parsed(tmp_path):
     assert time.perf_counter() - t0 < 2
 
 
+CAPTURE = ["capture", "m", "--images", "i", "--out", "o", "--markers", "k.json", "--transform", "t.json"]
 # Command-line numbers: each flag with a value past its bound exits 2 naming the flag, before any work.
 FLAGS = [
     (["render", "r.yaml", "--out", "o", "--threads", "100000"], "--threads"),
@@ -140,6 +141,11 @@ FLAGS = [
     (["train", "d", "--out", "o", "--lr", "0"], "--lr"),
     (["train", "d", "--out", "o", "--seed", "100000000000"], "--seed"),
     (["evaluate", "--dataset", "d", "--results", "r.csv", "--symmetric", "10000000"], "--symmetric"),
+    (CAPTURE + ["--depth-scale", "1e6"], "--depth-scale"),
+    (CAPTURE + ["--input-depth-scale", "-1"], "--input-depth-scale"),
+    (CAPTURE + ["--max-image-size", "1000000000"], "--max-image-size"),
+    (CAPTURE + ["--fit-max-rms", "nan"], "--fit-max-rms"),
+    (CAPTURE + ["--blank-pixels", "2"], "--blank-pixels"),
 ]
 
 
