@@ -644,15 +644,16 @@ def _render_locked(recipe, out, split, intr, library, target_ids, shard, threads
     clean_stale(out, (".*.tmp", "models/.*.tmp", "models_eval/.*.tmp", f"{split}/.tmp_*", f"{split}/.*.old_*"))
     # a range and a generator, not lists: memory stays flat however many scenes the recipe asks for
     mine = range(recipe.scenes) if shard is None else range(shard[0], recipe.scenes, shard[1])
-    finished = sum(1 for s in mine if scene_complete(split_dir / f"{s:06d}"))
+    finished = {int(d.name) for d in os.scandir(split_dir) if d.name.isdigit() and d.is_dir()}  # one listing,
+    finished = {s for s in finished if s in mine and scene_complete(split_dir / f"{s:06d}")}  # not a stat per id
     rj = recipe.model_dump_json()
     base = {"key": recipe.hash() + str(intr), "recipe": rj, "intr": [intr.fx, intr.fy, intr.cx, intr.cy, intr.width,
                                                                       intr.height],
             "threads": threads, "split": split, "seed": recipe.render.seed, "split_dir": str(split_dir),
             "device": dev.type.lower(), "gpus": gpus}
-    jobs = (dict(base, scene_id=s) for s in mine if not scene_complete(split_dir / f"{s:06d}"))
+    jobs = (dict(base, scene_id=s) for s in mine if s not in finished)
     from tqdm import tqdm
-    bar = tqdm(total=len(mine), initial=finished, desc=f"render {split}", unit="scene",
+    bar = tqdm(total=len(mine), initial=len(finished), desc=f"render {split}", unit="scene",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
     done: list[dict] = []
 
