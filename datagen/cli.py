@@ -7,10 +7,8 @@ import sys
 from pathlib import Path
 
 from .errors import DatagenError
-from .guard import float_in, int_in
+from .guard import MAX_IDS, MAX_SEED, float_in, int_in
 
-MAX_IDS = 1_000_000  # BOP scene and image ids have six digits
-MAX_SEED = 2**32 - 1
 EPOCHS = int_in(1, 10_000, " epochs")
 SEED = int_in(0, MAX_SEED, " (a 32-bit seed)")
 IMAGES = int_in(1, 10**9, " images")

@@ -46,6 +46,10 @@ def check_name(value: str, option: str, reserved: tuple[str, ...] = ()) -> str:
     return value
 
 
+MAX_IDS = 1_000_000  # BOP scene, image and object ids have six digits ({id:06d})
+MAX_SEED = 2**32 - 1  # a 32-bit seed, as numpy's legacy seeding and most tools take
+
+
 def int_in(lo: int, hi: int, note: str = ""):
     """An argparse type: an integer in lo..hi (`note` says what the bound means). argparse prints the
     flag with the message and exits 2 before anything runs."""

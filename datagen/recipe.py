@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .errors import DatagenError
 from .fileio import check_size
+from .guard import MAX_IDS, MAX_SEED
 
 Range = tuple[float, float]
 IntRange = tuple[int, int]
@@ -34,10 +35,8 @@ def _check_range(v, lo=None, hi=None):
     return v
 
 
-MAX_SCENES = 1_000_000  # BOP scene folders are {scene_id:06d}
 MAX_VIEWS = 1000  # one scene's views share one Blender process and one label file per scene
 MAX_MM = 100_000.0  # 100 m: larger than any room the renderer is meant for
-MAX_SEED = 2**32 - 1
 RECIPE_MAX_BYTES = 1 << 20  # a recipe is a page of YAML; a larger file is not one
 
 
@@ -317,7 +316,7 @@ class OutputCfg(Strict):
 
 class Recipe(Strict):
     name: str = Field("dataset", max_length=200)
-    scenes: int = Field(4, ge=1, le=MAX_SCENES, description="scene folders are six-digit ids")
+    scenes: int = Field(4, ge=1, le=MAX_IDS, description="scene folders are six-digit ids")
     objects: ObjectsCfg
     room: RoomCfg = RoomCfg()
     lights: LightsCfg = LightsCfg()

@@ -448,6 +448,7 @@ def test_oversized_inputs_are_refused_before_parsing(ds, tmp_path):
 # ----------------------------------------------------------------------------- weight files that are not ours
 
 def test_weight_files_torch_loads_but_we_did_not_write_are_named(ds, tmp_path):
+    from datagen.pose.gdr import GDRNet
     from datagen.pose.model import PoseNet
     run = tmp_path / "run"
     datagen("train", ds, "--out", run, "--epochs", "1", "--no-progress")
@@ -458,7 +459,8 @@ def test_weight_files_torch_loads_but_we_did_not_write_are_named(ds, tmp_path):
     for planted, needle in (([1, 2], "holds a list, not a datagen model"),
                             ({}, "'model', 'obj_ids', 'config' missing"),
                             (real_model["model"], "'model', 'obj_ids', 'config' missing"),  # a bare state dict
-                            ({**real_model, "model": other_net}, "weights of another network")):
+                            ({**real_model, "model": other_net}, "weights of another network"),
+                            ({**real_model, "model": GDRNet(5).state_dict()}, "has shape [")):  # 5 objects, not 2
         torch.save(planted, run / "model.pt")
         _fails(datagen(*predict, check=False), f"{run / 'model.pt'}: ", needle, "retrain")
         if needle != "holds a list, not a datagen model":
