@@ -409,6 +409,14 @@ def test_evaluate_refuses_what_it_cannot_score_with_file_entry_and_fix(ds, tmp_p
     gt_file.write_text(json.dumps(gt))
     _fails(datagen(*ev, good, check=False), f"{gt_file}: image 0 instance 0: cam_R_m2c is not a rotation, a reflection")
     gt_file.write_text(original)
+    # a models_info.json entry without a usable diameter
+    info_file = ds / "models" / "models_info.json"
+    info_text = info_file.read_text()
+    info = json.loads(info_text)
+    info["1"]["diameter"] = "big"
+    info_file.write_text(json.dumps(info))
+    _fails(datagen(*ev, good, check=False), f"{info_file}: entry '1': needs an obj_id key and a positive 'diameter'")
+    info_file.write_text(info_text)
     # a model with a NaN vertex: it used to be a ValueError from trimesh deep in point sampling
     from datagen.ply import read_ply, write_ply
     ply = ds / "models" / "obj_000001.ply"

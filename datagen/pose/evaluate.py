@@ -81,8 +81,7 @@ class GroundTruth:
 
     def __init__(self, dataset: str | Path, split: str = "test", n_points: int = 1000, symmetric_override=None):
         self.dataset, self.split = Path(dataset), split
-        info_path = self.dataset / "models" / "models_info.json"
-        self.models_info = {int(k): v for k, v in read_json(info_path).items()}
+        self.models_info = _models_info(self.dataset / "models" / "models_info.json")
         self.symmetric = {o: is_symmetric(i) for o, i in self.models_info.items()}
         for o in symmetric_override or []:
             self.symmetric[int(o)] = True
@@ -128,6 +127,21 @@ class GroundTruth:
                 if (wanted is not None and key not in wanted) or visib < 0.1:
                     continue
                 self.instances.append((*key, R, t))
+
+
+def _models_info(path: Path) -> dict[int, dict]:
+    """models_info.json with the fields the metrics use, checked: obj_id keys and a positive diameter."""
+    info = read_json(path)
+    if not isinstance(info, dict):
+        raise DatagenError(f"{path}: must map obj_ids to model entries (BOP format)")
+    out = {}
+    for k, v in info.items():
+        d = v.get("diameter") if isinstance(v, dict) else None
+        if not (k.isdigit() and isinstance(d, (int, float)) and np.isfinite(d) and d > 0):
+            raise DatagenError(f"{path}: entry '{k}': needs an obj_id key and a positive 'diameter' (mm); "
+                               f"`datagen validate {path.parent.parent}` lists every problem")
+        out[int(k)] = v
+    return out
 
 
 def _image_key(file: Path):
