@@ -141,3 +141,9 @@ def test_label_poses_are_checked_with_the_place_named(label, needle):
         label_pose(label, "x/scene_gt.json: image 4 instance 1")
     assert str(e.value).startswith("x/scene_gt.json: image 4 instance 1: ") and needle in str(e.value), str(e.value)
     assert "datagen validate" in str(e.value)
+
+
+def test_camera_poses_are_checked_like_labels():
+    cam = {"cam_R_w2c": (R0 @ np.diag([1.0, -1.0, 1.0])).ravel().tolist(), "cam_t_w2c": [0, 0, 0]}
+    with pytest.raises(DatagenError, match="cam_R_w2c is not a rotation, a reflection.*fix the camera pose"):
+        label_pose(cam, "x/scene_camera.json: image 3", "cam_R_w2c", "cam_t_w2c")

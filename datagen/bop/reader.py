@@ -78,7 +78,8 @@ def label_pose(label: dict, where: str, rkey: str = "cam_R_m2c", tkey: str = "ca
     """The (R, t) of a scene_gt instance (or, with cam_R_w2c / cam_t_w2c, a scene_camera entry),
     checked: every reader of poses refuses a label that is no rigid pose rather than compute with it.
     `where` names the file and the entry (file: image K instance N)."""
-    fix = "fix or drop the label (`datagen validate` lists every such label)"
+    fix = ("fix or drop the label (`datagen validate` lists every such label)" if rkey == "cam_R_m2c" else
+           "fix the camera pose (world to camera, mm)")
     if not isinstance(label, dict) or rkey not in label or tkey not in label:
         raise DatagenError(f"{where}: needs {rkey} (9 numbers, row-major) and {tkey} (3 numbers, mm); {fix}")
     try:
