@@ -455,7 +455,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     except OSError as e:  # the environment, not the input: a full disk, a file made unwritable
-        where = e.filename or "output"
+        from .links import WRITE_ERRNOS
+        # a full disk names the file being written: a copy's or link's destination, not its source
+        where = (e.filename2 if e.errno in WRITE_ERRNOS and e.filename2 else e.filename) or "output"
         print(f"error: {where}: {e.strerror or e}; fix it (free space, permissions) and rerun the same command "
               f"to resume: finished work is kept", file=sys.stderr)
         return 2

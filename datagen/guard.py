@@ -9,10 +9,14 @@
 - Every folder a derived stage writes gets a record beside it (`.NAME.datagen.json`: stage,
   options, input fingerprint), removed before the folder is replaced and written after it is in
   place: a folder counts as done only with a record that names the options it was made with.
+- Every dataset a stage writes (a rendered scene, a variant, a perturbed copy) gets a content
+  record (`.content.datagen.json`: sha256 of each file), which `datagen validate` compares, so a
+  file edited in place afterwards (e.g. through a hardlink shared with another dataset) is found.
 """
 from __future__ import annotations
 
 import fcntl
+import fnmatch
 import hashlib
 import json
 import os
@@ -27,6 +31,10 @@ from .fileio import write_json_atomic
 
 RECORD = ".datagen.json"
 LOCK = ".datagen.lock"
+CONTENT = ".content.datagen.json"
+# names BOP gives to its splits and folders: an output folder named so would pass for one of them
+BOP_NAMES = ("train*", "test*", "val*", "models*", "camera*", "rgb", "gray", "depth*", "mask*", "scene*",
+             "xyz_crop", "[0-9]*")
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 _HELD: dict[str, int] = {}  # resolved lock path -> open fd (locks this process holds; re-entrant)
 
@@ -37,9 +45,9 @@ def check_name(value: str, option: str, reserved: tuple[str, ...] = ()) -> str:
         raise DatagenError(f"{option} '{value}': must be a plain folder name (letters, digits, '_', '.', '-'; "
                            f"no '/', not starting with '.'), e.g. rgb_inpaint")
     for r in reserved:
-        if value == r or (r.endswith("*") and value.startswith(r[:-1])):
-            raise DatagenError(f"{option} '{value}' names an input folder of the dataset; choose a new name "
-                               f"(e.g. rgb_inpaint)")
+        if fnmatch.fnmatchcase(value, r):
+            raise DatagenError(f"{option} '{value}' names an input folder of the dataset or a BOP split or "
+                               f"folder ({r}); choose a new name (e.g. rgb_inpaint)")
     return value
 
 
@@ -77,18 +85,22 @@ def output_lock(folder: str | Path, lock_file: str | Path | None = None):
     """
     folder = Path(folder)
     path = Path(lock_file) if lock_file else folder / LOCK
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise DatagenError(f"{path.parent}: output directory is not writable ({e.strerror}); choose another "
-                           f"--out") from None
     key = str(path.resolve())
     if key in _HELD:
         yield
         return
+    created = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+    tries = 0
     while True:
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except FileNotFoundError as e:  # removed by a writer that just finished and left it empty: again
+            tries += 1
+            if tries < 50:
+                continue
+            raise DatagenError(f"{path.parent}: output directory is not writable ({e.strerror}); choose another "
+                               f"--out") from None
         except OSError as e:
             raise DatagenError(f"{path.parent}: output directory is not writable ({e.strerror}); choose another "
                                f"--out") from None
@@ -120,6 +132,11 @@ def output_lock(folder: str | Path, lock_file: str | Path | None = None):
         except OSError:
             pass
         os.close(fd)  # releases the lock
+        for p in created:  # a refused or empty run leaves no folder behind (only empty ones are removed)
+            try:
+                p.rmdir()
+            except OSError:
+                break
 
 
 def holds_lock(folder: str | Path, lock_file: str | Path | None = None) -> bool:
@@ -205,6 +222,52 @@ def replace_dir(tmp: Path, final: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def options_diff(old: dict, new: dict) -> str:
-    keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    return ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys) or "none"
+def options_diff(old: dict, new: dict, prefix: str = "") -> str:
+    """The options that differ, nested ones by their dotted path (`inpaint.backend: 'fsr' -> 'telea'`)."""
+    parts = []
+    for k in sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)):
+        a, b = old.get(k), new.get(k)
+        parts.append(options_diff(a, b, f"{prefix}{k}.") if isinstance(a, dict) and isinstance(b, dict)
+                     else f"{prefix}{k}: {a!r} -> {b!r}")
+    return ", ".join(parts) or "none"
+
+
+def file_digests(root: Path) -> dict[str, str]:
+    """sha256 of every file under root by relative path (hidden names, i.e. records, left out)."""
+    root = Path(root)
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if p.is_file() and not any(s.startswith(".") for s in rel.parts):
+            with open(p, "rb") as f:
+                out[rel.as_posix()] = hashlib.file_digest(f, "sha256").hexdigest()
+    return out
+
+
+def write_content_record(root: Path, stage: str) -> None:
+    """Record what `stage` wrote under root, for `content_changes` (and `datagen validate`) to compare."""
+    write_json_atomic(Path(root) / CONTENT, {"stage": stage, "files": file_digests(root)})
+
+
+def content_changes(root: Path) -> list[tuple[Path, str]]:
+    """(file, problem) for every file whose content differs from root's content record (none without one)."""
+    rec_path = Path(root) / CONTENT
+    try:
+        rec = json.loads(rec_path.read_text())
+        files, stage = dict(rec["files"]), rec.get("stage", "datagen")
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError, KeyError, TypeError):
+        return [(rec_path, "unreadable content record; delete it to stop checking content")]
+    out = []
+    for rel, digest in files.items():
+        p = Path(root) / rel
+        if not p.is_file():
+            out.append((p, f"missing, but `datagen {stage}` wrote it ({rec_path.name})"))
+            continue
+        with open(p, "rb") as f:
+            if hashlib.file_digest(f, "sha256").hexdigest() != digest:
+                out.append((p, f"content differs from what `datagen {stage}` wrote (sha256 in {rec_path}): it was "
+                               f"changed in place, perhaps through a hardlink another dataset shares; rebuild it "
+                               f"(README: 'Editing a dataset')"))
+    return out

@@ -25,7 +25,8 @@ from scipy.spatial.transform import Rotation
 from .bop.reader import list_scenes
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
-from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock
+from .bop.validate import require_valid
+from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock, write_content_record
 from .links import disk_usage, link_or_copy, link_tree
 
 MODELS = ("axis", "euler", "annotation")
@@ -66,7 +67,15 @@ def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_
                     model: str = "axis", split: str = "train_pbr") -> dict:
     """One noisy copy of a dataset. An existing OUT is reused only when made with the same options from
     unchanged inputs; otherwise the command stops and says how to rebuild it."""
-    dataset = Path(dataset)
+    job = _plan(Path(dataset), out, sigma_r, sigma_t, seed, model, split)
+    if job["done"] is None:
+        require_valid(dataset, why="; perturb copies it")
+    return _run(job)
+
+
+def _plan(dataset: Path, out, sigma_r: float, sigma_t: float, seed: int, model: str, split: str) -> dict:
+    """Everything one perturbation will do, checked before anything is written: arguments, the output
+    folder (new, or this perturbation done before), and every noisy label (a valid pose)."""
     if not (np.isfinite(sigma_r) and np.isfinite(sigma_t)) or sigma_r < 0 or sigma_t < 0:
         raise DatagenError(f"--sigma-r and --sigma-t must be finite and >= 0 (got {sigma_r}, {sigma_t})")
     if model not in MODELS:
@@ -74,25 +83,81 @@ def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_
     out = check_out(out, "--out", inputs=(dataset,))
     if not (dataset / "camera.json").is_file():
         raise DatagenError(f"{dataset}: camera.json not found; not a BOP dataset root")
-    scenes = list_scenes(dataset / split)
     options = {"source": str(dataset.resolve()), "split": split, "model": model, "sigma_r_deg": sigma_r,
                "sigma_t_mm": sigma_t, "seed": seed}
-    inputs = fingerprint(dataset)
+    job = {"dataset": dataset, "out": out, "options": options, "inputs": fingerprint(dataset),
+           "scenes": list_scenes(dataset / split)}
+    job["done"] = _existing(job)
+    return job
+
+
+def _existing(job: dict) -> dict | None:
+    """The record of this perturbation when OUT already holds it; None when OUT is new; else refused."""
+    out, options = job["out"], job["options"]
+    if not out.exists():
+        return None
+    rec = read_json(out / "perturb.json") if (out / "perturb.json").is_file() else None
+    if rec is not None and rec.get("options") == options and rec.get("inputs") == job["inputs"]:
+        return rec  # complete: resumable no-op
+    why = ("it holds no finished perturbation" if rec is None else
+           f"it was made with other options ({options_diff(rec.get('options') or {}, options)})"
+           if rec.get("options") != options else f"its source {job['dataset']} changed since")
+    raise DatagenError(f"{out}: exists, but {why}; delete it to rebuild, or choose another --out")
+
+
+def _run(job: dict) -> dict:
+    out = job["out"]
     lock = out.parent / f".{out.name}.lock"
     with output_lock(out.parent, lock_file=lock):
-        if out.exists():
-            rec = read_json(out / "perturb.json") if (out / "perturb.json").is_file() else None
-            if rec is not None and rec.get("options") == options and rec.get("inputs") == inputs:
-                return rec  # complete: resumable no-op
-            why = ("it holds no finished perturbation" if rec is None else
-                   f"it was made with other options ({options_diff(rec.get('options') or {}, options)})"
-                   if rec.get("options") != options else f"its source {dataset} changed since")
-            raise DatagenError(f"{out}: exists, but {why}; delete it to rebuild, or choose another --out")
+        done = _existing(job)  # again, under the lock
+        if done is not None:
+            return done
+        labels = _noisy_labels(job["dataset"], job["scenes"], job["options"])
         clean_stale(out.parent, (f".{out.name}.tmp_*",), lock_file=lock)
-        return _perturb_into(dataset, out, scenes, options, inputs)
+        return _perturb_into(job["dataset"], out, labels, job["options"], job["inputs"])
 
 
-def _perturb_into(dataset: Path, out: Path, scenes: list[Path], options: dict, inputs: str) -> dict:
+def _noisy_labels(dataset: Path, scenes: list[Path], options: dict) -> dict:
+    """Per scene, the noisy scene_gt and its noise record, made in memory and checked as `datagen validate`
+    checks poses, so a perturbation that would write an invalid label is refused before it writes."""
+    from .bop.validate import NOISE_FILE, pose_problems
+    model, sigma_r, sigma_t, seed = (options[k] for k in ("model", "sigma_r_deg", "sigma_t_mm", "seed"))
+    info = read_json(dataset / "models" / "models_info.json") if (dataset / "models" / "models_info.json").is_file() \
+        else {}
+    out = {}
+    for sd in scenes:
+        gt = read_json(sd / "scene_gt.json")
+        before = read_json(sd / NOISE_FILE) if (sd / NOISE_FILE).is_file() else None  # a perturbed input
+        rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(int(sd.name),)))
+        keys = sorted(gt, key=int)
+        n = sum(len(gt[k]) for k in keys)
+        Rn, dt, rv = sample_noise(rng, n, sigma_r, sigma_t, model)
+        new_gt, noise, i = {}, {}, 0
+        for k in keys:
+            new_gt[k], noise[k] = [], []
+            for g, inst in enumerate(gt[k]):
+                R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
+                t = np.array(inst["cam_t_m2c"], float)
+                R2 = R @ Rn[i] if sigma_r > 0 or model == "annotation" else R
+                t2 = t + dt[i] if sigma_t > 0 or model == "annotation" else t
+                diam = float((info.get(str(inst["obj_id"])) or {}).get("diameter", 100.0))
+                for msg in pose_problems(R2, t2, diam):
+                    raise DatagenError(f"--sigma-r {sigma_r:g} --sigma-t {sigma_t:g}: the noisy label of "
+                                       f"{sd / 'scene_gt.json'} image {k} instance {g} would be invalid ({msg}); "
+                                       f"choose smaller sigmas")
+                new_gt[k].append({**inst, "cam_R_m2c": R2.ravel().tolist(), "cam_t_m2c": t2.tolist()})
+                rec = {"rotvec_deg": rv[i].tolist(), "angle_deg": float(np.linalg.norm(rv[i])), "dt_mm": dt[i].tolist()}
+                if before is not None:  # the offset from the labels the depth images show, for validate
+                    prev = before[k][g]
+                    rec["dt_from_source_mm"] = (np.array(prev.get("dt_from_source_mm", prev["dt_mm"])) + dt[i]).tolist()
+                noise[k].append(rec)
+                i += 1
+        out[sd] = (new_gt, noise)
+    return out
+
+
+def _perturb_into(dataset: Path, out: Path, labels: dict, options: dict, inputs: str) -> dict:
+    from .bop.validate import NOISE_FILE
     split, model, sigma_r, sigma_t, seed = (options[k] for k in ("split", "model", "sigma_r_deg", "sigma_t_mm",
                                                                  "seed"))
     tmp = out.with_name(f".{out.name}.tmp_{os.getpid()}")
@@ -100,40 +165,28 @@ def _perturb_into(dataset: Path, out: Path, scenes: list[Path], options: dict, i
     tmp.mkdir(parents=True)
     try:
         for p in sorted(dataset.iterdir()):
+            if p.name.startswith("."):  # records and locks describe the source, not the copy
+                continue
             if p.is_file() and p.suffix in (".json", ".yaml"):
                 link_or_copy(p, tmp / p.name)
             elif p.is_dir() and p.name != split and not p.name.startswith("."):
                 link_tree(p, tmp / p.name)  # models/, test splits: unchanged
         angles, dts = [], []
-        for sd in scenes:
+        for sd, (new_gt, noise) in labels.items():
             dst = tmp / split / sd.name
             for p in sorted(sd.iterdir()):
+                if p.name.startswith("."):
+                    continue
                 if p.is_dir():
                     link_tree(p, dst / p.name)
-                elif p.name not in LABEL_FILES and p.name != "scene_gt_noise.json" and not p.name.startswith("."):
+                elif p.name not in LABEL_FILES and p.name != NOISE_FILE:
                     link_or_copy(p, dst / p.name)
-            gt = read_json(sd / "scene_gt.json")
-            rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(int(sd.name),)))
-            keys = sorted(gt, key=int)
-            n = sum(len(gt[k]) for k in keys)
-            Rn, dt, rv = sample_noise(rng, n, sigma_r, sigma_t, model)
-            new_gt, noise, i = {}, {}, 0
-            for k in keys:
-                new_gt[k], noise[k] = [], []
-                for inst in gt[k]:
-                    R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
-                    t = np.array(inst["cam_t_m2c"], float)
-                    R2 = R @ Rn[i] if sigma_r > 0 or model == "annotation" else R
-                    t2 = t + dt[i] if sigma_t > 0 or model == "annotation" else t
-                    new_gt[k].append({**inst, "cam_R_m2c": R2.ravel().tolist(), "cam_t_m2c": t2.tolist()})
-                    ang = float(np.linalg.norm(rv[i]))
-                    noise[k].append({"rotvec_deg": rv[i].tolist(), "angle_deg": ang, "dt_mm": dt[i].tolist()})
-                    angles.append(ang)
-                    dts.append(dt[i])
-                    i += 1
             write_json_atomic(dst / "scene_gt.json", new_gt)
-            write_json_atomic(dst / "scene_gt_noise.json", noise)
-        dts = np.array(dts).reshape(-1, 3)
+            write_json_atomic(dst / NOISE_FILE, noise)
+            for k in sorted(noise, key=int):
+                angles += [e["angle_deg"] for e in noise[k]]
+                dts += [e["dt_mm"] for e in noise[k]]
+        dts = np.array(dts, float).reshape(-1, 3)
         record = {"source": str(dataset), "split": split, "model": model, "sigma_r_deg": sigma_r,
                   "sigma_t_mm": sigma_t, "seed": seed, "instances": len(angles),
                   "measured": {"mean_angle_deg": float(np.mean(angles)) if angles else 0.0,
@@ -141,6 +194,7 @@ def _perturb_into(dataset: Path, out: Path, scenes: list[Path], options: dict, i
                   "masks": "kept (image-derived)", "gt_info": "kept (image-derived)",
                   "options": options, "inputs": inputs}
         write_json_atomic(tmp / "perturb.json", record)
+        write_content_record(tmp, "perturb")
         os.rename(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -151,9 +205,17 @@ def _perturb_into(dataset: Path, out: Path, scenes: list[Path], options: dict, i
 
 def perturb_grid(dataset, out, sigmas_r, sigmas_t, seed=0, model="axis", split="train_pbr",
                  points: list[tuple[float, float]] | None = None) -> list[dict]:
-    """Every (sigma_R, sigma_t) of the grid, or only `points` of it (a thinned grid)."""
+    """Every (sigma_R, sigma_t) of the grid, or only `points` of it (a thinned grid). Every point is
+    checked before the first is written, so a refused grid writes nothing."""
+    dataset = Path(dataset)
     out = check_out(out, "--out", inputs=(dataset,))
     if any(s < 0 for s in list(sigmas_r) + list(sigmas_t)):
         raise DatagenError(f"sigmas must be >= 0 (got sigma_R {list(sigmas_r)}, sigma_t {list(sigmas_t)})")
     points = points if points is not None else [(r, t) for r in sigmas_r for t in sigmas_t]
-    return [perturb_dataset(dataset, out / noise_name(r, t), r, t, seed, model, split) for r, t in points]
+    jobs = [_plan(dataset, out / noise_name(r, t), r, t, seed, model, split) for r, t in points]
+    if any(j["done"] is None for j in jobs):
+        require_valid(dataset, why="; perturb copies it")
+        for j in jobs:  # every noisy label checked before anything is written
+            if j["done"] is None:
+                _noisy_labels(dataset, j["scenes"], j["options"])
+    return [_run(j) for j in jobs]

@@ -61,9 +61,16 @@ class _Steps:
         t0 = time.perf_counter()
         try:
             yield
-        finally:
-            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
-            write_json_atomic(self.file, {"seconds": self.times})
+        except DatagenError:  # a refused step: nothing recorded, so a refused study writes nothing
+            raise
+        except BaseException:
+            self._add(name, t0)
+            raise
+        self._add(name, t0)
+
+    def _add(self, name: str, t0: float) -> None:
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+        write_json_atomic(self.file, {"seconds": self.times})
 
 
 def _default_jobs(device: str) -> int:
@@ -103,6 +110,23 @@ def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
             raise
 
 
+def _grid_points(sc: dict) -> list[tuple[float, float]]:
+    if sc["grid"] == "full":
+        return [(r, t) for r in PAPER_GRID["sigma_r"] for t in PAPER_GRID["sigma_t"]]
+    return [(0.0, 0.0)] + THRESHOLD_GRID
+
+
+def _check_external(external: list[tuple[str, str, str]], sc: dict, noise: bool) -> None:
+    """--external names a dataset of this study and a file, checked before the study starts, not after it."""
+    names = list(VARIANTS) + ([noise_name(r, t) for r, t in _grid_points(sc) if (r, t) != (0.0, 0.0)] if noise else [])
+    for label, variant, csv in external:
+        if variant not in names:
+            raise DatagenError(f"--external {label}:{variant}={csv}: unknown variant '{variant}' "
+                               f"(choose from {', '.join(names)})")
+        if not Path(csv).is_file():
+            raise DatagenError(f"--external {label}:{variant}={csv}: results file not found")
+
+
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
               progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
               estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None,
@@ -120,6 +144,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     if jobs is not None and jobs < 1:
         raise DatagenError(f"--jobs must be >= 1, got {jobs}")
     out = check_out(out, "--out")
+    _check_external(external or [], sc, noise)
     steps = _Steps(out / "study_steps.json")
     render_dir = out / "render"
     common = dict(resolution=sc["resolution"], samples=sc["samples"], progress=progress, sheet=False,
@@ -140,10 +165,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     grid = []
     if noise:
         ndir = out / "noise"
-        if sc["grid"] == "full":
-            points = [(r, t) for r in PAPER_GRID["sigma_r"] for t in PAPER_GRID["sigma_t"]]
-        else:
-            points = [(0.0, 0.0)] + THRESHOLD_GRID
+        points = _grid_points(sc)
         with steps("noise"):
             perturb_grid(vdir / "I", ndir, sorted({r for r, _ in points}), sorted({t for _, t in points}),
                          seed=base_seed, points=points)

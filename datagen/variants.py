@@ -10,7 +10,8 @@ Folder names are the roman numerals (BOP result names may not contain '_' or '-'
 and gt_info are shared by all variants (the twins have identical labels). A markerless `test/`
 split (rendered with `datagen render --split test`) is shared by every variant, with
 `test_targets_bop19.json`; `test_marker/` holds the same test views with fixed markers (the paper's
-Table 3 check). Files are hardlinked where the filesystem allows, copied otherwise.
+Table 3 check). Files are hardlinked where the filesystem allows, copied otherwise; hardlinked files
+are read-only (links.py), and each variant's content record lets `datagen validate` find an edit.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from .bop.validate import require_valid
 from .bop.writer import targets_file, test_targets, write_models_eval
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
-from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock
+from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock, write_content_record
 from .links import disk_usage, link_or_copy, link_tree
 
 SOURCES = {"I": ("rgb", "depth"), "II": ("rgb_marker", "depth_marker"), "III": ("rgb_inpaint", "depth_marker"),
@@ -76,19 +77,42 @@ def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[i
     return fingerprint(*paths)
 
 
+def _iii_mask_options(render_dir: Path) -> dict:
+    """The masks III is made from: those masks.json records as complete for the fixed markers (made
+    earlier from scene_markers.json, they keep their settings), else the masks stage's defaults."""
+    from .markers.stage import mask_options
+    mpath = render_dir / "masks.json"
+    prev = (read_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
+    o = prev.get("options") if prev.get("complete") else None
+    if o and o["markers_source"] == "scene_markers.json":
+        return o
+    return mask_options("marker", "train_pbr", (4, 8))
+
+
+def _iii_options(render_dir: Path, backend: str, mode: str) -> dict:
+    """The options III's inpainting runs with, known before anything is made, so a variant III built
+    otherwise is refused before the render is touched."""
+    from .inpaint.driver import inpaint_options
+    return inpaint_options(render_dir, "train_pbr", "marker", backend, mode, None,
+                           mask_options=_iii_mask_options(render_dir))
+
+
+def _check_iii_folders(render_dir: Path) -> None:
+    """The mask and inpainted folders III makes in the render may be made there (checked before any is)."""
+    from .inpaint.driver import check_inpaint_folders
+    from .markers.stage import check_mask_folders
+    check_mask_folders(render_dir, "train_pbr", "marker", _iii_mask_options(render_dir)["dilations"])
+    check_inpaint_folders(render_dir, "train_pbr", "rgb_inpaint")
+
+
 def _inpaint_for_iii(render_dir: Path, backend: str, mode: str, progress: bool) -> dict:
     """Masks and inpainting for III, each resumed or redone scene by scene as their records say, so III
     is never built from a mix of old and new images. Masks made earlier keep their settings."""
     from .inpaint.driver import inpaint_dataset
     from .markers.stage import make_masks
-    mpath = render_dir / "masks.json"
-    prev = (read_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
-    o = prev.get("options") if prev.get("complete") else None
-    if o and o["markers_source"] == "scene_markers.json":
-        make_masks(render_dir, "train_pbr", "marker", o["dilations"], o["element"], None, o["depth_tol_rel"],
-                   progress=progress)
-    else:
-        make_masks(render_dir, "train_pbr", "marker", progress=progress)
+    o = _iii_mask_options(render_dir)
+    make_masks(render_dir, "train_pbr", "marker", o["dilations"], o["element"], None, o["depth_tol_rel"],
+               progress=progress)
     return inpaint_dataset(render_dir, "train_pbr", "marker", backend, "rgb_inpaint", mode, progress=progress)
 
 
@@ -114,6 +138,11 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
                 raise DatagenError(f"{sd / d}: missing; variants need a datagen render with marker twins "
                                    f"(rgb/, rgb_marker/, rgb_markeraug/)")
     test_dir = render_dir / "test"
+    for sd in list_scenes(test_dir) if test_dir.is_dir() else []:
+        for d in ("rgb", "rgb_marker"):
+            if not (sd / d).is_dir():
+                raise DatagenError(f"{sd / d}: missing; the test split gives every variant test/ (from rgb/) and "
+                                   f"test_marker/ (from rgb_marker/): render it with `datagen render --split test`")
     splits = ["train_pbr"] + (["test"] if test_dir.is_dir() else [])
     require_valid(render_dir, splits, why="; variants are built from it")
     with output_lock(out):
@@ -124,20 +153,20 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
     clean_stale(out, (".*.tmp", *(f".{v}.tmp_*" for v in VARIANTS)))
     recipe = render_dir / "recipe.yaml"
     recipe_hash = hashlib.sha256(recipe.read_bytes()).hexdigest()[:16] if recipe.is_file() else None
-    inpaint_rec = _inpaint_for_iii(render_dir, backend, mode, progress) if "III" in variants else None
+    iii = _iii_options(render_dir, backend, mode) if "III" in variants else None
     tests = list_scenes(test_dir) if test_dir.is_dir() else []
     targets = test_targets(test_dir) if tests else None
     ids = [int(sd.name) for sd in train]
     from_ii = mix_choice(ids, mix, seed)
     summary = {"variants": {}}
     plan = {}
-    for v in variants:  # every existing variant is checked before anything is built
+    for v in variants:  # every existing variant is checked before anything is made, in OUT or in the render
         dst = out / v
         options = {"variant": v, "source": str(render_dir.resolve()), "recipe_hash": recipe_hash,
                    "mix": mix if v == "V" else None, "seed": seed if v == "V" else None,
-                   "inpaint": inpaint_rec["options"] if v == "III" else None}
-        inputs = _variant_inputs(train, tests, v, from_ii)
+                   "inpaint": iii if v == "III" else None}
         if dst.exists():
+            inputs = _variant_inputs(train, tests, v, from_ii)
             m = read_json(dst / "manifest.json") if (dst / "manifest.json").is_file() else {}
             if m.get("options") == options and m.get("inputs") == inputs:
                 summary["variants"][v] = m
@@ -146,7 +175,14 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
                    else "its source files changed since" if m.get("options") else "it has no manifest of this datagen")
             raise DatagenError(f"{dst}: holds variant {v} built otherwise: {why}; delete {dst} to rebuild it, "
                                f"or choose a new --out")
-        plan[v] = (options, inputs)
+        plan[v] = options
+    inpaint_rec = None
+    if "III" in plan:
+        _check_iii_folders(render_dir)
+        inpaint_rec = _inpaint_for_iii(render_dir, backend, mode, progress)
+        if inpaint_rec["options"] != iii:
+            raise RuntimeError(f"III: inpainted with {inpaint_rec['options']}, planned {iii}")
+    plan = {v: (options, _variant_inputs(train, tests, v, from_ii)) for v, options in plan.items()}
     for v, (options, inputs) in plan.items():
         dst = out / v
         tmp = out / f".{v}.tmp_{os.getpid()}"
@@ -183,6 +219,7 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
             if v == "III":
                 manifest["inpaint"] = inpaint_rec
             write_json_atomic(tmp / "manifest.json", manifest)
+            write_content_record(tmp, "variants")
             os.rename(tmp, dst)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -9,9 +9,11 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import pytest
 import torch
 import yaml
@@ -367,3 +369,164 @@ def test_full_disk_during_inpaint_is_a_message(ds, tmp_path):
         assert not list(small.glob("train_pbr/*/.rgb_inpaint.tmp_*")), "no half folder left behind"
         datagen("inpaint", small, "--no-progress")
         assert all((sd / "rgb_inpaint" / "000001.png").is_file() for sd in scenes(small))
+
+
+# ----------------------------------------------------------------------------- a refused run changes nothing
+
+def _state(root: Path) -> dict:
+    """Every file under root, hidden ones (records, locks) included, by content, and every folder."""
+    return {str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+            for p in sorted(root.rglob("*"))}
+
+
+@pytest.fixture(scope="module")
+def built(tiny_dataset, tmp_path_factory):
+    """A render with every derived output beside it, each made once: what the refused runs below must
+    leave exactly as it is."""
+    root = tmp_path_factory.mktemp("built")
+    r = root / "R"
+    shutil.copytree(tiny_dataset, r)
+    (scenes(r)[0] / "notes").mkdir()  # a user's folders inside the render
+    (scenes(r)[0] / "notes" / "mine.txt").write_text("keep")
+    (scenes(r)[0] / "mask_markeraug_d4").mkdir()
+    (scenes(r)[0] / "mask_markeraug_d4" / "mine.txt").write_text("keep")
+    datagen("variants", r, "--out", root / "V", "--variants", "I,III", "--no-progress")
+    datagen("perturb", root / "V/I", "--out", root / "N", "--sigma-r", "1", "--sigma-t", "1")
+    datagen("perturb", root / "V/I", "--out", root / "G/noiseR5t8", "--sigma-r", "1", "--sigma-t", "1")
+    datagen("export", root / "V/I", "--for", "gdrnet", "--out", root / "E", "--no-progress")
+    datagen("train", root / "V/I", "--out", root / "RUN", "--epochs", "1", "--device", "cpu", "--no-progress")
+    (root / "x.csv").write_text("scene_id,im_id,obj_id,score,R,t,time\n")
+    return root
+
+
+REFUSED = {  # command: (arguments, with {root} for the fixture's folder; what the message must say)
+    "masks: a mask folder that is not its own": (["masks", "{root}/R", "--variant", "markeraug"],
+                                                 "was not written by `datagen masks`"),
+    "inpaint: --name a folder that is not its own": (["inpaint", "{root}/R", "--name", "notes"],
+                                                     "was not written by `datagen inpaint`"),
+    "inpaint: --name a BOP split": (["inpaint", "{root}/R", "--name", "train_pbr"], "BOP split"),
+    "variants: III with another backend (#24)": (["variants", "{root}/R", "--out", "{root}/V", "--variants", "I,III",
+                                                  "--inpaint-backend", "telea"], "inpaint.backend: 'fsr' -> 'telea'"),
+    "variants: III with another second pass": (["variants", "{root}/R", "--out", "{root}/V", "--variants", "III",
+                                                "--inpaint-mode", "8x"], "inpaint.mode: 'feather' -> '8x'"),
+    "perturb: other sigmas": (["perturb", "{root}/V/I", "--out", "{root}/N", "--sigma-r", "2", "--sigma-t", "1"],
+                              "sigma_r_deg: 1.0 -> 2.0"),
+    "perturb: a grid with one point made otherwise": (["perturb", "{root}/V/I", "--out", "{root}/G", "--grid"],
+                                                      "noiseR5t8: exists, but it was made with other options"),
+    "export: for another trainer": (["export", "{root}/V/I", "--for", "zebrapose", "--out", "{root}/E"],
+                                    "exists and is not an export"),
+    "capture: into a render": (["capture", "{root}/none", "--images", "{root}/none", "--markers", "{root}/none",
+                                "--transform", "{root}/none", "--out", "{root}/R"], "was not written by `datagen capture`"),
+    "train: other epochs": (["train", "{root}/V/I", "--out", "{root}/RUN", "--epochs", "2", "--device", "cpu"],
+                            "holds a run trained otherwise"),
+    "train: --init of another estimator": (["train", "{root}/V/I", "--out", "{root}/RUN2", "--init", "{root}/RUN",
+                                            "--estimator", "regress", "--epochs", "1", "--device", "cpu"],
+                                           "--init needs a run of the same --estimator"),
+    "study: --external names no dataset": (["study", TINY, "--out", "{root}/S", "--external", "gdrnet:VIII={root}/x.csv"],
+                                           "unknown variant 'VIII'"),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSED))
+def test_a_refused_run_changes_nothing(built, case):
+    """Issue 24: every command checks all it will do, refusals included, before its first write, so a refused
+    run leaves every file (hidden records included) and folder of its inputs and outputs as they were."""
+    args, needle = REFUSED[case]
+    before = _state(built)
+    quiet = [] if args[0] == "perturb" else ["--no-progress"]
+    _fails(datagen(*(str(a).format(root=built) for a in args), *quiet, check=False), needle)
+    assert _state(built) == before
+
+
+def test_after_a_refused_variants_run_the_first_command_still_runs(built):
+    """The issue's sequence: the refusal above no longer rewrites III's inpainted images, so the original
+    command still finds its variants current (it was refused for good before)."""
+    before = _state(built)
+    _fails(datagen("variants", built / "R", "--out", built / "V", "--variants", "I,III", "--inpaint-backend",
+                   "telea", "--no-progress", check=False), "delete")
+    p = datagen("variants", built / "R", "--out", built / "V", "--variants", "I,III", "--no-progress")
+    assert p.returncode == 0 and _state(built) == before
+
+
+@pytest.mark.parametrize("name", ["train_pbr", "test", "val", "models", "models_eval", "camera", "gray",
+                                  "000001", "scene_gt"])
+def test_inpaint_names_of_bop_splits_and_folders_are_refused(built, name):
+    """`--name train_pbr` nested a split inside a scene: every BOP split or folder name is refused (exit 2)."""
+    before = _state(built)
+    _fails(datagen("inpaint", built / "R", "--name", name, "--no-progress", check=False), f"'{name}'", "BOP split")
+    assert _state(built) == before
+
+
+# ----------------------------------------------------------------------------- edits never travel through links
+
+def _shared(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if p.is_file() and p.stat().st_nlink > 1]
+
+
+def test_shared_files_are_read_only_on_every_name(built):
+    """Derived datasets hardlink the render's files: each such inode has no write bit, so neither name can
+    be written in place (an atomic replace, which datagen uses, breaks the link instead)."""
+    for d in ("R", "V/I", "V/III", "N", "G/noiseR5t8", "E"):
+        shared = _shared(built / d)
+        assert shared, d
+        writable = [p for p in shared if p.stat().st_mode & 0o222]
+        assert not writable, writable[:5]
+
+
+def test_an_unprivileged_in_place_write_to_a_shared_file_is_refused(built, tmp_path):
+    """What the read-only bits do: a user other than root cannot open a shared file for writing. A third
+    link in a folder that user may enter stands for the file (same inode, same mode)."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to act as another user")
+    src = built / "V/I/train_pbr/000000/rgb/000000.png"
+    pub = Path(tempfile.mkdtemp())
+    try:
+        os.chmod(pub, 0o755)
+        os.link(src, pub / "x.png")
+        p = subprocess.run(["/bin/sh", "-c", 'exec 3<>"$0"', str(pub / "x.png")],  # open read-write, no truncation
+                           preexec_fn=lambda: os.setuid(65534), capture_output=True, text=True)
+        assert p.returncode != 0 and "Permission denied" in p.stderr, p.stderr
+        os.chmod(pub / "x.png", 0o666)  # the same command on a writable file succeeds: the mode is what refused
+        p = subprocess.run(["/bin/sh", "-c", 'exec 3<>"$0"', str(pub / "x.png")],
+                           preexec_fn=lambda: os.setuid(65534), capture_output=True, text=True)
+        os.chmod(pub / "x.png", 0o444)
+        assert p.returncode == 0, p.stderr
+    finally:
+        shutil.rmtree(pub)
+
+
+def test_an_edit_in_place_is_found_by_validate_on_both_sides(tiny_dataset, tmp_path):
+    """Issue 24: saving over V/I's rgb in place (root ignores the read-only bits) changed the render and
+    `validate` passed on both; now each side's content record names the edited file."""
+    r = tmp_path / "R"
+    shutil.copytree(tiny_dataset, r)
+    datagen("variants", r, "--out", tmp_path / "V", "--variants", "I", "--no-progress")
+    assert validate(r).ok and validate(tmp_path / "V/I").ok
+    img = tmp_path / "V/I/train_pbr/000000/rgb/000000.png"
+    a = cv2.imread(str(img))
+    a[0, 0] = 255 - a[0, 0]  # one pixel changed: still a valid image of the right size
+    with open(img, "wb") as f:  # saved over in place, as an image editor does: the inode is kept
+        f.write(cv2.imencode(".png", a)[1].tobytes())
+    assert img.stat().st_ino == (r / "train_pbr/000000/rgb/000000.png").stat().st_ino
+    for root, rel in ((r, "train_pbr/000000/rgb/000000.png"), (tmp_path / "V/I", "train_pbr/000000/rgb/000000.png")):
+        problems = "\n".join(validate(root).problems)
+        assert f"{root / rel}: content differs" in problems, problems
+    _fails(datagen("variants", r, "--out", tmp_path / "V2", "--variants", "I", "--no-progress", check=False),
+           "does not validate", "content differs")
+    assert not (tmp_path / "V2").exists()
+
+
+# ----------------------------------------------------------------------------- a full disk names the output
+
+@pytest.mark.parametrize("command", ["variants", "perturb"])
+def test_a_full_disk_names_the_output_being_written(ds, tmp_path, command):
+    """Issue 24: the copy onto a full disk (another filesystem: no hardlinks) was reported under its
+    source's name. 300 kB holds less than one tiny variant (about 0.5 MB), so the copy fails."""
+    with small_disk(tmp_path / "small", "300k") as mnt:
+        out = mnt / "out"
+        args = (["variants", ds, "--out", out, "--variants", "I", "--no-progress"] if command == "variants" else
+                ["perturb", ds, "--out", out, "--sigma-r", "1", "--sigma-t", "1"])
+        p = datagen(*args, check=False)
+        _fails(p, "No space left on device", f"error: {mnt}/")
+        assert str(ds) + "/" not in p.stderr.split("No space")[0], p.stderr
+        assert not any(mnt.rglob("*.tmp_*")) and not out.exists(), list(mnt.rglob("*"))

@@ -14,6 +14,7 @@ from PIL import Image
 
 from ..labels import bbox_xywh
 from ..errors import DatagenError
+from ..guard import content_changes
 from .reader import find_image, list_splits
 from .writer import targets_file
 
@@ -152,8 +153,39 @@ def _check_image(sd: Path, folder: str, im: int, W, H, rep: Report) -> np.ndarra
     return a
 
 
+def pose_problems(R: np.ndarray, t: np.ndarray, diam: float) -> list[str]:
+    """What is wrong with one pose label (a rotation that is none, a translation in metres)."""
+    out = []
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
+        out.append(f"cam_R_m2c is not a rotation (|R R^T - I| = {np.abs(R @ R.T - np.eye(3)).max():.2e}, "
+                   f"det {np.linalg.det(R):.4f})")
+    if 0 < t[2] < 10.0 or (np.linalg.norm(t) < 0.2 * diam and np.linalg.norm(t) > 0):
+        out.append(f"cam_t_m2c {t.round(4).tolist()} is implausibly close for an object of diameter "
+                   f"{diam:.0f} mm: translations look like metres (BOP uses mm)")
+    return out
+
+
+NOISE_FILE = "scene_gt_noise.json"  # `datagen perturb`'s record of the noise it added to each label
+
+
+def _label_noise(noise, k: str, g: int) -> np.ndarray:
+    """The translation noise `datagen perturb` recorded for an instance (zero for unperturbed labels)."""
+    try:
+        e = noise[k][g]
+        return np.array(e.get("dt_from_source_mm", e["dt_mm"]), float).reshape(3)
+    except (KeyError, IndexError, TypeError, ValueError):
+        return np.zeros(3)
+
+
+def check_content(root: Path, rep: Report) -> None:
+    for path, msg in content_changes(root):
+        rep.add(path, msg)
+
+
 def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb") -> None:
     W, H = cam.get("width"), cam.get("height")
+    check_content(sd, rep)
+    noise = _load_json(sd / NOISE_FILE, rep) if (sd / NOISE_FILE).is_file() else None
     gt = _load_json(sd / "scene_gt.json", rep)
     cams = _load_json(sd / "scene_camera.json", rep)
     info = _load_json(sd / "scene_gt_info.json", rep)
@@ -207,16 +239,13 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
                 continue
             R = np.array(inst["cam_R_m2c"]).reshape(3, 3)
             t = np.array(inst["cam_t_m2c"], float)
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
-                rep.add(where, f"cam_R_m2c is not a rotation (|R R^T - I| = {np.abs(R @ R.T - np.eye(3)).max():.2e}, "
-                               f"det {np.linalg.det(R):.4f})")
             oid = inst["obj_id"]
             if models and oid not in models:
                 rep.add(where, f"obj_id {oid} is not in models/models_info.json")
             diam = models[oid][1] if oid in models else 100.0
-            if 0 < t[2] < 10.0 or (np.linalg.norm(t) < 0.2 * diam and np.linalg.norm(t) > 0):
-                rep.add(where, f"cam_t_m2c {t.round(4).tolist()} is implausibly close for an object of diameter "
-                               f"{diam:.0f} mm: translations look like metres (BOP uses mm)")
+            for msg in pose_problems(R, t, diam):
+                rep.add(where, msg)
+            t = t - _label_noise(noise, k, g)  # depth shows the true pose, not a perturbed label
             for folder in ("mask", "mask_visib"):
                 expected_masks[folder].add(f"{im:06d}_{g:06d}.png")
             mpath, vpath = sd / "mask" / f"{im:06d}_{g:06d}.png", sd / "mask_visib" / f"{im:06d}_{g:06d}.png"
@@ -274,6 +303,7 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
 def validate(root: str | Path, splits: list[str] | None = None) -> Report:
     root = Path(root)
     rep = Report()
+    check_content(root, rep)
     cam = _load_json(root / "camera.json", rep) or {}
     for key in ("fx", "fy", "cx", "cy", "width", "height", "depth_scale"):
         if not isinstance(cam.get(key), (int, float)):

@@ -16,7 +16,7 @@ from pathlib import Path
 from ..bop.reader import find_image, list_scenes
 from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
-from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
+from ..guard import BOP_NAMES, check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
 from ..markers.stage import image_folder, load_masks_record, scene_masks_current
 from .backends import get_backend
 from .passes import MODES, run_passes
@@ -37,7 +37,7 @@ def mask_pair(record: dict) -> tuple[str, str]:
 
 
 STAGE = "inpaint"
-INPUT_FOLDERS = ("rgb", "rgb_marker*", "depth*", "mask*", "scene*")
+INPUT_FOLDERS = ("rgb", "rgb_marker*", "depth*", "mask*", "scene*", *BOP_NAMES)
 
 
 def plan_inpaint(dataset: Path, split: str, variant: str):
@@ -71,15 +71,28 @@ def _inputs(sd: Path, options: dict) -> str:
 
 
 def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode: str,
-                    lama_weights: str | None) -> dict:
-    """The options an inpainted folder is made with (compared on every rerun)."""
-    rec = load_masks_record(dataset, split, variant)
+                    lama_weights: str | None, mask_options: dict | None = None) -> dict:
+    """The options an inpainted folder is made with (compared on every rerun); `mask_options`: those of
+    masks still to be made (default: the masks masks.json records)."""
+    rec = mask_options or load_masks_record(dataset, split, variant).get("options")
     scenes = list_scenes(Path(dataset) / split)
     return {"split": split, "variant": variant, "backend": backend, "mode": mode,
             "image_folder": image_folder(scenes[0], variant) if scenes else f"rgb_{variant}",
-            "masks": list(mask_pair(rec)), "mask_options": rec.get("options"),
+            "masks": list(mask_pair(rec)), "mask_options": rec,
             "lama_weights": str(Path(lama_weights).resolve()) if backend == "lama" and lama_weights else None,
             "lama_weights_file": fingerprint(Path(lama_weights)) if backend == "lama" and lama_weights else None}
+
+
+def check_inpaint_folders(dataset: Path, split: str, name: str) -> None:
+    """Never overwrite a folder this stage did not write: refused before anything is written."""
+    path = Path(dataset) / "inpaint.json"
+    made_here = path.is_file() and f"{split}/{name}" in read_json(path)
+    for sd in list_scenes(Path(dataset) / split):
+        p = sd / name
+        r = read_record(p) if p.exists() else None
+        if p.exists() and not ((r or {}).get("stage") == STAGE or (r is None and made_here)):
+            raise DatagenError(f"{p}: exists and was not written by `datagen inpaint`; it is never overwritten: "
+                               f"choose another --name")
 
 
 def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
@@ -112,12 +125,7 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     by_scene: dict[Path, list] = {}
     for j in jobs:
         by_scene.setdefault(j[0], []).append(j)
-    for sd in by_scene:  # never overwrite a folder this stage did not write
-        p = sd / name
-        r = read_record(p) if p.exists() else None
-        if p.exists() and not ((r or {}).get("stage") == STAGE or (r is None and key in existing)):
-            raise DatagenError(f"{p}: exists and was not written by `datagen inpaint`; it is never overwritten: "
-                               f"choose another --name")
+    check_inpaint_folders(dataset, split, name)
     # sizes checked before any output exists
     for sd, im, img_p, m4_p, m8_p in jobs:
         w, h = image_size(img_p)

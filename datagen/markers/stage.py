@@ -156,6 +156,26 @@ def _replaceable(sd: Path, f: str, made_here_before: bool) -> bool:
     return r.get("stage") == STAGE if r is not None else made_here_before
 
 
+def mask_options(variant: str, split: str, dilations, element: str = "cross", depth_tol_rel: float = 0.5,
+                 markers_file: Path | None = None) -> dict:
+    """The options a scene's masks are made with (recorded, and compared on every rerun)."""
+    return {"variant": variant, "split": split, "dilations": sorted({int(d) for d in dilations}), "element": element,
+            "depth_tol_rel": depth_tol_rel,
+            "markers_source": str(Path(markers_file).resolve()) if markers_file else "scene_markers.json",
+            "markers_file": fingerprint(Path(markers_file)) if markers_file else None}
+
+
+def check_mask_folders(dataset: Path, split: str, variant: str, dilations) -> None:
+    """Refuse (before anything is written) when a mask folder to be made exists and is not this stage's."""
+    path = Path(dataset) / "masks.json"
+    made_here = path.is_file() and f"{split}/{variant}" in read_json(path)
+    for sd in list_scenes(Path(dataset) / split):
+        for f in mask_folders(variant, sorted({int(d) for d in dilations})):
+            if not _replaceable(sd, f, made_here):
+                raise DatagenError(f"{sd / f}: exists and was not written by `datagen masks`; it is never "
+                                   f"overwritten: move it away, or use another --variant")
+
+
 def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
                element: str = "cross", markers_file: Path | None = None, depth_tol_rel: float = 0.5,
                progress: bool = True) -> dict:
@@ -188,10 +208,7 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
             raise DatagenError(f"{j.depth_path}: depth is {dw}x{dh} but the image {j.image_path} is {iw}x{ih}")
     from tqdm import tqdm
     folders = mask_folders(variant, dilations)
-    options = {"variant": variant, "split": split, "dilations": dilations, "element": element,
-               "depth_tol_rel": depth_tol_rel,
-               "markers_source": str(Path(markers_file).resolve()) if markers_file else "scene_markers.json",
-               "markers_file": fingerprint(Path(markers_file)) if markers_file else None}
+    options = mask_options(variant, split, dilations, element, depth_tol_rel, markers_file)
     by_scene: dict[Path, list[ImageJob]] = {}
     for j in jobs:
         by_scene.setdefault(j.scene_dir, []).append(j)
@@ -199,11 +216,7 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
     key = f"{split}/{variant}"
     existing = read_json(path) if path.is_file() else {}
     old = existing.get(key) or {}
-    for sd in by_scene:
-        for f in folders:
-            if not _replaceable(sd, f, key in existing):
-                raise DatagenError(f"{sd / f}: exists and was not written by `datagen masks`; it is never "
-                                   f"overwritten: move it away, or use another --variant")
+    check_mask_folders(dataset, split, variant, dilations)
     if old.get("options") != options or not old.get("complete"):
         # the dataset-level record says "incomplete" until every scene is made with these options
         existing[key] = {"options": options, "complete": False, "folders": folders}

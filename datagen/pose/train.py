@@ -148,6 +148,17 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
             raise DatagenError(f"{ckpt}: an unfinished run with other settings ({_why(c.get('config') or {}, cfg)}); "
                                f"it is never overwritten: rerun with its settings to resume, choose a new --out, "
                                f"or delete {run}")
+    state = None
+    if init:  # checked before anything (the coordinate cache) is written
+        src = Path(init) / "model.pt"
+        if not src.is_file():
+            raise DatagenError(f"{src}: no trained model to start from (--init)")
+        state = load_weights(src, dev)
+        if state.get("obj_ids") != obj_ids:
+            raise DatagenError(f"{src}: trained for objects {state.get('obj_ids')}, this dataset has {obj_ids}")
+        if (state.get("config") or {}).get("estimator", "regress") != estimator:
+            raise DatagenError(f"{src}: a '{(state.get('config') or {}).get('estimator', 'regress')}' model; --init "
+                               f"needs a run of the same --estimator ({estimator})")
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     tables = ObjectTables(dataset, obj_ids, dev)
@@ -158,16 +169,7 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         model = GDRNet(len(obj_ids)).to(dev)
     else:
         model = PoseNet(len(obj_ids)).to(dev)
-    if init:
-        src = Path(init) / "model.pt"
-        if not src.is_file():
-            raise DatagenError(f"{src}: no trained model to start from (--init)")
-        state = load_weights(src, dev)
-        if state.get("obj_ids") != obj_ids:
-            raise DatagenError(f"{src}: trained for objects {state.get('obj_ids')}, this dataset has {obj_ids}")
-        if (state.get("config") or {}).get("estimator", "regress") != estimator:
-            raise DatagenError(f"{src}: a '{(state.get('config') or {}).get('estimator', 'regress')}' model; --init "
-                               f"needs a run of the same --estimator ({estimator})")
+    if state is not None:
         model.load_state_dict(state["model"])
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))

@@ -26,7 +26,7 @@ from ..errors import DatagenError
 from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atomic, write_image_atomic, \
     write_json_atomic
 from ..geometry import Intrinsics, invert_pose
-from ..guard import check_out, clean_stale, output_lock, replace_dir
+from ..guard import check_out, clean_stale, output_lock, replace_dir, write_content_record
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
 from ..markers.influence import camera_lights, influence_region, region_boxes
 from ..markers.placement import Obstacle, sample_markers_on_host
@@ -429,6 +429,7 @@ def _render_job(job: dict) -> dict:
     try:
         with interrupt.temporary(tmp):
             timings = r.render(s, job["split"], job["seed"], tmp)
+            write_content_record(tmp, "render")  # what `datagen validate` compares: edits in place show
             # an incomplete folder left by an older version or a manual copy is replaced
             replace_dir(tmp, final)
     except BaseException:
