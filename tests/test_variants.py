@@ -227,3 +227,48 @@ def test_validate_catches_float32_ply_type_names(broken):
     ply.write_bytes(head.replace(b"property float ", b"property float32 ") + b"end_header" + body)
     p = datagen("validate", broken, check=False)
     assert p.returncode == 1 and "float32" in p.stdout
+
+
+# ----------------------------------------------------------------------------- perturb: validated in and out
+
+@pytest.mark.slow
+def test_perturb_refuses_an_input_that_does_not_validate(tiny_dataset, tmp_path):
+    """Issue 24: perturb copied any folder; like variants it now validates its input first and writes nothing."""
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_dataset, bad)
+    (scenes(bad)[0] / "depth" / "000001.png").unlink()
+    p = datagen("perturb", bad, "--out", tmp_path / "N", "--sigma-r", "1", "--sigma-t", "1", check=False)
+    _fails(p, "does not validate", "depth: image 000001 missing")
+    _fails(datagen("perturb", bad, "--out", tmp_path / "G", "--grid", check=False), "does not validate")
+    assert not (tmp_path / "N").exists() and not (tmp_path / "G").exists()
+
+
+@pytest.mark.slow
+def test_perturbed_datasets_validate_even_with_noise_beyond_the_depth_check(tiny_dataset, tmp_path):
+    """Issue 24: with sigma_t 150 mm the noisy labels lie farther from the depth images than the validator's
+    tolerance (one object diameter, 169-173 mm here), and perturb's output failed `validate`. The depth is
+    now checked against the label minus the noise perturb recorded; the other checks see the noisy label.
+    The precondition (some |dt_z| above the tolerance) is asserted, so the test exercises that check; a
+    perturbation of a perturbed dataset validates too (its record holds the noise from the source)."""
+    datagen("perturb", tiny_dataset, "--out", tmp_path / "a", "--sigma-r", "5", "--sigma-t", "150", "--seed", "1")
+    info = json.loads((tiny_dataset / "models" / "models_info.json").read_text())
+    over = 0
+    for sd in scenes(tmp_path / "a"):
+        gt = json.loads((sd / "scene_gt.json").read_text())
+        noise = json.loads((sd / "scene_gt_noise.json").read_text())
+        over += sum(abs(n["dt_mm"][2]) > info[str(g["obj_id"])]["diameter"]
+                    for k in gt for g, n in zip(gt[k], noise[k]))
+    assert over >= 1
+    rep = validate(tmp_path / "a")
+    assert rep.ok, rep.problems
+    datagen("perturb", tmp_path / "a", "--out", tmp_path / "b", "--sigma-r", "1", "--sigma-t", "150", "--seed", "2")
+    rep = validate(tmp_path / "b")
+    assert rep.ok, rep.problems
+    sd = scenes(tmp_path / "b")[0]
+    n1 = json.loads((scenes(tmp_path / "a")[0] / "scene_gt_noise.json").read_text())["0"][0]
+    n2 = json.loads((sd / "scene_gt_noise.json").read_text())["0"][0]
+    assert np.allclose(n2["dt_from_source_mm"], np.add(n1["dt_mm"], n2["dt_mm"]))
+    # an edit of the noisy labels themselves is still caught: by the content record perturb wrote
+    gt_file = scenes(tmp_path / "a")[0] / "scene_gt.json"
+    gt_file.write_text(gt_file.read_text().replace("[", "[ ", 1))
+    assert any("content differs" in p for p in validate(tmp_path / "a").problems)

@@ -27,7 +27,7 @@ from ..bop.validate import require_valid, validate
 from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
-from ..guard import check_out, fingerprint, output_lock
+from ..guard import check_out, fingerprint, output_lock, write_content_record
 from ..links import disk_usage, link_or_copy, link_tree
 from ..ply import MeshData, read_ply, write_ply
 from ..raycast import cast_object
@@ -295,5 +295,6 @@ def _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progre
                        "disk": {"apparent_bytes": usage["apparent"], "new_bytes": usage["actual"]}}
     write_json_atomic(tmp / "export.json", manifest)
     (tmp / "export_options.json").unlink()
+    write_content_record(tmp, "export")  # validate finds a file changed in place since (a shared link)
     tmp.rename(out)
     return manifest
