@@ -232,16 +232,23 @@ def options_diff(old: dict, new: dict, prefix: str = "") -> str:
     return ", ".join(parts) or "none"
 
 
+_DIGESTS: dict[tuple, str] = {}  # (device, inode, size, mtime): sha256, so files linked N times are read once
+
+
+def file_digest(path: Path) -> str:
+    st = os.stat(path)
+    key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)  # not ctime: each new link changes it
+    if key not in _DIGESTS:
+        with open(path, "rb") as f:
+            _DIGESTS[key] = hashlib.file_digest(f, "sha256").hexdigest()
+    return _DIGESTS[key]
+
+
 def file_digests(root: Path) -> dict[str, str]:
     """sha256 of every file under root by relative path (hidden names, i.e. records, left out)."""
     root = Path(root)
-    out = {}
-    for p in sorted(root.rglob("*")):
-        rel = p.relative_to(root)
-        if p.is_file() and not any(s.startswith(".") for s in rel.parts):
-            with open(p, "rb") as f:
-                out[rel.as_posix()] = hashlib.file_digest(f, "sha256").hexdigest()
-    return out
+    return {p.relative_to(root).as_posix(): file_digest(p) for p in sorted(root.rglob("*"))
+            if p.is_file() and not any(s.startswith(".") for s in p.relative_to(root).parts)}
 
 
 def write_content_record(root: Path, stage: str) -> None:
@@ -265,7 +272,7 @@ def content_changes(root: Path) -> list[tuple[Path, str]]:
         if not p.is_file():
             out.append((p, f"missing, but `datagen {stage}` wrote it ({rec_path.name})"))
             continue
-        with open(p, "rb") as f:
+        with open(p, "rb") as f:  # read again, not from the cache: an edit may keep size and times
             if hashlib.file_digest(f, "sha256").hexdigest() != digest:
                 out.append((p, f"content differs from what `datagen {stage}` wrote (sha256 in {rec_path}): it was "
                                f"changed in place, perhaps through a hardlink another dataset shares; rebuild it "

@@ -310,6 +310,7 @@ def test_a_non_finite_pose_or_loss_stops_training(ds, tmp_path):
     assert not (tmp_path / "run" / "model.pt").exists()
     gt["0"][0]["cam_t_m2c"][2] = 500.0
     gt_file.write_text(json.dumps(gt))
+    (gt_file.parent / ".content.datagen.json").unlink()  # an edited copy is the user's (README: Editing a dataset)
     with pytest.raises(DatagenError, match="the loss is (nan|inf)"):
         train(ds, tmp_path / "run2", epochs=20, lr=1e30, device="cpu", progress=False)
     assert not (tmp_path / "run2" / "model.pt").exists()
@@ -473,25 +474,28 @@ def test_shared_files_are_read_only_on_every_name(built):
         assert not writable, writable[:5]
 
 
-def test_an_unprivileged_in_place_write_to_a_shared_file_is_refused(built, tmp_path):
-    """What the read-only bits do: a user other than root cannot open a shared file for writing. A third
-    link in a folder that user may enter stands for the file (same inode, same mode)."""
+def test_the_owner_of_a_shared_file_cannot_write_it_in_place(built):
+    """What the read-only bits do: the file's owner (not root, which ignores them) cannot open a shared
+    file for writing. The inode is lent to user nobody for the test, through a third link in a folder
+    nobody may enter (same inode, same mode); with its write bit back the same open succeeds."""
     if os.geteuid() != 0:
         pytest.skip("needs root to act as another user")
     src = built / "V/I/train_pbr/000000/rgb/000000.png"
+    st = src.stat()
     pub = Path(tempfile.mkdtemp())
+    sh = ["/bin/sh", "-c", 'exec 3<>"$0"', str(pub / "x.png")]  # open read-write, no truncation
     try:
         os.chmod(pub, 0o755)
         os.link(src, pub / "x.png")
-        p = subprocess.run(["/bin/sh", "-c", 'exec 3<>"$0"', str(pub / "x.png")],  # open read-write, no truncation
-                           preexec_fn=lambda: os.setuid(65534), capture_output=True, text=True)
+        os.chown(pub / "x.png", 65534, 65534)
+        p = subprocess.run(sh, preexec_fn=lambda: os.setuid(65534), capture_output=True, text=True)
         assert p.returncode != 0 and "Permission denied" in p.stderr, p.stderr
-        os.chmod(pub / "x.png", 0o666)  # the same command on a writable file succeeds: the mode is what refused
-        p = subprocess.run(["/bin/sh", "-c", 'exec 3<>"$0"', str(pub / "x.png")],
-                           preexec_fn=lambda: os.setuid(65534), capture_output=True, text=True)
-        os.chmod(pub / "x.png", 0o444)
+        os.chmod(pub / "x.png", st.st_mode | 0o200)
+        p = subprocess.run(sh, preexec_fn=lambda: os.setuid(65534), capture_output=True, text=True)
         assert p.returncode == 0, p.stderr
     finally:
+        os.chown(src, st.st_uid, st.st_gid)
+        os.chmod(src, st.st_mode)
         shutil.rmtree(pub)
 
 
