@@ -293,8 +293,10 @@ def _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progre
     manifest = opts | {"id_map": {str(k): v for k, v in id_map.items()},
                        "objects": {str(id_map[o]): n for o, n in names.items()}, "splits": scene_ids, "counts_this_run": stats,
                        "disk": {"apparent_bytes": usage["apparent"], "new_bytes": usage["actual"]}}
-    write_json_atomic(tmp / "export.json", manifest)
     (tmp / "export_options.json").unlink()
-    write_content_record(tmp, "export")  # validate finds a file changed in place since (a shared link)
+    # validate finds a file changed in place since (through a shared link); export.json, which says
+    # what this run did, is left out, so a resumed export records what an uninterrupted one does
+    write_content_record(tmp, "export")
+    write_json_atomic(tmp / "export.json", manifest)
     tmp.rename(out)
     return manifest
