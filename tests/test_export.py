@@ -455,6 +455,7 @@ def test_export_renumbers_objects_contiguously(src, tmp_path):
     for f in d.glob("*/*/scene_gt.json"):
         gt = json.loads(f.read_text())
         f.write_text(json.dumps({k: [dict(g, obj_id=remap[g["obj_id"]]) for g in v] for k, v in gt.items()}))
+        (f.parent / ".content.datagen.json").unlink()  # an edited copy is the user's (README: Editing a dataset)
     t = d / "test_targets_bop19.json"
     t.write_text(json.dumps([dict(x, obj_id=remap[x["obj_id"]]) for x in json.loads(t.read_text())]))
     (d / "models" / "names.json").unlink(missing_ok=True)
