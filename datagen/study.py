@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import interrupt
 from .errors import DatagenError
 from .pose.evaluate import evaluate_files
 from .fileio import read_json, write_bytes_atomic, write_json_atomic
@@ -75,8 +76,9 @@ def _default_jobs(device: str) -> int:
     return 2 if str(pick_device(device)) == "cpu" and (os.cpu_count() or 1) >= 2 else 1
 
 
-def _train_worker_init(threads: int) -> None:
+def _train_worker_init(threads: int, parent: int) -> None:
     import torch
+    interrupt.worker_init(parent)
     torch.set_num_threads(threads)
 
 
@@ -86,14 +88,14 @@ def _train_job(ds, run, seed, kw) -> None:
 
 def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
     """Train `runs` (dataset, run folder, seed) in `jobs` spawned processes, in order; a failure
-    stops the study with its message (the other runs' checkpoints are kept and resume)."""
-    import multiprocessing as mp
+    stops the study with its message (the other runs' checkpoints are kept and resume). Ctrl-C kills
+    the trainings at once (each checkpoint is renamed into place whole, so they resume)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
     threads = max(1, (os.cpu_count() or 1) // jobs)
     print(f"training {len(runs)} models, {jobs} at a time, {threads} thread(s) each", flush=True)
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_train_worker_init,
-                             initargs=(threads,)) as pool:
+    with interrupt.hard(), ProcessPoolExecutor(max_workers=jobs, mp_context=interrupt.spawn_context(),
+                                               initializer=_train_worker_init, initargs=(threads, os.getpid())) as pool:
         futs = [pool.submit(_train_job, ds, run, seed, kw) for ds, run, seed in runs]
         try:
             for f in futs:

@@ -454,7 +454,8 @@ def _worker_device(kind: str, gpus: list[int] | None):
     return dev
 
 
-def _worker_init(sys_path: list[str], counter=None) -> None:
+def _worker_init(sys_path: list[str], counter, parent: int) -> None:
+    interrupt.worker_init(parent)
     sys.path[:] = sys_path
     if counter is not None:
         with counter.get_lock():
@@ -468,18 +469,18 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     A worker that dies (killed, out of memory) breaks the pool; the scenes not yet finished are
     submitted again to a new pool, up to `retries` times.
     """
-    import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
     from .. import SYS_PATH_BEFORE_BPY
     pending = {j["scene_id"]: j for j in jobs}
     tries = 0
-    ctx = mp.get_context("spawn")
+    ctx = interrupt.spawn_context()
     counter = ctx.Value("i", 0)
+    init = (SYS_PATH_BEFORE_BPY, counter, os.getpid())
     while pending:
         broken = False
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=max_scenes,
-                                 initializer=_worker_init, initargs=(SYS_PATH_BEFORE_BPY, counter)) as pool:
+                                 initializer=_worker_init, initargs=init) as pool:
             futs = {pool.submit(_render_job, j): sid for sid, j in pending.items()}
             for f in as_completed(futs):
                 sid = futs[f]
@@ -491,6 +492,7 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
                 pending.pop(sid, None)
                 on_done(res)
         if broken:
+            interrupt.halt_if_exiting()  # killed by Ctrl-C: no retry
             tries += 1
             if tries > retries:
                 raise DatagenError(f"render workers kept dying; scenes {sorted(pending)} not rendered after "
@@ -518,7 +520,14 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
 
 
 def _dispatch(jobs, executor, workers, max_scenes, address, on_done) -> None:
-    with interrupt.rendering():  # Ctrl-C stops the render at once (Blender swallows KeyboardInterrupt)
+    """Ctrl-C stops the render and its workers at once and removes the scenes they had in progress
+    (under this run's lock every `.tmp_*` is this run's; Ray's cancelled tasks may still write)."""
+    split_dirs = {Path(j["split_dir"]) for j in jobs}
+
+    def remove_temporaries():
+        for t in (t for d in split_dirs for t in d.glob(".tmp_*")):
+            shutil.rmtree(t, ignore_errors=True)
+    with interrupt.hard(), interrupt.on_interrupt(remove_temporaries if executor == "local" else lambda: None):
         _dispatch_now(jobs, executor, workers, max_scenes, address, on_done)
 
 
