@@ -322,6 +322,36 @@ def test_gdrn_patch_is_well_formed_applies_stacks_and_reverts(exports, tmp_path)
         assert not (tree / "ref" / "dgtiny.py").exists()
 
 
+def test_gdrn_configs_keep_every_resolution_at_its_own_size(tiny_dataset_320, tmp_path):
+    """Their loaders resize each image with detectron2's ResizeShortestEdge(MIN_SIZE, MAX_SIZE) before
+    cutting crops, while the exported xyz_crop boxes are in the image's own pixels: the lmo config's
+    480/640 scaled a 320x240 export 2x and its visible masks came out empty (zero coordinate losses).
+    The exported config must make that resize the identity (scale exactly 1) at 320x240 and 640x480,
+    and the ref module and TRAINING.md must say the same size."""
+    big = tmp_path / "ds640"
+    datagen("render", TINY, "--out", big, "--scenes", "1", "--views", "1", "--resolution", "640x480", "--samples", "1",
+            "--no-progress")
+    for src, (w, h) in ((tiny_dataset_320, (320, 240)), (big, (640, 480))):
+        for trainer in ("gdrnet", "gdrnpp"):
+            out = tmp_path / f"{trainer}{w}"
+            datagen("export", src, "--for", trainer, "--out", out, "--name", "dgsize", "--no-progress")
+            cfg: dict = {}
+            exec((out / trainer / "config_dgsize.py").read_text(), cfg)  # as mmcv reads it
+            inp = cfg["INPUT"]
+            assert inp == {"MIN_SIZE_TRAIN": (h,), "MAX_SIZE_TRAIN": w, "MIN_SIZE_TEST": h, "MAX_SIZE_TEST": w}, inp
+            for short, longest in ((inp["MIN_SIZE_TRAIN"][0], inp["MAX_SIZE_TRAIN"]),
+                                   (inp["MIN_SIZE_TEST"], inp["MAX_SIZE_TEST"])):
+                # ResizeShortestEdge: the short side to `short`, unless the long side would pass `longest`
+                assert min(short / min(w, h), longest / max(w, h)) == 1.0, (trainer, w, h, inp)
+            ref: dict = {"__file__": str(out / trainer / "ref_dgsize.py")}
+            exec((out / trainer / "ref_dgsize.py").read_text(), ref)
+            assert (ref["width"], ref["height"]) == (w, h)
+            md = (out / "TRAINING.md").read_text()
+            assert f"`INPUT.MIN_SIZE_TRAIN=({h},)`, `INPUT.MAX_SIZE_TRAIN={w}`" in md and f"{w}x{h} pixels" in md
+            assert '"pytorch_lightning==1.7.7" "torchmetrics<0.12"' in md and "lite.wrappers" in md
+            assert "exit 0" in md and '! grep -q "An error has been caught" train_dgsize.log' in md
+
+
 def test_zebrapose_layout_reads_like_its_loaders(exports):
     ds = exports["zebrapose"]
     assert "OK" in datagen("validate", ds).stdout
