@@ -460,8 +460,7 @@ def main(argv: list[str] | None = None) -> int:
               f"to resume: finished work is kept", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        interrupt.say()
-        return 130
+        interrupt.exit_now()  # this run's finally blocks ran; Python's own teardown (seconds with torch) is skipped
 
 
 if __name__ == "__main__":

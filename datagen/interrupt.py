@@ -174,6 +174,18 @@ def say() -> None:
     _say_once()
 
 
+def exit_now() -> None:
+    """The end of a soft interrupt, once the `finally` blocks ran: the line, flushed output, exit 130
+    without the interpreter's teardown (2 s and more with torch loaded on a busy machine)."""
+    _say_once()
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:
+            pass
+    os._exit(130)
+
+
 @contextmanager
 def hard():
     """Ctrl-C inside this block exits at once: rendering (Blender would swallow a KeyboardInterrupt)
