@@ -338,6 +338,8 @@ def test_gdrn_configs_keep_every_resolution_at_its_own_size(tiny_dataset_320, tm
             cfg: dict = {}
             exec((out / trainer / "config_dgsize.py").read_text(), cfg)  # as mmcv reads it
             inp = cfg["INPUT"]
+            if trainer == "gdrnpp":  # their XYZ_ONLINE=False path reads bbox_obj as corners: AMODAL_CLIP crops miss
+                assert cfg["MODEL"]["BBOX_TYPE"] == "VISIB" and cfg["MODEL"]["POSE_NET"]["XYZ_ONLINE"] is False
             assert inp == {"MIN_SIZE_TRAIN": (h,), "MAX_SIZE_TRAIN": w, "MIN_SIZE_TEST": h, "MAX_SIZE_TEST": w}, inp
             for short, longest in ((inp["MIN_SIZE_TRAIN"][0], inp["MAX_SIZE_TRAIN"]),
                                    (inp["MIN_SIZE_TEST"], inp["MAX_SIZE_TEST"])):

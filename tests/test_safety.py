@@ -50,9 +50,10 @@ def ds(tiny_dataset, tmp_path):
 
 
 def _popen(*args):
+    """The command in a process group of its own, as a shell runs it (Ctrl-C goes to the group)."""
     return subprocess.Popen([sys.executable, "-m", "datagen.cli", *map(str, args)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
 
 
 def _wait_for(cond, p, timeout=120):
@@ -315,12 +316,42 @@ def test_a_non_finite_pose_or_loss_stops_training(ds, tmp_path):
 
 # ----------------------------------------------------------------------------- Ctrl-C
 
+# README: Ctrl-C ends any command, with its workers and trainings, within 3 s. Measured on 2 shared, loaded
+# cores (5 runs each): render 0.1-0.3 s, render --workers 2 0.2-0.3 s, train 0.2-1.0 s, study training
+# 0.1-0.3 s. The slowest path, a main thread stuck in C outside rendering, is cut at interrupt.GRACE_S = 2 s;
+# so 3 s holds with a margin on any machine, and anything waiting on a scene or an epoch (15-120 s) fails it.
+CTRL_C_S = 3.0
+ONE_LINE = "interrupted; completed work is kept, re-run the same command to resume"
+
+
 def _ctrl_c(p, when):
-    _wait_for(when, p)
+    """Ctrl-C as a terminal sends it (to the whole process group: the command and its workers)."""
+    _wait_for(when, p, timeout=600)
     t0 = time.time()
-    p.send_signal(signal.SIGINT)
-    rc = p.wait(timeout=30)
-    return rc, time.time() - t0, p.stderr.read()
+    os.killpg(p.pid, signal.SIGINT)
+    rc = p.wait(timeout=60)
+    dt = time.time() - t0
+    print(f"Ctrl-C to exit: {dt:.2f} s")  # pytest -s shows the measured times
+    _no_process_left(p)
+    return rc, dt, p.stderr.read()
+
+
+def _said_one_line(err):
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("INFO", "WARNING"))]
+    assert lines == [ONE_LINE], err
+
+
+def _no_process_left(p, within_s=2.0):
+    """No worker outlives the command (multiprocessing's resource tracker ends when it sees the
+    parent gone: within_s allows for that on a loaded machine)."""
+    t0 = time.time()
+    while True:
+        ps = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(p.pid)], capture_output=True, text=True).stdout
+        alive = [ln for ln in ps.splitlines() if ln.split()[1][0] != "Z"]
+        if not alive or time.time() - t0 > within_s:
+            break
+        time.sleep(0.05)
+    assert not alive, f"processes of the interrupted command still run:\n{ps}"
 
 
 def test_ctrl_c_during_a_cycles_render_stops_at_once_and_resumes(tmp_path):
@@ -330,10 +361,25 @@ def test_ctrl_c_during_a_cycles_render_stops_at_once_and_resumes(tmp_path):
     p = _popen(*args)
     rc, dt, err = _ctrl_c(p, lambda: any((out / "train_pbr").glob(".tmp_*/rgb/*.png"))
                           if (out / "train_pbr").is_dir() else False)
-    assert rc == 130 and dt < 5, (rc, dt, err)
-    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("INFO", "WARNING"))]
-    assert lines == ["interrupted; completed work is kept, re-run the same command to resume"], err
+    assert rc == 130 and dt < CTRL_C_S, (rc, dt, err)
+    _said_one_line(err)
     assert not list((out / "train_pbr").glob(".tmp_*")), "this run's temporary scene was removed"
+    datagen(*args)
+    assert validate(out).ok
+
+
+def test_ctrl_c_during_a_render_with_workers_stops_them_all(tmp_path):
+    """Two workers, each inside a Cycles render: the parent waits on them in a lock, where a
+    KeyboardInterrupt never arrives (it took until the next scene finished, 15-120 s)."""
+    out = tmp_path / "ds"
+    args = ("render", TINY, "--out", out, "--scenes", "2", "--views", "1", "--resolution", "320x240", "--samples",
+            "96", "--workers", "2", "--no-progress")
+    p = _popen(*args)
+    rc, dt, err = _ctrl_c(p, lambda: len(list((out / "train_pbr").glob(".tmp_*/rgb/*.png"))) >= 1
+                          if (out / "train_pbr").is_dir() else False)
+    assert rc == 130 and dt < CTRL_C_S, (rc, dt, err)
+    _said_one_line(err)
+    assert not list((out / "train_pbr").glob(".tmp_*")), "the workers' temporary scenes were removed"
     datagen(*args)
     assert validate(out).ok
 
@@ -343,11 +389,22 @@ def test_ctrl_c_during_training_stops_with_one_line_and_resumes(ds, tmp_path):
     args = ("train", ds, "--out", run, "--epochs", "400", "--device", "cpu", "--no-progress")
     p = _popen(*args)
     rc, dt, err = _ctrl_c(p, lambda: (run / "checkpoint.pt").exists())
-    assert rc == 130 and dt < 5, (rc, dt, err)
-    assert err.strip().splitlines()[-1] == "interrupted; completed work is kept, re-run the same command to resume"
+    assert rc == 130 and dt < CTRL_C_S, (rc, dt, err)
+    assert err.strip().splitlines()[-1] == ONE_LINE
     assert "Traceback" not in err
     c = torch.load(run / "checkpoint.pt", weights_only=True)
     assert 0 < c["epoch"] < 400
+
+
+def test_ctrl_c_during_a_studys_training_stops_every_training(tmp_path):
+    """Two trainings at once in worker processes (--jobs 2), the parent waiting on them."""
+    out = tmp_path / "study"
+    p = _popen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--jobs", "2", "--no-progress")
+    rc, dt, err = _ctrl_c(p, lambda: any((out / "runs").glob("*/seed0/checkpoint.pt")))
+    assert rc == 130 and dt < CTRL_C_S, (rc, dt, err)
+    _said_one_line(err)
+    for ck in (out / "runs").glob("*/seed0/checkpoint.pt"):  # renamed into place whole: they resume
+        assert 0 < torch.load(ck, weights_only=True)["epoch"] <= 4
 
 
 # ----------------------------------------------------------------------------- the environment fails
