@@ -316,10 +316,11 @@ def test_a_non_finite_pose_or_loss_stops_training(ds, tmp_path):
 
 # ----------------------------------------------------------------------------- Ctrl-C
 
-# README: Ctrl-C ends any command, with its workers and trainings, within 3 s. Measured on 2 shared, loaded
-# cores (5 runs each): render 0.1-0.3 s, render --workers 2 0.2-0.3 s, train 0.2-1.0 s, study training
-# 0.1-0.3 s. The slowest path, a main thread stuck in C outside rendering, is cut at interrupt.GRACE_S = 2 s;
-# so 3 s holds with a margin on any machine, and anything waiting on a scene or an epoch (15-120 s) fails it.
+# README: Ctrl-C ends any command, with its workers and trainings, within 3 s. Measured on 2 cores shared with
+# 4 other engineers (load average 15-22), 4-5 runs each: render 0.16-0.30 s, render --workers 2 0.27-0.50 s,
+# train 0.11-0.24 s, study training (--jobs 2) 0.17-0.46 s. The slowest path, a main thread stuck in C outside
+# `interrupt.hard()`, is cut at interrupt.GRACE_S = 2 s; so 3 s holds with a margin on any machine, while
+# waiting for a scene or an epoch to finish (what Ctrl-C did before: 15-118 s) fails it.
 CTRL_C_S = 3.0
 ONE_LINE = "interrupted; completed work is kept, re-run the same command to resume"
 
