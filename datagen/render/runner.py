@@ -471,7 +471,8 @@ def _worker_device(kind: str, gpus: list[int] | None):
     return dev
 
 
-def _worker_init(sys_path: list[str], counter=None) -> None:
+def _worker_init(sys_path: list[str], counter, parent: int) -> None:
+    interrupt.worker_init(parent)
     sys.path[:] = sys_path
     if counter is not None:
         with counter.get_lock():
@@ -486,19 +487,19 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
     however many scenes the split has. A worker that dies (killed, out of memory) breaks the pool; the
     scenes in flight are submitted again to a new pool, up to `retries` times.
     """
-    import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
     from .. import SYS_PATH_BEFORE_BPY
     jobs = iter(jobs)
     retry: list[dict] = []  # the unfinished jobs of a pool that broke, submitted first
     tries = 0
-    ctx = mp.get_context("spawn")
+    ctx = interrupt.spawn_context()
     counter = ctx.Value("i", 0)
+    init = (SYS_PATH_BEFORE_BPY, counter, os.getpid())
     while True:
         broken = False
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=max_scenes,
-                                 initializer=_worker_init, initargs=(SYS_PATH_BEFORE_BPY, counter)) as pool:
+                                 initializer=_worker_init, initargs=init) as pool:
             inflight: dict = {}
 
             def fill():
@@ -522,6 +523,7 @@ def _run_local_pool(jobs, workers, max_scenes, on_done, retries=3):
                 fill()
         if not broken:
             return
+        interrupt.halt_if_exiting()  # killed by Ctrl-C: no retry
         tries += 1
         if tries > retries:
             raise DatagenError(f"render workers kept dying; scenes {sorted(j['scene_id'] for j in retry)} (and any "
@@ -563,8 +565,20 @@ def _run_ray(jobs, address, max_scenes, on_done, retries=3):
 
 
 def _dispatch(jobs, executor, workers, max_scenes, address, on_done) -> None:
-    with interrupt.rendering():  # Ctrl-C stops the render at once (Blender swallows KeyboardInterrupt)
-        _dispatch_now(jobs, executor, workers, max_scenes, address, on_done)
+    """Ctrl-C stops the render and its workers at once and removes the scenes they had in progress
+    (under this run's lock every `.tmp_*` is this run's; Ray's cancelled tasks may still write)."""
+    split_dirs: set[Path] = set()
+
+    def noted(jobs):  # jobs are streamed: their split folders are noted as they pass
+        for j in jobs:
+            split_dirs.add(Path(j["split_dir"]))
+            yield j
+
+    def remove_temporaries():
+        for t in (t for d in split_dirs for t in d.glob(".tmp_*")):
+            shutil.rmtree(t, ignore_errors=True)
+    with interrupt.hard(), interrupt.on_interrupt(remove_temporaries if executor == "local" else lambda: None):
+        _dispatch_now(noted(jobs), executor, workers, max_scenes, address, on_done)
 
 
 def _dispatch_now(jobs, executor, workers, max_scenes, address, on_done) -> None:
