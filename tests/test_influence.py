@@ -122,7 +122,9 @@ def test_influence_twins_keep_labels_and_marker_truth_byte_identical(far_shadow_
     assert files == sorted(p.relative_to(full) for p in full.rglob("*") if p.is_file())
     compared = 0
     for f in files:
-        if (len(f.parts) > 1 and f.parts[-2] in skip) or f.name in ("scene_timings.json", "scene_twins.json", "recipe.yaml") \
+        # the content record hashes the twin images too, which differ inside the regions by design
+        if (len(f.parts) > 1 and f.parts[-2] in skip) or f.name in ("scene_timings.json", "scene_twins.json", "recipe.yaml",
+                                                                   ".content.datagen.json") \
                 or f.name.startswith("contact_sheet"):
             continue
         assert (inf / f).read_bytes() == (full / f).read_bytes(), f
@@ -264,7 +266,7 @@ def test_hdri_twins_keep_labels_and_meet_the_bound(hdri_sun_pair):
     from datagen.bench import twin_bound
     inf, full = hdri_sun_pair
     for f in sorted(p.relative_to(inf) for p in inf.rglob("*") if p.is_file()):
-        if f.name.endswith(".json") and f.name not in ("scene_timings.json", "scene_twins.json"):
+        if f.name.endswith(".json") and f.name not in ("scene_timings.json", "scene_twins.json", ".content.datagen.json"):
             assert (inf / f).read_bytes() == (full / f).read_bytes(), f
     b = twin_bound(inf, full)
     assert b["meets_bound"], b

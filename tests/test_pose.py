@@ -20,10 +20,16 @@ from conftest import ROOT, TINY, datagen
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("estimator,epochs", [("gdr", 400), ("regress", 150)])
+@pytest.mark.parametrize("estimator,epochs", [("gdr", 400), ("regress", 400)])
 def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path, estimator, epochs):
     """Fitting its training images well above the mean-pose floor shows the whole chain is right
-    (crops, targets, loss, decoding). Generalisation figures come from `datagen bench-pose`."""
+    (crops, targets, loss, decoding). Generalisation figures come from `datagen bench-pose`.
+
+    The bound (+20 AUC points over the floor of 48.7) was chosen from the figure measured over seeds 0-5
+    and 1 and 2 torch threads (/work-style script: train, predict, evaluate for each): regress at 150
+    epochs reached +12.8 to +27.5 (it failed on a fresh machine at +19.7), so it trains 400 epochs,
+    where it reached +33.3 to +42.1; gdr at 400 epochs reached GDR_MEASURED. Seeds and thread counts
+    change the last digits of every float sum, which is what another machine does too."""
     run = tmp_path / "run"
     train(tiny_dataset_320, run, epochs=epochs, seed=0, device="cpu", progress=False, estimator=estimator)
     predict(run, tiny_dataset_320, tmp_path / "fit.csv", split="train_pbr", device="cpu")
