@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 RECIPE ?= blender_scenes/default.yaml
 OUT    ?= output/default
 
-.PHONY: render test bench bench-pose objects clean
+.PHONY: render test bench bench-pose objects remover clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,17 @@ bench: $(STAMP)
 bench-pose: $(STAMP)
 	$(BIN)/datagen study $(RECIPE) --out output/study_small --scale small --prepare-only
 	$(BIN)/datagen bench-pose output/study_small/variants/I --out output/bench_pose --epochs 180 --regress-epochs 300
+
+# The learned remover's default model (datagen/inpaint/weights/remover.pt, shipped): the default recipe
+# with its own seed (100; `make render` uses 0) at 8 samples (the twins share their noise, so more samples
+# teach nothing more), 4 scenes x 5 views = 20 images, 40 twin pairs; then seeded training on the CPU.
+REMOVER_RENDER ?= output/remover_render
+REMOVER_STEPS  ?= 1500
+remover: $(STAMP)
+	test -d $(REMOVER_RENDER)/train_pbr || $(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) \
+		--scenes 4 --samples 8 --seed 100
+	$(BIN)/datagen train-remover $(REMOVER_RENDER) --out datagen/inpaint/weights/remover.pt --seed 0 \
+		--steps $(REMOVER_STEPS) --batch 16 --crop 64
 
 objects: $(STAMP)
 	$(BIN)/datagen objects --out objects

@@ -43,7 +43,7 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
                         backend: str = "telea", max_images: int = 40) -> dict:
     fn = get_backend(backend)
     t_mask = t_inp = 0.0
-    n = markers = 0
+    n = markers = max_markers = 0
     for sd in list_scenes(dataset / split):
         cams = read_json(sd / "scene_camera.json")
         smark = read_json(sd / "scene_markers.json")
@@ -60,13 +60,15 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
                                     [m["radius"] for m in lst], depth, ds)
             m4, m8 = dilate(m0, 4), dilate(m0, 8)
             t1 = time.perf_counter()
-            run_passes(img, m4, m8, fn, "paper")
+            run_passes(img, m4, m8, fn, "paper", m0)
             t2 = time.perf_counter()
             t_mask += t1 - t0
             t_inp += t2 - t1
             n += 1
             markers += len(lst)
+            max_markers = max(max_markers, len(lst))
     return {"images": n, "markers_per_image": markers / max(n, 1), "backend": backend,
+            "max_markers_per_image": max_markers,
             "masks_ms_per_image": 1000 * t_mask / max(n, 1), "inpaint_ms_per_image": 1000 * t_inp / max(n, 1),
             "images_per_second": n / (t_mask + t_inp) if n else None,
             "resolution": list(img.shape[1::-1]) if n else None}
@@ -295,7 +297,9 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
     root = Path(__file__).resolve().parent.parent / "blender_scenes"
     recipe = recipe or root / "default.yaml"
     tiny = tiny or root / "tiny.yaml"
+    from .inpaint.learned import DEFAULT_MODEL
     res = {"dataset": str(dataset), "render": bench_render(dataset), "masks_inpaint": bench_masks_inpaint(dataset),
+           "remover": bench_masks_inpaint(dataset, backend="learned") if DEFAULT_MODEL.is_file() else None,
            "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
         res["twins"] = bench_twins(recipe, out)
@@ -324,6 +328,11 @@ def markdown(res: dict) -> str:
               f"masks + double-pass {m['backend']} at {m['resolution']}, {m['markers_per_image']:.1f} markers/image: "
               f"{m['masks_ms_per_image']:.1f} ms masks + {m['inpaint_ms_per_image']:.1f} ms inpaint = "
               f"{m['images_per_second']:.1f} images/s"]
+    if res.get("remover"):
+        m = res["remover"]
+        lines += ["", f"masks + learned remover (the default model) at {m['resolution']}, {m['markers_per_image']:.1f} "
+                      f"markers/image (at most {m['max_markers_per_image']}): {m['masks_ms_per_image']:.1f} ms masks + "
+                      f"{m['inpaint_ms_per_image']:.1f} ms removal = {m['images_per_second']:.1f} images/s"]
     if "raycast_labels" in res:
         rl = res["raycast_labels"]
         d = rl["pixels_differing"]

@@ -70,26 +70,37 @@ def cmd_masks(a) -> int:
 def cmd_inpaint(a) -> int:
     from .inpaint.driver import inpaint_dataset
     rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
-                          progress=not a.no_progress)
+                          progress=not a.no_progress, remover=a.remover)
     print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
           f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
           f"{Path(a.dataset) / 'inpaint.json'})")
     if a.report:
         _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [a.backend], a.max_images,
-                  a.lama_weights, a.device)
+                  a.lama_weights, a.device, a.remover)
     return 0
 
 
-def _fidelity(dataset, out, split, variant, backends, max_images, lama_weights, device):
+def _fidelity(dataset, out, split, variant, backends, max_images, lama_weights, device, remover=None):
     from .inpaint.fidelity import fidelity_report
-    rep = fidelity_report(dataset, out, split, variant, backends, max_images, lama_weights, device)
+    rep = fidelity_report(dataset, out, split, variant, backends, max_images, lama_weights, device,
+                          remover=remover)
     print((Path(out) / "fidelity.md").read_text())
     print(f"report: {Path(out) / 'fidelity.json'}, {Path(out) / 'fidelity.md'}, {Path(out) / 'fidelity_sheet.png'}")
     return rep
 
 
 def cmd_fidelity(a) -> int:
-    _fidelity(a.dataset, a.out, a.split, a.variant, a.backends, a.max_images, a.lama_weights, a.device)
+    _fidelity(a.dataset, a.out, a.split, a.variant, a.backends, a.max_images, a.lama_weights, a.device, a.remover)
+    return 0
+
+
+def cmd_train_remover(a) -> int:
+    from .inpaint.remover_train import train_remover
+    n = train_remover(a.dataset, a.out, a.steps, a.batch, a.crop, a.lr, a.seed, a.device, a.split, a.variants,
+                      a.reach, a.threads, progress=not a.no_progress)
+    print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {a.dataset}, {n['steps']} steps "
+          f"on {n['device']} in {n['seconds']:.0f} s; PSNR on 64 check crops (support): raw "
+          f"{n['check_crops_psnr_raw']:.2f} dB -> {n['check_crops_psnr_model']:.2f} dB -> {a.out}")
     return 0
 
 
@@ -291,7 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--mode", default=DEFAULT_MODE, choices=MODES, help="second pass: paper (M4 then M8), ring, "
                    "feather, or 4x / 8x alone")
     i.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
-    i.add_argument("--device", default="auto", help="torch device for lama: auto, cpu, cuda")
+    i.add_argument("--remover", help="model file from `datagen train-remover` (backend learned; default: the "
+                   "shipped model, built by `make remover`)")
+    i.add_argument("--device", default="auto", help="torch device for lama and learned: auto, cpu, cuda")
     i.add_argument("--report", help="also write the fidelity report to this folder")
     i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report "
                    "(default: --backend)")
@@ -308,7 +321,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated backends")
     f.add_argument("--max-images", type=int, help="images measured (default: all)")
     f.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
-    f.add_argument("--device", default="auto", help="torch device for lama")
+    f.add_argument("--remover", help="model file for backend learned (default: the shipped model)")
+    f.add_argument("--device", default="auto", help="torch device for lama and learned")
+
+    tm = _command(sub, "train-remover", "train the learned marker remover on a render's twin pairs",
+                  "datagen train-remover output/default --out remover.pt", cmd_train_remover)
+    tm.add_argument("dataset", help="a datagen render (rgb/ and its marker twins)")
+    tm.add_argument("--out", required=True, help="model file to write (weights-only torch file)")
+    tm.add_argument("--steps", type=int, default=3000, help="training steps")
+    tm.add_argument("--batch", type=int, default=16, help="crops per step")
+    tm.add_argument("--crop", type=int, default=64, help="crop size in pixels (a multiple of 16)")
+    tm.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (one-cycle schedule)")
+    tm.add_argument("--seed", type=int, default=0, help="training seed")
+    tm.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
+    tm.add_argument("--split", default="train_pbr", help="split folder")
+    tm.add_argument("--variants", type=lambda s: tuple(s.split(",")), default=("marker", "markeraug"),
+                    help="marker twins learned from")
+    tm.add_argument("--reach", type=int, help="pixels beyond M8 the remover may change (default 16; shadows)")
+    tm.add_argument("--threads", type=int, default=0, help="CPU threads for torch (0: all cores)")
+    _progress(tm)
 
     bp = _command(sub, "bench-pose", "accuracy of the built-in estimators (gdr, regress, mean pose) on one variant",
                   "datagen bench-pose study/variants/I --out output/bench_pose --epochs 40", cmd_bench_pose)

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from datagen.geometry import invert_pose, make_pose
 
 LABEL_FILES = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_markers.json")
 
@@ -49,3 +52,24 @@ def scenes(ds: Path, split: str = "train_pbr") -> list[Path]:
 
 def labels(ds: Path, split: str = "train_pbr") -> dict:
     return {f"{sd.name}/{f}": json.loads((sd / f).read_text()) for sd in scenes(ds, split) for f in LABEL_FILES}
+
+
+def real_style(ds: Path, tmp_path: Path):
+    """A capture as a user would bring it: rgb/ holds the marker images, depth/ the sensor depth,
+    no scene_markers.json; marker positions come from a motion-capture export."""
+    real = tmp_path / "real"
+    (real / "train_pbr").mkdir(parents=True)
+    shutil.copy(ds / "camera.json", real / "camera.json")
+    world = {}
+    for sd in scenes(ds):
+        dst = real / "train_pbr" / sd.name
+        shutil.copytree(sd / "rgb_marker", dst / "rgb")
+        shutil.copytree(sd / "depth_marker", dst / "depth")
+        for f in ("scene_gt.json", "scene_camera.json"):
+            shutil.copy(sd / f, dst / f)
+        cams = json.loads((sd / "scene_camera.json").read_text())
+        mk = json.loads((sd / "scene_markers.json").read_text())["0"]["marker"]
+        Tcw = make_pose(np.array(cams["0"]["cam_R_w2c"]).reshape(3, 3), cams["0"]["cam_t_w2c"])
+        Twc = invert_pose(Tcw)
+        world[str(int(sd.name))] = [(Twc[:3, :3] @ m["center_cam"] + Twc[:3, 3]).tolist() for m in mk]
+    return real, world

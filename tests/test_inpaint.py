@@ -10,11 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from datagen.geometry import invert_pose, make_pose
 from datagen.inpaint.fidelity import fidelity_report
 
 from conftest import datagen
-from helpers import read_mask, scenes
+from helpers import read_mask, real_style as _real_style, scenes
 
 pytestmark = pytest.mark.slow
 
@@ -147,27 +146,6 @@ def test_bad_input_is_reported_and_nothing_written(tiny_dataset_320, tmp_path):
     _assert_error(datagen("inpaint", ds, "--backend", "telea", check=False), "mask_marker_d8", "changed since",
                   "rerun `datagen masks`")
     assert not list(ds.rglob("rgb_inpaint"))
-
-
-def _real_style(ds, tmp_path):
-    """A capture as a user would bring it: rgb/ holds the marker images, depth/ the sensor depth,
-    no scene_markers.json; marker positions come from a motion-capture export."""
-    real = tmp_path / "real"
-    (real / "train_pbr").mkdir(parents=True)
-    shutil.copy(ds / "camera.json", real / "camera.json")
-    world = {}
-    for sd in scenes(ds):
-        dst = real / "train_pbr" / sd.name
-        shutil.copytree(sd / "rgb_marker", dst / "rgb")
-        shutil.copytree(sd / "depth_marker", dst / "depth")
-        for f in ("scene_gt.json", "scene_camera.json"):
-            shutil.copy(sd / f, dst / f)
-        cams = json.loads((sd / "scene_camera.json").read_text())
-        mk = json.loads((sd / "scene_markers.json").read_text())["0"]["marker"]
-        Tcw = make_pose(np.array(cams["0"]["cam_R_w2c"]).reshape(3, 3), cams["0"]["cam_t_w2c"])
-        Twc = invert_pose(Tcw)
-        world[str(int(sd.name))] = [(Twc[:3, :3] @ m["center_cam"] + Twc[:3, 3]).tolist() for m in mk]
-    return real, world
 
 
 def test_real_capture_with_a_world_frame_markers_file(tiny_dataset_320, tmp_path):

@@ -1,4 +1,9 @@
-"""Inpainting backends behind one interface: `backend(image_rgb_uint8, hole_bool) -> image`.
+"""Inpainting backends behind one interface: `backend(image_rgb_uint8, hole_bool) -> image`, and marker
+removers behind a second one: `remover.remove(image_rgb_uint8, MarkerMasks) -> image`.
+
+A hole backend fills one hole at a time, so the driver runs it in passes (M4, then M8). A remover
+(an object with a `remove` method, e.g. the learned backend) sees M0, M4 and M8 together and removes
+the markers in one go, including what they do outside the masks (shadows, reflections).
 
 Diffusion backends (Telea, Navier-Stokes, biharmonic) and the patch-based FSR work on crops
 around each hole (with context), which is where nearly all their cost would otherwise go. LaMa
@@ -8,6 +13,7 @@ downloaded.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -19,7 +25,19 @@ from ..errors import DatagenError
 Backend = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def _crops(hole: np.ndarray, margin: int):
+@dataclass(frozen=True)
+class MarkerMasks:
+    """What a remover gets besides the image: the projected markers M0 and the dilations M4, M8 (bool)."""
+    m0: np.ndarray
+    m4: np.ndarray
+    m8: np.ndarray
+
+
+def is_remover(backend) -> bool:
+    return callable(getattr(backend, "remove", None))
+
+
+def mask_crops(hole: np.ndarray, margin: int):
     """Boxes (y0, y1, x0, x1) around connected parts of the hole, merged when they overlap."""
     n, _, st, _ = cv2.connectedComponentsWithStats(hole.astype(np.uint8), connectivity=8)
     H, W = hole.shape
@@ -46,7 +64,7 @@ def _crops(hole: np.ndarray, margin: int):
 def per_crop(fn: Callable[[np.ndarray, np.ndarray], np.ndarray], margin: int = 24) -> Backend:
     def run(img: np.ndarray, hole: np.ndarray) -> np.ndarray:
         out = img.copy()
-        for y0, y1, x0, x1 in _crops(hole, margin):
+        for y0, y1, x0, x1 in mask_crops(hole, margin):
             h = hole[y0:y1, x0:x1]
             res = fn(img[y0:y1, x0:x1], h)
             out[y0:y1, x0:x1][h] = res[h]
@@ -121,7 +139,13 @@ BACKENDS = {
     "biharmonic": lambda **kw: per_crop(_biharmonic, margin=12),
     "fsr": lambda **kw: per_crop(_fsr(cv2.xphoto.INPAINT_FSR_FAST if hasattr(cv2, "xphoto") else 0), margin=32),
     "lama": lambda **kw: LamaBackend(kw.get("lama_weights"), kw.get("device", "auto")),
+    "learned": lambda **kw: _learned(kw.get("remover"), kw.get("device", "auto")),
 }
+
+
+def _learned(path, device):
+    from .learned import LearnedRemover
+    return LearnedRemover(path, device)
 
 
 def get_backend(name: str, **kw) -> Backend:

@@ -18,8 +18,8 @@ from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
 from ..markers.stage import image_folder, load_masks_record, scene_masks_current
-from .backends import get_backend
-from .passes import MODES, run_passes
+from .backends import get_backend, is_remover
+from .passes import MODES, REMOVER_MODE, run_passes
 
 # Chosen by the fidelity report on the default dataset (README, "Marker removal"): FSR continues
 # texture and beats the diffusion backends; the feathered second pass beats the paper's second pass.
@@ -40,15 +40,17 @@ STAGE = "inpaint"
 INPUT_FOLDERS = ("rgb", "rgb_marker*", "depth*", "mask*", "scene*")
 
 
-def plan_inpaint(dataset: Path, split: str, variant: str):
+def plan_inpaint(dataset: Path, split: str, variant: str, with_m0: bool = False):
+    """Every image with its mask files (M4, M8, and M0 when `with_m0`: a remover's input), checked."""
     rec = load_masks_record(dataset, split, variant)
     if "options" not in rec:
         raise DatagenError(f"{Path(dataset) / 'masks.json'}: the masks of {split}/{variant} were made by an older "
                            f"datagen; rerun `datagen masks {dataset} --variant {variant}`")
     f4, f8 = mask_pair(rec)
+    f0 = rec["folders"][0]  # mask_<variant>_proj
     jobs = []
     for sd in list_scenes(Path(dataset) / split):
-        for f in (f4, f8):
+        for f in (f0, f4, f8) if with_m0 else (f4, f8):
             if not scene_masks_current(sd, [f], rec["options"]):
                 raise DatagenError(f"{sd / f}: not the masks `datagen masks` made with the settings masks.json "
                                    f"records (interrupted, or changed since); rerun `datagen masks` to remake them")
@@ -57,11 +59,11 @@ def plan_inpaint(dataset: Path, split: str, variant: str):
             img = find_image(sd, image_folder(sd, variant), im)
             if img is None:
                 raise DatagenError(f"{sd / image_folder(sd, variant)}: image {im:06d} missing")
-            m4, m8 = sd / f4 / f"{im:06d}.png", sd / f8 / f"{im:06d}.png"
-            for m in (m4, m8):
+            m0, m4, m8 = sd / f0 / f"{im:06d}.png", sd / f4 / f"{im:06d}.png", sd / f8 / f"{im:06d}.png"
+            for m in (m0, m4, m8) if with_m0 else (m4, m8):
                 if not m.is_file():
                     raise DatagenError(f"{m}: mask missing; re-run `datagen masks`")
-            jobs.append((sd, im, img, m4, m8))
+            jobs.append((sd, im, img, m4, m8, m0 if with_m0 else None))
     return rec, jobs
 
 
@@ -71,23 +73,30 @@ def _inputs(sd: Path, options: dict) -> str:
 
 
 def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode: str,
-                    lama_weights: str | None) -> dict:
-    """The options an inpainted folder is made with (compared on every rerun)."""
+                    lama_weights: str | None, remover: str | Path | None = None) -> dict:
+    """The options an inpainted folder is made with (compared on every rerun). `remover`: the learned
+    backend's model file (its path and content are part of the options); removers record mode 'joint'
+    and read M0 too."""
     rec = load_masks_record(dataset, split, variant)
     scenes = list_scenes(Path(dataset) / split)
-    return {"split": split, "variant": variant, "backend": backend, "mode": mode,
+    opts = {"split": split, "variant": variant, "backend": backend, "mode": mode,
             "image_folder": image_folder(scenes[0], variant) if scenes else f"rgb_{variant}",
             "masks": list(mask_pair(rec)), "mask_options": rec.get("options"),
             "lama_weights": str(Path(lama_weights).resolve()) if backend == "lama" and lama_weights else None,
             "lama_weights_file": fingerprint(Path(lama_weights)) if backend == "lama" and lama_weights else None}
+    if remover is not None:
+        opts.update(mode=REMOVER_MODE, masks=[rec["folders"][0], *opts["masks"]],
+                    remover=str(Path(remover).resolve()), remover_file=fingerprint(Path(remover)))
+    return opts
 
 
 def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
                     backend: str = DEFAULT_BACKEND, name: str = "rgb_inpaint", mode: str = DEFAULT_MODE,
-                    lama_weights: str | None = None, device: str = "auto", progress: bool = True) -> dict:
+                    lama_weights: str | None = None, device: str = "auto", progress: bool = True,
+                    remover: str | Path | None = None) -> dict:
     """Inpaint every image of the variant. Scenes already inpainted with the same options and inputs are
     kept (a rerun resumes); scenes made with other options are redone; `inpaint.json` records the
-    settings when every scene is done."""
+    settings when every scene is done. The learned backend uses `remover` (default: the shipped model)."""
     dataset = Path(dataset)
     check_name(split, "--split")
     check_name(variant, "--variant")
@@ -96,16 +105,21 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
         raise DatagenError(f"--mode must be one of {list(MODES)}, got '{mode}'")
     if not dataset.is_dir():
         raise DatagenError(f"{dataset}: dataset folder not found")
-    fn = get_backend(backend, lama_weights=lama_weights, device=device)
+    fn = get_backend(backend, lama_weights=lama_weights, remover=remover, device=device)
+    if is_remover(fn):
+        rec = load_masks_record(dataset, split, variant)
+        fn.check_masks(rec["dilations"], rec["element"], dataset / "masks.json")
+        remover, mode = fn.path, REMOVER_MODE
     with output_lock(dataset):
-        return _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress)
+        return _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress,
+                               remover if is_remover(fn) else None)
 
 
-def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress) -> dict:
+def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover) -> dict:
     clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
-    rec, jobs = plan_inpaint(dataset, split, variant)
-    options = inpaint_options(dataset, split, variant, backend, mode, lama_weights)
+    rec, jobs = plan_inpaint(dataset, split, variant, with_m0=remover is not None)
+    options = inpaint_options(dataset, split, variant, backend, mode, lama_weights, remover)
     path = dataset / "inpaint.json"
     existing = read_json(path) if path.is_file() else {}
     key = f"{split}/{name}"
@@ -119,9 +133,9 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
             raise DatagenError(f"{p}: exists and was not written by `datagen inpaint`; it is never overwritten: "
                                f"choose another --name")
     # sizes checked before any output exists
-    for sd, im, img_p, m4_p, m8_p in jobs:
+    for sd, im, img_p, m4_p, m8_p, m0_p in jobs:
         w, h = image_size(img_p)
-        for m_p in (m4_p, m8_p):
+        for m_p in (m4_p, m8_p) + ((m0_p,) if m0_p else ()):
             mw, mh = image_size(m_p)
             if (mw, mh) != (w, h):
                 raise DatagenError(f"{m_p}: mask is {mw}x{mh} but {img_p} is {w}x{h}")
@@ -140,11 +154,12 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
         try:
-            for _, im, img_p, m4_p, m8_p in sj:
+            for _, im, img_p, m4_p, m8_p, m0_p in sj:
                 img = read_image(img_p)
                 m4 = read_image(m4_p, unchanged=True) > 0
                 m8 = read_image(m8_p, unchanged=True) > 0
-                _, out = run_passes(img, m4, m8, fn, mode)
+                m0 = read_image(m0_p, unchanged=True) > 0 if m0_p else None
+                _, out = run_passes(img, m4, m8, fn, mode, m0)
                 write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
             publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
             made += 1
@@ -152,9 +167,10 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
             shutil.rmtree(tmp, ignore_errors=True)
     seconds = time.perf_counter() - t0
     record = {"name": name, "split": split, "variant": variant, "backend": backend, "mode": mode,
-              "masks": list(mask_pair(rec)), "dilations": rec["dilations"], "element": rec["element"],
+              "masks": options["masks"], "dilations": rec["dilations"], "element": rec["element"],
               "images": len(jobs), "seconds": round(seconds, 3), "scenes_made": made,
               "lama_weights": str(lama_weights) if backend == "lama" else None,
+              "remover": str(remover) if remover is not None else None,
               "options": options, "complete": True}
     existing = read_json(path) if path.is_file() else {}
     existing[key] = record

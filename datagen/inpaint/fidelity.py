@@ -24,9 +24,9 @@ from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atom
 from ..guard import check_out
 from ..markers.stage import depth_folder, load_masks_record
 from ..markers.masks import project_markers
-from .backends import get_backend
+from .backends import MarkerMasks, get_backend, is_remover
 from .driver import DEFAULT_BACKEND, DEFAULT_MODE, mask_pair
-from .passes import feather
+from .passes import REMOVER_MODE, feather
 
 INFLUENCE_THRESHOLD = 12
 REGIONS = ("m8", "influence", "image")
@@ -71,14 +71,19 @@ def _aggregate(rows: list[dict]) -> dict:
 
 def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "train_pbr", variant: str = "marker",
                     backends=("telea", "ns", "biharmonic", "fsr"), max_images: int | None = None,
-                    lama_weights: str | None = None, device: str = "auto", sheet_images: int = 4) -> dict:
+                    lama_weights: str | None = None, device: str = "auto", sheet_images: int = 4,
+                    remover: str | None = None) -> dict:
+    """Hole backends are measured in every pass mode; a remover (learned) in its one mode, 'joint'."""
     dataset, out_dir = Path(dataset), check_out(out_dir, "--out")
     rec = load_masks_record(dataset, split, variant)
     f4, f8 = mask_pair(rec)
-    fns = {b: get_backend(b, lama_weights=lama_weights, device=device) for b in backends}
+    fns = {b: get_backend(b, lama_weights=lama_weights, remover=remover, device=device) for b in backends}
+    for fn in fns.values():
+        if is_remover(fn):
+            fn.check_masks(rec["dilations"], rec["element"], dataset / "masks.json")
     per_image, ious, recall_hit, recall_all, sheet_rows = [], [], 0, 0, []
-    equal_paper_8x = {b: [] for b in backends}
-    seconds = {b: {m: 0.0 for m in METHODS[1:]} for b in backends}
+    equal_paper_8x = {b: [] for b, fn in fns.items() if not is_remover(fn)}
+    seconds = {b: {m: 0.0 for m in ((REMOVER_MODE,) if is_remover(fn) else METHODS[1:])} for b, fn in fns.items()}
     for sd in list_scenes(dataset / split):
         if not (sd / "rgb").is_dir() or not (sd / f"rgb_{variant}").is_dir():
             raise DatagenError(f"{sd}: fidelity needs the markerless twin rgb/ and rgb_{variant}/ (a datagen render)")
@@ -94,6 +99,8 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
             exact = read_image(sd / f"mask_{variant}" / f"{im:06d}.png", unchanged=True) > 0
             m4 = read_image(sd / f4 / f"{im:06d}.png", unchanged=True) > 0
             m8 = read_image(sd / f8 / f"{im:06d}.png", unchanged=True) > 0
+            m0_p = sd / rec["folders"][0] / f"{im:06d}.png"
+            m0 = read_image(m0_p, unchanged=True) > 0 if m0_p.is_file() else None
             # M0 against the exact marker masks, marker by marker
             K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
             depth = read_depth_mm(find_image(sd, depth_folder(sd, variant), im), ds)
@@ -117,6 +124,16 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                                      for reg, r in regions.items()}
             results = {}
             for b, fn in fns.items():
+                if is_remover(fn):
+                    if m0 is None:
+                        raise DatagenError(f"{m0_p}: M0 missing (the {b} backend reads it); rerun `datagen masks`")
+                    t0 = time.perf_counter()
+                    out = fn.remove(marked, MarkerMasks(m0, m4, m8))
+                    seconds[b][REMOVER_MODE] += time.perf_counter() - t0
+                    row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, _ssim_map(out, plain))
+                                                             for reg, rg in regions.items()}
+                    results[b] = {"4x": out, REMOVER_MODE: out}
+                    continue
                 # the paper's pass 1 is the 4x-only result; the ring pass refines the same pass 1
                 r, t = {}, {}
                 for key, src, hole in (("4x", None, m4), ("8x", None, m8), ("paper", "4x", m8), ("ring", "4x", m8 & ~m4)):
@@ -136,9 +153,9 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
             per_image.append(row)
             if len(sheet_rows) < sheet_images and exact.sum() > 0:
                 shown = DEFAULT_BACKEND if DEFAULT_BACKEND in results else backends[0]
+                mode = REMOVER_MODE if REMOVER_MODE in results[shown] else DEFAULT_MODE
                 sheet_rows.append(_sheet_row(marked, m0_overlay(marked, ids0 > 0, m4, m8), results[shown]["4x"],
-                                             results[shown][DEFAULT_MODE], plain, m8, row["image"],
-                                             f"{shown}/{DEFAULT_MODE}"))
+                                             results[shown][mode], plain, m8, row["image"], f"{shown}/{mode}"))
     if not per_image:
         raise DatagenError(f"{dataset / split}: no images to measure")
     methods = list(per_image[0]["methods"])

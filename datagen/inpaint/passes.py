@@ -8,17 +8,27 @@
            weight falls linearly from 1 at the M4 edge to 0 at the M8 edge (halo removed near the
            marker, original pixels kept further out).
 - 4x, 8x: single passes, for comparison.
+A remover (the learned backend) has no passes: it gets M0, M4 and M8 at once and `mode` does not apply.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
+from .backends import MarkerMasks, is_remover
+
 MODES = ("paper", "ring", "feather", "4x", "8x")
+REMOVER_MODE = "joint"  # what the records say for a remover: one pass over M0, M4 and M8 together
 
 
-def run_passes(img: np.ndarray, m4: np.ndarray, m8: np.ndarray, backend, mode: str = "paper"):
-    """Returns (pass1, final); for single-pass modes pass1 is the final image."""
+def run_passes(img: np.ndarray, m4: np.ndarray, m8: np.ndarray, backend, mode: str = "paper",
+               m0: np.ndarray | None = None):
+    """Returns (pass1, final); for single-pass modes and removers pass1 is the final image."""
+    if is_remover(backend):
+        if m0 is None:
+            raise ValueError("a remover needs M0")
+        out = backend.remove(img, MarkerMasks(m0, m4, m8))
+        return out, out
     if mode == "4x":
         out = backend(img, m4)
         return out, out

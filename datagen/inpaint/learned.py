@@ -1,0 +1,208 @@
+"""The learned marker remover: a compact U-Net on crops around marker groups, trained on the twins.
+
+Input per crop: RGB in [0, 1] and the three marker masks M0 / M4 / M8 (6 channels); output: a residual
+RGB added to the crop. The residual is blended back with a support weight that is 1 inside M8 and up
+to `reach - feather` px from it, falls linearly to 0 at `reach` px, and is 0 beyond: the remover may
+fix shadows and reflections next to a marker, and every pixel farther than `reach` from M8 is copied
+byte for byte. The first layer works on 2x2 pixel blocks (pixel unshuffle) so no convolution runs at
+full resolution: that, and running only on crops, is what makes it fast on a CPU.
+
+Model files are `torch.save` of plain data (a config dict, tensors, training notes) and are opened
+with `torch.load(weights_only=True)`, which refuses pickled objects: a model file cannot run code.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import DatagenError
+from .backends import MarkerMasks, mask_crops
+
+FORMAT = "datagen-remover"
+VERSION = 1
+INPUTS = ["rgb", "m0", "m4", "m8"]
+IN_CHANNELS = 6  # RGB + three masks
+DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "remover.pt"
+# widths of the four levels (1/2, 1/4, 1/8 of the crop); reach, feather and context in pixels
+DEFAULT_CONFIG = {"format": FORMAT, "version": VERSION, "inputs": INPUTS, "widths": [24, 32, 48, 64],
+                  "reach": 16, "feather": 6, "context": 12, "dilations": [4, 8], "element": "cross"}
+ALIGN = 16  # pixel unshuffle (2) x three poolings (8)
+# Crops are small: one intra-op thread runs them faster than two (no hand-off per layer) and is far
+# less hurt by a busy CPU (measured on 2 cores: 2 threads 10x slower under load); parallelism comes
+# from processes (study jobs, workers), as elsewhere in datagen.
+INFER_THREADS = 1
+
+
+def _block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True),
+                         nn.Conv2d(cout, cout, 3, padding=1), nn.ReLU(inplace=True))
+
+
+class RemoverNet(nn.Module):
+    """U-Net on 2x2 pixel blocks; the residual head starts at zero, so an untrained net changes nothing."""
+
+    def __init__(self, widths=(24, 32, 48, 64), in_ch: int = IN_CHANNELS):
+        super().__init__()
+        w0, w1, w2, w3 = widths
+        self.e0 = _block(4 * in_ch, w0)
+        self.e1 = _block(w0, w1)
+        self.e2 = _block(w1, w2)
+        self.e3 = _block(w2, w3)
+        self.d2 = nn.Sequential(nn.Conv2d(w3 + w2, w2, 3, padding=1), nn.ReLU(inplace=True))
+        self.d1 = nn.Sequential(nn.Conv2d(w2 + w1, w1, 3, padding=1), nn.ReLU(inplace=True))
+        self.d0 = nn.Sequential(nn.Conv2d(w1 + w0, w0, 3, padding=1), nn.ReLU(inplace=True))
+        self.head = nn.Conv2d(w0, 12, 1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6, H, W] with H, W multiples of 16 -> residual [B, 3, H, W]."""
+        up = nn.functional.interpolate
+        a = self.e0(nn.functional.pixel_unshuffle(x, 2))
+        b = self.e1(nn.functional.max_pool2d(a, 2))
+        c = self.e2(nn.functional.max_pool2d(b, 2))
+        d = self.e3(nn.functional.max_pool2d(c, 2))
+        c = self.d2(torch.cat([up(d, scale_factor=2.0, mode="nearest"), c], 1))
+        b = self.d1(torch.cat([up(c, scale_factor=2.0, mode="nearest"), b], 1))
+        a = self.d0(torch.cat([up(b, scale_factor=2.0, mode="nearest"), a], 1))
+        return nn.functional.pixel_shuffle(self.head(a), 2)
+
+
+def support_weight(m8: np.ndarray, reach: int, feather: int) -> np.ndarray:
+    """1 inside M8 and near it, linear down to 0 at `reach` px from M8 (L2 distance), 0 beyond."""
+    d = cv2.distanceTransform((~m8).astype(np.uint8), cv2.DIST_L2, 5)
+    return np.clip((reach - d) / max(feather, 1), 0.0, 1.0).astype(np.float32)
+
+
+def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray) -> np.ndarray:
+    """[6, H, W] float32: RGB in [0, 1], then the three masks as 0/1."""
+    x = np.concatenate([rgb.astype(np.float32) / 255.0, np.stack([m0, m4, m8], -1).astype(np.float32)], -1)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def _aligned_box(y0, y1, x0, x1, H, W):
+    """Grow a box to multiples of ALIGN, inside the image where it fits (more real context, less padding)."""
+    out = []
+    for a, b, n in ((y0, y1, H), (x0, x1, W)):
+        size = min(-(-(b - a) // ALIGN) * ALIGN, n // ALIGN * ALIGN) if n >= ALIGN else b - a
+        size = max(size, b - a)
+        a = int(np.clip(a - (size - (b - a)) // 2, 0, max(0, n - size)))
+        out += [a, min(n, a + size)]
+    return out
+
+
+class LearnedRemover:
+    """The `learned` backend: removes markers, their shadows and reflections from one image at once."""
+
+    def __init__(self, path: str | Path | None = None, device: str = "auto"):
+        self.path = Path(path) if path else DEFAULT_MODEL
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        self.net, self.config, self.training = load_remover(self.path, self.device)
+        self.net.eval()
+
+    def check_masks(self, dilations, element, where: Path) -> None:
+        """The masks must be made as the model's training masks were (dilations and element)."""
+        d = [n for n in dilations if n > 0][:2]
+        if d != list(self.config["dilations"]) or element != self.config["element"]:
+            raise DatagenError(f"{self.path}: trained on masks dilated {self.config['dilations']} "
+                               f"({self.config['element']}), but {where} has dilations {dilations} ({element}); "
+                               f"remake the masks with `datagen masks --dilations "
+                               f"{','.join(map(str, self.config['dilations']))} --element {self.config['element']}` "
+                               f"or train a remover on such masks")
+
+    def __call__(self, img: np.ndarray, hole: np.ndarray) -> np.ndarray:
+        raise DatagenError("the 'learned' backend removes markers from M0, M4 and M8 at once; it has no "
+                           "single-hole passes (call it through `datagen inpaint`)")
+
+    def remove(self, img: np.ndarray, masks: MarkerMasks) -> np.ndarray:
+        """Pixels farther than `reach` from M8 are returned unchanged, byte for byte."""
+        c = self.config
+        out = img.copy()
+        if not masks.m8.any():
+            return out
+        w_all = support_weight(masks.m8, c["reach"], c["feather"])
+        threads = torch.get_num_threads()
+        torch.set_num_threads(INFER_THREADS)
+        try:
+            self._crops(img, masks, w_all, out)
+        finally:
+            torch.set_num_threads(threads)
+        return out
+
+    def _crops(self, img, masks, w_all, out) -> None:
+        """Boxes around M8's parts with reach + context margins are merged until disjoint, so the support
+        of a box's own markers lies in the box less its context: only those pixels are written from it."""
+        c = self.config
+        H, W = masks.m8.shape
+        with torch.inference_mode():
+            for box in mask_crops(masks.m8, c["reach"] + c["context"]):
+                own = np.zeros((H, W), bool)
+                own[box[0] + c["context"] * (box[0] > 0):box[1] - c["context"] * (box[1] < H),
+                    box[2] + c["context"] * (box[2] > 0):box[3] - c["context"] * (box[3] < W)] = True
+                y0, y1, x0, x1 = _aligned_box(*box, H, W)
+                sl = (slice(y0, y1), slice(x0, x1))
+                x = net_input(img[sl], masks.m0[sl], masks.m4[sl], masks.m8[sl])
+                ph, pw = (-x.shape[1]) % ALIGN, (-x.shape[2]) % ALIGN
+                if ph or pw:
+                    x = np.pad(x, ((0, 0), (0, ph), (0, pw)), mode="reflect" if min(x.shape[1:]) > 1 else "edge")
+                r = self.net(torch.from_numpy(x)[None].to(self.device))[0, :, :y1 - y0, :x1 - x0]
+                r = r.permute(1, 2, 0).float().cpu().numpy()
+                w = w_all[sl][..., None]
+                blended = img[sl].astype(np.float32) + 255.0 * w * r
+                res = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+                keep = (w[..., 0] > 0) & own[sl]
+                out[sl][keep] = res[keep]
+
+
+def _bad(path: Path, what: str) -> DatagenError:
+    return DatagenError(f"{path}: {what}; it is not loaded as a marker remover (train one with "
+                        f"`datagen train-remover DATASET --out MODEL`, or `make remover` for the default)")
+
+
+def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
+    """Open a remover file: plain data only, the expected format, inputs and tensor shapes, or exit 2."""
+    path = Path(path)
+    if not path.is_file():
+        if path == DEFAULT_MODEL:
+            raise DatagenError(f"{path}: the default marker remover is not built; run `make remover` (or give "
+                               f"--remover MODEL from `datagen train-remover`)")
+        raise DatagenError(f"{path}: remover model file not found")
+    from ..pose.train import load_weights
+    try:
+        blob = load_weights(path, device)
+    except DatagenError as e:  # the weights-only unpickler refused it: say why, not how to retrain a pose run
+        why = str(e).split("(", 1)[-1].split(")")[0][:200]
+        raise _bad(path, f"not a weights-only model file: a pickle of Python objects, or corrupt ({why})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT or not isinstance(blob.get("config"), dict):
+        raise _bad(path, f"not a {FORMAT} file (no 'format': '{FORMAT}' and config)")
+    cfg = blob["config"]
+    if cfg.get("version") != VERSION:
+        raise _bad(path, f"remover format version {cfg.get('version')}, this datagen reads {VERSION}")
+    if cfg.get("inputs") != INPUTS:
+        raise _bad(path, f"a model for inputs {cfg.get('inputs')}, the learned backend gives {INPUTS}")
+    missing = [k for k in ("widths", "reach", "feather", "context", "dilations", "element") if k not in cfg]
+    if missing:
+        raise _bad(path, f"config lacks {missing}")
+    try:
+        net = RemoverNet(tuple(int(w) for w in cfg["widths"]), in_ch=IN_CHANNELS)
+        net.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError, TypeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise _bad(path, f"weights do not fit the network its config describes ({first[:200]})") from None
+    return net.to(device), cfg, blob.get("training", {})
+
+
+def save_remover(path: Path, net: RemoverNet, config: dict, training: dict) -> None:
+    """Atomic: a temporary file renamed into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    torch.save({"format": FORMAT, "config": config, "state_dict": state, "training": training}, tmp)
+    tmp.replace(path)

@@ -1,0 +1,212 @@
+"""`datagen train-remover`: the learned marker remover trained on a render's own twins.
+
+Every marker image (`rgb_marker/`, `rgb_markeraug/`) has its markerless twin `rgb/`: an exact target,
+shadows and reflections included. Masks are made here in memory exactly as `datagen masks` makes them
+(projection, depth test, dilation), so no mask folders are needed and none are written.
+
+Each step draws crops around random markers with the same augmentation applied to input and target:
+rotation, flip and scale (M4 / M8 are re-dilated at the crop's scale, as at inference), colour (gain,
+brightness, gamma), blur, sensor noise and JPEG, so the remover carries over to other recipes, cameras
+and real captures. The loss is the squared error of the blended output against the twin over the support (the pixels
+the remover may change). Seeded and deterministic: the same dataset, settings and seed give the same
+weights on the same machine.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..bop.reader import camera_K, find_image, list_scenes, read_depth_mm
+from ..errors import DatagenError
+from ..fileio import read_image, read_json
+from ..markers.masks import dilate, project_markers
+from ..markers.stage import depth_folder
+from .learned import DEFAULT_CONFIG, RemoverNet, load_remover, net_input, save_remover, support_weight
+
+DEPTH_TOL_REL = 0.5  # `datagen masks`' default
+
+
+@dataclass
+class Pair:
+    marked: np.ndarray   # uint8 HxWx3
+    plain: np.ndarray    # uint8 HxWx3, the markerless twin
+    m0: np.ndarray       # bool HxW
+    centres: np.ndarray  # (n, 2) x, y of the visible markers' pixels, to draw crops around
+
+
+def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: float = DEPTH_TOL_REL) -> list[Pair]:
+    """Every (marker twin, markerless twin) pair with a visible marker, with its M0."""
+    scenes = list_scenes(dataset / split)
+    if not scenes:
+        raise DatagenError(f"{dataset / split}: no scene folders; train-remover needs a datagen render")
+    pairs = []
+    for sd in scenes:
+        for f in ("scene_markers.json", "scene_camera.json", "scene_gt.json"):
+            if not (sd / f).is_file():
+                raise DatagenError(f"{sd / f}: not found; train-remover needs a datagen render (marker twins "
+                                   f"and their markerless rgb/)")
+        cams, smark = read_json(sd / "scene_camera.json"), read_json(sd / "scene_markers.json")
+        for v in variants:
+            if not (sd / f"rgb_{v}").is_dir():
+                raise DatagenError(f"{sd / f'rgb_{v}'}: not found; --variants names the marker twins to learn "
+                                   f"from (a datagen render has rgb_marker/ and rgb_markeraug/)")
+        for im_key in sorted(read_json(sd / "scene_gt.json"), key=int):
+            im = int(im_key)
+            plain_p = find_image(sd, "rgb", im)
+            if plain_p is None:
+                raise DatagenError(f"{sd / 'rgb'}: image {im:06d} missing (the markerless twin is the target)")
+            plain = read_image(plain_p)
+            K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
+            for v in variants:
+                img_p, d_p = find_image(sd, f"rgb_{v}", im), find_image(sd, depth_folder(sd, v), im)
+                if img_p is None or d_p is None:
+                    raise DatagenError(f"{sd}: image or depth {im:06d} of the '{v}' twin missing")
+                marked = read_image(img_p)
+                if marked.shape != plain.shape:
+                    raise DatagenError(f"{img_p}: {marked.shape[1]}x{marked.shape[0]}, but its twin {plain_p} is "
+                                       f"{plain.shape[1]}x{plain.shape[0]}")
+                lst = smark.get(im_key, {}).get(v, [])
+                if not lst:
+                    continue
+                depth = read_depth_mm(d_p, ds)
+                m0, _ = project_markers(K, np.array([m["center_cam"] for m in lst], float).reshape(-1, 3),
+                                        [m["radius"] for m in lst], depth, ds, depth_tol_rel)
+                ys, xs = np.nonzero(m0)
+                if len(xs):
+                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1)))
+    if not pairs:
+        raise DatagenError(f"{dataset / split}: no image shows a marker; nothing to learn from")
+    return pairs
+
+
+def _affine(centre, scale, angle, flip, size):
+    """Maps the source window around `centre` onto a size x size crop (rotated, scaled, maybe flipped)."""
+    M = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), angle, scale)
+    M[:, 2] += size / 2.0 - np.asarray(centre, float)
+    if flip:
+        M[0] = -M[0]
+        M[0, 2] += size - 1
+    return M
+
+
+def _augment_colour(a: np.ndarray, b: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+    """The same colour change, blur and noise on both images; JPEG of one quality on each."""
+    gain = rng.uniform(0.8, 1.2, 3) * rng.uniform(0.7, 1.3)
+    gamma = rng.uniform(0.8, 1.25)
+    lut = [np.clip(255.0 * (np.arange(256) / 255.0 * g) ** gamma, 0, 255).astype(np.uint8) for g in gain]
+    a = np.stack([cv2.LUT(a[..., c], lut[c]) for c in range(3)], -1)
+    b = np.stack([cv2.LUT(b[..., c], lut[c]) for c in range(3)], -1)
+    if rng.random() < 0.3:
+        s = rng.uniform(0.3, 1.2)
+        a, b = cv2.GaussianBlur(a, (0, 0), s), cv2.GaussianBlur(b, (0, 0), s)
+    if rng.random() < 0.5:
+        n = rng.normal(0.0, rng.uniform(0.5, 4.0), a.shape)
+        a = np.clip(np.rint(a + n), 0, 255).astype(np.uint8)
+        b = np.clip(np.rint(b + n), 0, 255).astype(np.uint8)
+    if rng.random() < 0.3:
+        q = [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(60, 96))]
+        a = cv2.imdecode(cv2.imencode(".jpg", a, q)[1], cv2.IMREAD_UNCHANGED)
+        b = cv2.imdecode(cv2.imencode(".jpg", b, q)[1], cv2.IMREAD_UNCHANGED)
+    return a, b
+
+
+def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
+    """One training crop: net input [6, S, S], target RGB [3, S, S] in [0, 1], support weight [S, S]."""
+    c = p.centres[rng.integers(len(p.centres))] + rng.uniform(-size / 3, size / 3, 2)
+    if augment:
+        M = _affine(c, float(np.exp(rng.uniform(np.log(0.6), np.log(1.6)))), rng.uniform(0, 360),
+                    rng.random() < 0.5, size)
+    else:
+        M = _affine(c, 1.0, 0.0, False, size)
+    warp = lambda im, interp: cv2.warpAffine(im, M, (size, size), flags=interp, borderMode=cv2.BORDER_REFLECT)
+    a, b = warp(p.marked, cv2.INTER_LINEAR), warp(p.plain, cv2.INTER_LINEAR)
+    m0 = warp(p.m0.astype(np.float32), cv2.INTER_LINEAR) > 0.5
+    if augment:
+        a, b = _augment_colour(a, b, rng)
+    d4, d8 = cfg["dilations"]
+    m4, m8 = dilate(m0, d4, cfg["element"]), dilate(m0, d8, cfg["element"])
+    return (net_input(a, m0, m4, m8), np.ascontiguousarray(b.transpose(2, 0, 1), np.float32) / 255.0,
+            support_weight(m8, cfg["reach"], cfg["feather"]))
+
+
+def _batch(pairs, cfg, size, n, rng, augment=True):
+    xs, ys, ws = zip(*(sample_crop(pairs[rng.integers(len(pairs))], cfg, size, rng, augment) for _ in range(n)))
+    return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys)), torch.from_numpy(np.stack(ws))[:, None]
+
+
+def _loss(net, x, y, w):
+    """Mean squared error of the blended output against the twin over the support (the pixels the remover
+    may change): what PSNR measures. L1 was tried first and does not train: nearly every support pixel
+    already equals its twin, and L1's constant gradient there drowns the few marker pixels."""
+    out = x[:, :3] + w * net(x)
+    return ((out - y) ** 2 * (w > 0)).sum() / ((w > 0).sum() * 3).clamp(min=1)
+
+
+def _psnr(mse: float) -> float:
+    return float(10 * np.log10(1.0 / mse)) if mse > 0 else float("inf")
+
+
+def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch: int = 16, crop: int = 64,
+                  lr: float = 2e-3, seed: int = 0, device: str = "auto", split: str = "train_pbr",
+                  variants: tuple[str, ...] = ("marker", "markeraug"), reach: int | None = None,
+                  threads: int = 0, progress: bool = True) -> dict:
+    """Train and write the model file (atomically); returns the training notes saved in it.
+    `threads`: torch intra-op threads on the CPU (0: torch's default, all cores)."""
+    dataset, out = Path(dataset), Path(out)
+    if not dataset.is_dir():
+        raise DatagenError(f"{dataset}: dataset folder not found")
+    if steps < 1 or batch < 1 or crop < 16 or crop % 16:
+        raise DatagenError(f"--steps and --batch must be >= 1 and --crop a multiple of 16 (>= 16); got steps {steps}, "
+                           f"batch {batch}, crop {crop}")
+    if out.is_dir():
+        raise DatagenError(f"{out}: is a folder; --out names the model file to write (e.g. remover.pt)")
+    if out.exists():
+        load_remover(out, "cpu")  # only a remover file is ever replaced (exit 2 names it otherwise)
+    cfg = dict(DEFAULT_CONFIG, reach=int(reach) if reach else DEFAULT_CONFIG["reach"])
+    from ..pose.train import pick_device
+    dev = pick_device(device)
+    pairs = load_pairs(dataset, split, list(variants))
+    if threads > 0:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    net = RemoverNet(tuple(cfg["widths"])).to(dev)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
+    held = _batch(pairs, cfg, crop, 64, np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2**31,))),
+                  augment=False)
+    from tqdm import tqdm
+    t0, history, run = time.perf_counter(), [], []
+    for step in tqdm(range(steps), desc="train-remover", disable=not progress, file=sys.stderr):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(step,)))
+        x, y, w = (t.to(dev) for t in _batch(pairs, cfg, crop, batch, rng))
+        loss = _loss(net, x, y, w)
+        if not torch.isfinite(loss):
+            raise DatagenError(f"train-remover on {dataset}: the loss is {float(loss)} at step {step + 1}; no model "
+                               f"is written (lower --lr)")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        run.append(float(loss.detach()))
+        if (step + 1) % 50 == 0 or step + 1 == steps:
+            history.append(float(np.mean(run)))
+            run = []
+    net.eval()
+    with torch.no_grad():
+        hx, hy, hw = (t.to(dev) for t in held)
+        raw_mse = float(_loss(lambda t: torch.zeros_like(t[:, :3]), hx, hy, hw))
+        model_mse = float(_loss(net, hx, hy, hw))
+    notes = {"dataset": str(dataset.resolve()), "split": split, "variants": list(variants), "pairs": len(pairs),
+             "resolution": list(pairs[0].marked.shape[1::-1]), "steps": steps, "batch": batch, "crop": crop,
+             "lr": lr, "seed": seed, "device": str(dev), "seconds": round(time.perf_counter() - t0, 1),
+             "loss_every_50_steps": history, "check_crops_psnr_raw": _psnr(raw_mse), "check_crops_psnr_model": _psnr(model_mse),
+             "torch": str(torch.__version__)}
+    save_remover(out, net.cpu(), cfg, notes)
+    return notes

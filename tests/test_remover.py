@@ -1,0 +1,130 @@
+"""The learned marker remover: trained for a few steps on a tiny real render, run through the driver."""
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from datagen.inpaint.fidelity import fidelity_report
+from datagen.inpaint.learned import load_remover
+from datagen.inpaint.remover_train import train_remover
+
+from conftest import datagen
+from helpers import read_mask, real_style, scenes
+
+pytestmark = pytest.mark.slow
+REACH = 12  # px the tiny model may change beyond M8 (markers are 3-5 px in radius at 320x240)
+TINY_TRAINING = ["--steps", "60", "--batch", "8", "--crop", "32", "--reach", str(REACH), "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_remover(tiny_dataset_320, tmp_path_factory):
+    model = tmp_path_factory.mktemp("remover") / "tiny.pt"
+    datagen("train-remover", tiny_dataset_320, "--out", model, *TINY_TRAINING, "--no-progress")
+    return model
+
+
+def _far(m8: np.ndarray, reach: int) -> np.ndarray:
+    """Pixels farther than `reach` from M8 (L2), with one pixel of slack for the distance transform."""
+    d = cv2.distanceTransform((~m8).astype(np.uint8), cv2.DIST_L2, 5)
+    return d > reach + 1
+
+
+def test_a_few_training_steps_lower_the_error_against_the_twin(tiny_dataset_320, tiny_remover, tmp_path):
+    """Sixty steps on the tiny render's own pairs: inside M8 and in the marker-influence region the output
+    is closer to the markerless twin than the marker image is. The bound is a strict improvement in both
+    regions; sixty steps measured +1.1 dB (M8) and +1.0 dB (influence) here, from an untrained
+    net that changes nothing (its residual head starts at zero), so only working training clears it."""
+    rep = fidelity_report(tiny_dataset_320, tmp_path / "fid", backends=("learned",), remover=str(tiny_remover))
+    s = rep["summary"]
+    for region in ("m8", "influence"):
+        assert s["learned/joint"][region]["psnr"] > s["raw"][region]["psnr"], region
+    assert rep["seconds_per_image"]["learned"]["joint"] > 0
+    notes = load_remover(tiny_remover, "cpu")[2]
+    assert notes["check_crops_psnr_model"] > notes["check_crops_psnr_raw"]
+
+
+def test_training_is_deterministic_given_the_seed(tiny_dataset_320, tmp_path):
+    a, b, c = tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "c.pt"
+    for out, seed in ((a, 3), (b, 3), (c, 4)):
+        train_remover(tiny_dataset_320, out, steps=4, batch=4, crop=32, seed=seed, device="cpu", threads=1,
+                      progress=False)
+    sa, sb, sc = (torch.load(p, weights_only=True)["state_dict"] for p in (a, b, c))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tiny_remover, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset_320, ds)
+    datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned",
+            "--device", "cpu", "--no-progress")
+    rec = json.loads((ds / "inpaint.json").read_text())["train_pbr/rgb_learned"]
+    assert rec["mode"] == "joint" and rec["masks"] == ["mask_marker_proj", "mask_marker_d4", "mask_marker_d8"]
+    changed_near = 0
+    for sd in scenes(ds):
+        for p in sorted((sd / "rgb_learned").iterdir()):
+            out = cv2.imread(str(p))
+            src = cv2.imread(str(sd / "rgb_marker" / p.name))
+            m8 = read_mask(sd / "mask_marker_d8" / p.name)
+            far = _far(m8, REACH)
+            assert far.any() and np.array_equal(out[far], src[far]), p
+            changed_near += int((out != src).any(-1).sum())
+    assert changed_near > 0
+    again = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned",
+                    "--device", "cpu", "--no-progress")
+    assert "0 scene(s) made" in again.stdout
+
+
+def _assert_exit_2(p, *needles):
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    for n in needles:
+        assert n in p.stderr, (n, p.stderr)
+
+
+def test_bad_model_files_exit_2_naming_the_file(tiny_dataset_320, tiny_remover, tmp_path):
+    good = torch.load(tiny_remover, weights_only=True)
+    bad = {}
+    bad["pickle.pt"] = lambda p: p.write_bytes(pickle.dumps({"format": "datagen-remover", "x": shutil.copy}))
+    wrong = dict(good, state_dict=dict(good["state_dict"], **{"head.weight": torch.zeros(12, 5, 1, 1)}))
+    bad["shape.pt"] = lambda p: torch.save(wrong, p)
+    other = dict(good, config=dict(good["config"], inputs=["rgb", "m8"]))
+    bad["inputs.pt"] = lambda p: torch.save(other, p)
+    masks = dict(good, config=dict(good["config"], dilations=[9, 9]))
+    bad["dilations.pt"] = lambda p: torch.save(masks, p)
+    needles = {"pickle.pt": "not a weights-only model file", "shape.pt": "do not fit the network",
+               "inputs.pt": "inputs ['rgb', 'm8']", "dilations.pt": "trained on masks dilated [9, 9]"}
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset_320, ds)
+    for name, write in bad.items():
+        f = tmp_path / name
+        write(f)
+        _assert_exit_2(datagen("inpaint", ds, "--backend", "learned", "--remover", f, "--name", "rgb_bad",
+                               "--device", "cpu", check=False), str(f), needles[name])
+        assert not list(ds.rglob("rgb_bad"))
+    _assert_exit_2(datagen("inpaint", ds, "--backend", "learned", "--remover", tmp_path / "none.pt", check=False),
+                   "none.pt", "not found")
+    # train-remover never replaces a file that is not a remover
+    _assert_exit_2(datagen("train-remover", ds, "--out", tmp_path / "pickle.pt", "--steps", "1", check=False),
+                   "pickle.pt", "not a weights-only model file")
+
+
+def test_learned_backend_on_a_real_style_capture(tiny_dataset_320, tiny_remover, tmp_path):
+    """A capture laid out as the README's real-capture section: rgb/ holds the marker images, a
+    motion-capture markers file gives the positions; masks then the learned backend, end to end."""
+    real, world = real_style(tiny_dataset_320, tmp_path)
+    mfile = tmp_path / "mocap.json"
+    mfile.write_text(json.dumps({"frame": "world", "radius": 6.0, "scenes": world}))
+    datagen("masks", real, "--markers", mfile, "--no-progress")
+    datagen("inpaint", real, "--backend", "learned", "--remover", tiny_remover, "--device", "cpu", "--no-progress")
+    for sd in scenes(real):
+        for p in sorted((sd / "rgb").iterdir()):
+            out = cv2.imread(str(sd / "rgb_inpaint" / p.name))
+            src = cv2.imread(str(p))
+            far = _far(read_mask(sd / "mask_marker_d8" / p.name), REACH)
+            assert out.shape == src.shape and np.array_equal(out[far], src[far])
