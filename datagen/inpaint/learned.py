@@ -1,7 +1,10 @@
 """The learned marker remover: a compact U-Net on crops around marker groups, trained on the twins.
 
-Input per crop: RGB in [0, 1] and the three marker masks M0 / M4 / M8 (6 channels); output: a residual
-RGB added to the crop. The residual is blended back with a support weight that is 1 inside M8 and up
+Input per crop: a first guess (the crop with M0 grown by one pixel filled by OpenCV's Telea, about a
+millisecond), the crop's RGB as it is, and the three marker masks M0 / M4 / M8 (9 channels); output: a residual RGB added to the first
+guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
+keep their values (a guess filling all of M4 started the ring M4 - M0 2 dB below the raw image there);
+the untouched RGB shows the net the marker's shading and its shadow. The residual is blended back with a support weight that is 1 inside M8 and up
 to `reach - feather` px from it, falls linearly to 0 at `reach` px, and is 0 beyond: the remover may
 fix shadows and reflections next to a marker, and every pixel farther than `reach` from M8 is copied
 byte for byte. The first layer works on 2x2 pixel blocks (pixel unshuffle) so no convolution runs at
@@ -20,12 +23,13 @@ import torch
 from torch import nn
 
 from ..errors import DatagenError
+from ..markers.masks import dilate
 from .backends import MarkerMasks, mask_crops
 
 FORMAT = "datagen-remover"
 VERSION = 1
-INPUTS = ["rgb", "m0", "m4", "m8"]
-IN_CHANNELS = 6  # RGB + three masks
+INPUTS = ["telea_m0d1", "rgb", "m0", "m4", "m8"]
+IN_CHANNELS = 9  # first guess RGB + RGB + three masks
 DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "remover.pt"
 # widths of the four levels (1/2, 1/4, 1/8 of the crop); reach, feather and context in pixels
 DEFAULT_CONFIG = {"format": FORMAT, "version": VERSION, "inputs": INPUTS, "widths": [24, 32, 48, 64],
@@ -79,8 +83,12 @@ def support_weight(m8: np.ndarray, reach: int, feather: int) -> np.ndarray:
 
 
 def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray) -> np.ndarray:
-    """[6, H, W] float32: RGB in [0, 1], then the three masks as 0/1."""
-    x = np.concatenate([rgb.astype(np.float32) / 255.0, np.stack([m0, m4, m8], -1).astype(np.float32)], -1)
+    """[9, H, W] float32: the first guess (Telea over M0 grown by a pixel, for its anti-aliased rim) and the
+    RGB in [0, 1], then the masks as 0/1. Channels 0-2, the guess, are what the residual is added to."""
+    hole = dilate(m0, 1, "square")
+    guess = cv2.inpaint(np.ascontiguousarray(rgb), hole.astype(np.uint8), 3, cv2.INPAINT_TELEA) if hole.any() else rgb
+    x = np.concatenate([guess.astype(np.float32) / 255.0, rgb.astype(np.float32) / 255.0,
+                        np.stack([m0, m4, m8], -1).astype(np.float32)], -1)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
@@ -154,7 +162,8 @@ class LearnedRemover:
                 r = self.net(torch.from_numpy(x)[None].to(self.device))[0, :, :y1 - y0, :x1 - x0]
                 r = r.permute(1, 2, 0).float().cpu().numpy()
                 w = w_all[sl][..., None]
-                blended = img[sl].astype(np.float32) + 255.0 * w * r
+                guess = x[:3, :y1 - y0, :x1 - x0].transpose(1, 2, 0)
+                blended = 255.0 * (guess + w * r)
                 res = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
                 keep = (w[..., 0] > 0) & own[sl]
                 out[sl][keep] = res[keep]

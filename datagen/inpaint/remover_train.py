@@ -140,12 +140,15 @@ def _batch(pairs, cfg, size, n, rng, augment=True):
     return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys)), torch.from_numpy(np.stack(ws))[:, None]
 
 
+def _mse(out, y, w):
+    return ((out - y) ** 2 * (w > 0)).sum() / ((w > 0).sum() * 3).clamp(min=1)
+
+
 def _loss(net, x, y, w):
     """Mean squared error of the blended output against the twin over the support (the pixels the remover
     may change): what PSNR measures. L1 was tried first and does not train: nearly every support pixel
     already equals its twin, and L1's constant gradient there drowns the few marker pixels."""
-    out = x[:, :3] + w * net(x)
-    return ((out - y) ** 2 * (w > 0)).sum() / ((w > 0).sum() * 3).clamp(min=1)
+    return _mse(x[:, :3] + w * net(x), y, w)
 
 
 def _psnr(mse: float) -> float:
@@ -201,7 +204,7 @@ def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch
     net.eval()
     with torch.no_grad():
         hx, hy, hw = (t.to(dev) for t in held)
-        raw_mse = float(_loss(lambda t: torch.zeros_like(t[:, :3]), hx, hy, hw))
+        raw_mse = float(_mse(hx[:, 3:6], hy, hw))
         model_mse = float(_loss(net, hx, hy, hw))
     notes = {"dataset": str(dataset.resolve()), "split": split, "variants": list(variants), "pairs": len(pairs),
              "resolution": list(pairs[0].marked.shape[1::-1]), "steps": steps, "batch": batch, "crop": crop,
