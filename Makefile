@@ -32,12 +32,12 @@ bench-pose: $(STAMP)
 # with its own seed (100; `make render` uses 0) at 8 samples (the twins share their noise, so more samples
 # teach nothing more), 4 scenes x 5 views = 20 images, 40 twin pairs; then seeded training on the CPU.
 REMOVER_RENDER ?= output/remover_render
-REMOVER_STEPS  ?= 1500
+REMOVER_STEPS  ?= 2000
 remover: $(STAMP)
 	test -d $(REMOVER_RENDER)/train_pbr || $(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) \
 		--scenes 4 --samples 8 --seed 100
 	$(BIN)/datagen train-remover $(REMOVER_RENDER) --out datagen/inpaint/weights/remover.pt --seed 0 \
-		--steps $(REMOVER_STEPS) --batch 16 --crop 64
+		--steps $(REMOVER_STEPS) --batch 16 --crop 64 --threads 1
 
 objects: $(STAMP)
 	$(BIN)/datagen objects --out objects

@@ -90,7 +90,10 @@ def _fidelity(dataset, out, split, variant, backends, max_images, lama_weights, 
 
 
 def cmd_fidelity(a) -> int:
-    _fidelity(a.dataset, a.out, a.split, a.variant, a.backends, a.max_images, a.lama_weights, a.device, a.remover)
+    from .inpaint.learned import DEFAULT_MODEL
+    backends = a.backends or ["telea", "ns", "biharmonic", "fsr"] + (["learned"] if a.remover or DEFAULT_MODEL.is_file()
+                                                                     else [])
+    _fidelity(a.dataset, a.out, a.split, a.variant, backends, a.max_images, a.lama_weights, a.device, a.remover)
     return 0
 
 
@@ -317,8 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", required=True, help="report folder (fidelity.json, .md, sheet)")
     f.add_argument("--split", default="train_pbr", help="split folder")
     f.add_argument("--variant", default="marker", help="marker twin measured")
-    f.add_argument("--backends", type=lambda s: s.split(","), default=["telea", "ns", "biharmonic", "fsr"],
-                   help="comma-separated backends")
+    f.add_argument("--backends", type=lambda s: s.split(","),
+                   help="comma-separated backends (default: telea,ns,biharmonic,fsr and learned when its model is built)")
     f.add_argument("--max-images", type=int, help="images measured (default: all)")
     f.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
     f.add_argument("--remover", help="model file for backend learned (default: the shipped model)")

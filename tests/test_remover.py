@@ -128,3 +128,22 @@ def test_learned_backend_on_a_real_style_capture(tiny_dataset_320, tiny_remover,
             src = cv2.imread(str(p))
             far = _far(read_mask(sd / "mask_marker_d8" / p.name), REACH)
             assert out.shape == src.shape and np.array_equal(out[far], src[far])
+
+
+def test_variant_iii_with_the_shipped_default_remover(tiny_dataset_320, tmp_path):
+    """`variants --inpaint-backend learned` builds III with the default model (datagen/inpaint/weights/,
+    made by `make remover` at 640x480; here it only has to run and keep far pixels)."""
+    from datagen.inpaint.learned import DEFAULT_MODEL
+    src = tmp_path / "render"
+    shutil.copytree(tiny_dataset_320, src)
+    datagen("variants", src, "--out", tmp_path / "v", "--variants", "III", "--inpaint-backend", "learned",
+            "--no-progress")
+    man = json.loads((tmp_path / "v" / "III" / "manifest.json").read_text())
+    assert man["inpaint"]["backend"] == "learned" and man["inpaint"]["mode"] == "joint"
+    assert man["inpaint"]["remover"] == str(DEFAULT_MODEL)
+    reach = load_remover(DEFAULT_MODEL, "cpu")[1]["reach"]
+    for sd in scenes(src):
+        for p in sorted((sd / "rgb_marker").iterdir()):
+            out = cv2.imread(str(tmp_path / "v" / "III" / "train_pbr" / sd.name / "rgb" / p.name))
+            far = _far(read_mask(sd / "mask_marker_d8" / p.name), reach)
+            assert np.array_equal(out[far], cv2.imread(str(p))[far])

@@ -64,7 +64,7 @@ class RemoverNet(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: [B, 6, H, W] with H, W multiples of 16 -> residual [B, 3, H, W]."""
+        """x: [B, 9, H, W] with H, W multiples of 16 -> residual [B, 3, H, W]."""
         up = nn.functional.interpolate
         a = self.e0(nn.functional.pixel_unshuffle(x, 2))
         b = self.e1(nn.functional.max_pool2d(a, 2))
