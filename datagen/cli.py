@@ -338,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--seed", type=int, default=0, help="training seed")
     tm.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
     tm.add_argument("--split", default="train_pbr", help="split folder")
-    tm.add_argument("--variants", type=lambda s: tuple(s.split(",")), default=("marker", "markeraug"),
+    tm.add_argument("--variants", type=lambda s: s.split(","), default=["marker", "markeraug"],
                     help="marker twins learned from")
     tm.add_argument("--reach", type=int, help="pixels beyond M8 the remover may change (default 16; shadows)")
     tm.add_argument("--threads", type=int, default=0, help="CPU threads for torch (0: all cores)")
