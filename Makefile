@@ -37,7 +37,7 @@ remover: $(STAMP)
 	test -d $(REMOVER_RENDER)/train_pbr || $(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) \
 		--scenes 4 --samples 8 --seed 100
 	$(BIN)/datagen train-remover $(REMOVER_RENDER) --out datagen/inpaint/weights/remover.pt --seed 0 \
-		--steps $(REMOVER_STEPS) --batch 16 --crop 64 --threads 1
+		--steps $(REMOVER_STEPS) --batch 16 --crop 64 --lr 1e-3 --threads 1
 
 objects: $(STAMP)
 	$(BIN)/datagen objects --out objects

@@ -334,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--steps", type=int, default=3000, help="training steps")
     tm.add_argument("--batch", type=int, default=16, help="crops per step")
     tm.add_argument("--crop", type=int, default=64, help="crop size in pixels (a multiple of 16)")
-    tm.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (one-cycle schedule)")
+    tm.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (one-cycle schedule)")
     tm.add_argument("--seed", type=int, default=0, help="training seed")
     tm.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
     tm.add_argument("--split", default="train_pbr", help="split folder")

@@ -38,7 +38,7 @@ def _far(m8: np.ndarray, reach: int) -> np.ndarray:
 def test_a_few_training_steps_lower_the_error_against_the_twin(tiny_dataset_320, tiny_remover, tmp_path):
     """Sixty steps on the tiny render's own pairs: inside M8 and in the marker-influence region the output
     is closer to the markerless twin than the marker image is. The bound is a strict improvement in both
-    regions; sixty steps measured +1.1 dB (M8) and +1.0 dB (influence) here, from an untrained
+    regions; sixty steps measured +2.6 dB (M8) and +3.0 dB (influence) here, from an untrained
     net that changes nothing (its residual head starts at zero), so only working training clears it."""
     rep = fidelity_report(tiny_dataset_320, tmp_path / "fid", backends=("learned",), remover=str(tiny_remover))
     s = rep["summary"]

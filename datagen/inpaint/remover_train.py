@@ -156,7 +156,7 @@ def _psnr(mse: float) -> float:
 
 
 def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch: int = 16, crop: int = 64,
-                  lr: float = 2e-3, seed: int = 0, device: str = "auto", split: str = "train_pbr",
+                  lr: float = 1e-3, seed: int = 0, device: str = "auto", split: str = "train_pbr",
                   variants: tuple[str, ...] = ("marker", "markeraug"), reach: int | None = None,
                   threads: int = 0, progress: bool = True) -> dict:
     """Train and write the model file (atomically); returns the training notes saved in it.
