@@ -111,8 +111,12 @@ def _iii_mask_options(render_dir: Path, capture: bool = False) -> dict:
 def _iii_options(render_dir: Path, backend: str, mode: str, capture: bool = False) -> dict:
     """The options III's inpainting runs with, known before anything is made, so a variant III built
     otherwise is refused before the render is touched."""
-    from .inpaint.driver import inpaint_options
-    return inpaint_options(render_dir, "train_pbr", "marker", backend, mode, None,
+    from .inpaint.driver import REMOVER_MODE, inpaint_options
+    remover = None
+    if backend == "learned":  # variants take the shipped remover, as inpaint does without --remover
+        from .inpaint.learned import DEFAULT_MODEL
+        remover, mode = DEFAULT_MODEL, REMOVER_MODE
+    return inpaint_options(render_dir, "train_pbr", "marker", backend, mode, None, remover,
                            mask_options=_iii_mask_options(render_dir, capture))
 
 
