@@ -25,11 +25,13 @@ def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path, estim
     """Fitting its training images well above the mean-pose floor shows the whole chain is right
     (crops, targets, loss, decoding). Generalisation figures come from `datagen bench-pose`.
 
-    The bound (+20 AUC points over the floor of 48.7) was chosen from the figure measured over seeds 0-5
-    and 1 and 2 torch threads (/work-style script: train, predict, evaluate for each): regress at 150
-    epochs reached +12.8 to +27.5 (it failed on a fresh machine at +19.7), so it trains 400 epochs,
-    where it reached +33.3 to +42.1; gdr at 400 epochs reached GDR_MEASURED. Seeds and thread counts
-    change the last digits of every float sum, which is what another machine does too."""
+    The bound (+20 AUC points of ADD-S over the mean pose's 48.7) was chosen from the figure measured
+    with train/predict/evaluate as below for several seeds and 1 and 2 torch threads (seeds and thread
+    counts change the last digits of every float sum, as another machine does): regress at 150 epochs
+    reached +12.8 to +27.5 over 12 runs (a fresh machine failed it at +19.7), so it trains 400 epochs,
+    where 9 runs (seeds 0-5 at 1 thread, 0-2 at 2) reached +33.3 to +42.1; gdr at 400 epochs reached
+    +30.0 to +32.1 (seeds 1, 2 at 2 threads, seed 0 at 1). The teabox's rotation error stayed at 4-33
+    degrees against the mean pose's 91 in every run."""
     run = tmp_path / "run"
     train(tiny_dataset_320, run, epochs=epochs, seed=0, device="cpu", progress=False, estimator=estimator)
     predict(run, tiny_dataset_320, tmp_path / "fit.csv", split="train_pbr", device="cpu")
