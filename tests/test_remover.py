@@ -37,9 +37,11 @@ def _far(m8: np.ndarray, reach: int) -> np.ndarray:
 
 def test_a_few_training_steps_lower_the_error_against_the_twin(tiny_dataset_320, tiny_remover, tmp_path):
     """Sixty steps on the tiny render's own pairs: inside M8 and in the marker-influence region the output
-    is closer to the markerless twin than the marker image is. The bound is a strict improvement in both
-    regions; sixty steps measured +2.6 dB (M8) and +3.0 dB (influence) here, from an untrained
-    net that changes nothing (its residual head starts at zero), so only working training clears it."""
+    is closer to the markerless twin than the marker image is (measured +2.6 dB in M8, +3.0 dB in the
+    influence region). Most of that is the net's base, a Telea fill of M0 (the residual head starts at
+    zero): on this tiny render training adds little beyond it (check crops: +0.02 dB over the base at 60
+    steps, +0.07 dB at 300, recorded as check_crops_psnr_guess), so this shows the trained remover runs
+    end to end and improves on the marker image, not that training beats its base."""
     rep = fidelity_report(tiny_dataset_320, tmp_path / "fid", backends=("learned",), remover=str(tiny_remover))
     s = rep["summary"]
     for region in ("m8", "influence"):

@@ -184,7 +184,7 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
         raise DatagenError(f"{path}: remover model file not found")
     from ..pose.train import load_weights
     try:
-        blob = load_weights(path, device)
+        blob = load_weights(path, device, keys={})  # the unpickling only: a remover file is checked below
     except DatagenError as e:  # the weights-only unpickler refused it: say why, not how to retrain a pose run
         why = str(e).split("(", 1)[-1].split(")")[0][:200]
         raise _bad(path, f"not a weights-only model file: a pickle of Python objects, or corrupt ({why})") from None

@@ -205,11 +205,13 @@ def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch
     with torch.no_grad():
         hx, hy, hw = (t.to(dev) for t in held)
         raw_mse = float(_mse(hx[:, 3:6], hy, hw))
+        guess_mse = float(_mse(hx[:, 0:3], hy, hw))  # the untrained net's output: the residual's base
         model_mse = float(_loss(net, hx, hy, hw))
     notes = {"dataset": str(dataset.resolve()), "split": split, "variants": list(variants), "pairs": len(pairs),
              "resolution": list(pairs[0].marked.shape[1::-1]), "steps": steps, "batch": batch, "crop": crop,
              "lr": lr, "seed": seed, "device": str(dev), "seconds": round(time.perf_counter() - t0, 1),
              "loss_every_50_steps": history, "check_crops_psnr_raw": _psnr(raw_mse), "check_crops_psnr_model": _psnr(model_mse),
+             "check_crops_psnr_guess": _psnr(guess_mse),
              "torch": str(torch.__version__)}
     save_remover(out, net.cpu(), cfg, notes)
     return notes
