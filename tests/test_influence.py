@@ -95,6 +95,17 @@ def test_region_boxes_split_far_parts_and_merge_near_ones():
 
 # ---- Cycles: influence twins against full twins of the same seed
 
+def _twin_pair(root, data: dict):
+    """The recipe `data` rendered at 160x120 with influence twins and with full twins."""
+    recipe = root / "recipe.yaml"
+    recipe.write_text(yaml.safe_dump(data))
+    out = {}
+    for mode in ("influence", "full"):
+        out[mode] = root / mode
+        datagen("render", recipe, "--out", out[mode], "--resolution", "160x120", "--twins", mode, "--no-progress")
+    return out["influence"], out["full"]
+
+
 @pytest.fixture(scope="module")
 def far_shadow_pair(tmp_path_factory):
     """One tiny scene, 2 views, a point light low and to the side (shadows land far from their
@@ -106,13 +117,7 @@ def far_shadow_pair(tmp_path_factory):
     data["lights"] = {"ceiling_strength": [0.4, 0.4], "point_strength_w": [120, 120],
                       "point_height_mm": [350, 350], "point_radius_mm": [550, 550]}
     data["render"]["samples"] = 32  # one path's change stays below 8/255 in a pixel
-    recipe = root / "recipe.yaml"
-    recipe.write_text(yaml.safe_dump(data))
-    out = {}
-    for mode in ("influence", "full"):
-        out[mode] = root / mode
-        datagen("render", recipe, "--out", out[mode], "--resolution", "160x120", "--twins", mode, "--no-progress")
-    return out["influence"], out["full"]
+    return _twin_pair(root, data)
 
 
 def test_influence_twins_keep_labels_and_marker_truth_byte_identical(far_shadow_pair):
@@ -246,13 +251,7 @@ def hdri_sun_pair(tmp_path_factory):
     data["lights"] = {"hdri_prob": 1.0, "ceiling_prob": 0.0, "point_prob": 0.0, "hdri_dir": str(root / "maps"),
                       "hdri_strength": [1.5, 1.5]}
     data["render"]["samples"] = 32
-    recipe = root / "recipe.yaml"
-    recipe.write_text(yaml.safe_dump(data))
-    out = {}
-    for mode in ("influence", "full"):
-        out[mode] = root / mode
-        datagen("render", recipe, "--out", out[mode], "--resolution", "160x120", "--twins", mode, "--no-progress")
-    return out["influence"], out["full"]
+    return _twin_pair(root, data)
 
 
 def test_hdri_twins_keep_labels_and_meet_the_bound(hdri_sun_pair):
