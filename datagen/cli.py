@@ -366,17 +366,19 @@ def build_parser() -> argparse.ArgumentParser:
                   "datagen train-remover output/default --out remover.pt", cmd_train_remover)
     tm.add_argument("dataset", help="a datagen render (rgb/ and its marker twins)")
     tm.add_argument("--out", required=True, help="model file to write (weights-only torch file)")
-    tm.add_argument("--steps", type=int, default=3000, help="training steps")
-    tm.add_argument("--batch", type=int, default=16, help="crops per step")
-    tm.add_argument("--crop", type=int, default=64, help="crop size in pixels (a multiple of 16)")
-    tm.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (one-cycle schedule)")
-    tm.add_argument("--seed", type=int, default=0, help="training seed")
+    tm.add_argument("--steps", type=int_in(1, 10_000_000, " training steps"), default=3000, help="training steps")
+    tm.add_argument("--batch", type=int_in(1, 4096, " crops per step"), default=16, help="crops per step")
+    tm.add_argument("--crop", type=int_in(16, 1024, " px"), default=64, help="crop size in pixels (a multiple of 16)")
+    tm.add_argument("--lr", type=float_in(0, 1, " (a learning rate)", low_open=True), default=1e-3,
+                    help="peak learning rate (one-cycle schedule)")
+    tm.add_argument("--seed", type=SEED, default=0, help="training seed")
     tm.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
     tm.add_argument("--split", default="train_pbr", help="split folder")
     tm.add_argument("--variants", type=lambda s: s.split(","), default=["marker", "markeraug"],
                     help="marker twins learned from")
-    tm.add_argument("--reach", type=int, help="pixels beyond M8 the remover may change (default 16; shadows)")
-    tm.add_argument("--threads", type=int, default=0, help="CPU threads for torch (0: all cores)")
+    tm.add_argument("--reach", type=int_in(1, 256, " px"), help="pixels beyond M8 the remover may change (default 16; shadows)")
+    tm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0,
+                    help="CPU threads for torch (0: all cores)")
     _progress(tm)
 
     bp = _command(sub, "bench-pose", "accuracy of the built-in estimators (gdr, regress, mean pose) on one variant",
@@ -512,9 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
                   "datagen sheet-materials --out output/materials --size 320x240", cmd_sheet_materials)
     sm.add_argument("--out", required=True, help="folder for the tiles and materials_sheet.png")
     sm.add_argument("--size", type=_resolution, default=(160, 120), help="WxH of each tile")
-    sm.add_argument("--samples", type=int, default=16, help="Cycles samples per tile")
-    sm.add_argument("--seed", type=int, default=0, help="seed of the families' parameters and of Cycles")
-    sm.add_argument("--threads", type=int, default=0, help="CPU threads (0: all cores)")
+    sm.add_argument("--samples", type=int_in(1, 65_536, " (Cycles' limit)"), default=16, help="Cycles samples per tile")
+    sm.add_argument("--seed", type=SEED, default=0, help="seed of the families' parameters and of Cycles")
+    sm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0, help="CPU threads (0: all cores)")
 
     o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
                  "datagen objects --out objects", cmd_objects)
