@@ -79,12 +79,14 @@ def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
     and 99.99th percentile of |diff| (of 255) and the largest connected blob above 8/255 (a cut-off
     shadow would be one); inside, the largest difference (0: identical). Denoised twins are denoised
     whole after compositing, and the denoiser carries the few outside differences across the borders,
-    so inside them the bound is that of the outside (no pixel above 8/255) instead of identity."""
+    so inside them the bound is that of the outside (no pixel above 8/255) instead of identity; so does
+    a realistic colour camera (`sensor.rgb`: its blur streak and JPEG blocks straddle the borders)."""
     import cv2
 
     from .markers.influence import boxes_mask
-    denoised = load_recipe(influence / "recipe.yaml").render.denoiser != "none"
-    bound_inside = 8 if denoised else 0
+    rec = load_recipe(influence / "recipe.yaml")
+    denoised = rec.render.denoiser != "none"
+    bound_inside = 8 if denoised or rec.sensor.rgb.model == "realistic" else 0
     out_d, worst_in, blob, n = [], 0, 0, 0
     for sd in list_scenes(influence / split):
         twins = read_json(sd / "scene_twins.json")["boxes"]

@@ -374,6 +374,62 @@ class MarkersCfg(Strict):
         return _check_range(v, 0, 50)
 
 
+class RgbSensorCfg(Strict):
+    """The colour camera after the lens: what a real camera does to the light Cycles computes.
+
+    `realistic` renders linear light and, per view, applies exposure and white-balance error, motion
+    blur from camera shake, and signal-dependent sensor noise (Poisson shot noise of `full_well_e`
+    electrons at linear 1.0, plus Gaussian read noise), all in linear light before the scene's tone
+    curve, then optional JPEG compression; Cycles renders the optional defocus. Each view's draws and
+    noise field are shared by its three twins, so they still differ only near the markers.
+    """
+    model: Literal["ideal", "realistic"] = Field("ideal", description="ideal: the render as Cycles makes it")
+    exposure_ev: Range = Field((-0.5, 0.5), description="exposure error, stops (x 2^ev in linear light)")
+    white_balance: Range = Field((0.92, 1.08), description="red and blue gains against green, drawn apart")
+    full_well_e: Range = Field((4000.0, 20000.0), description="electrons at linear 1.0: shot noise sigma = sqrt(x / e)")
+    read_noise_e: Range = Field((2.0, 8.0), description="read noise, electrons (Gaussian)")
+    motion_blur_px: Range = Field((0.0, 1.5), description="blur streak length (px) from camera shake, random direction")
+    defocus_fstop: Optional[Range] = Field(None, description=(
+        "Cycles depth of field focused on the looked-at target at this f-number (lens from the "
+        "intrinsics); null: everything sharp"))
+    jpeg_quality: Optional[IntRange] = Field(None, description="JPEG quality each view is compressed at; null: none")
+
+    @field_validator("exposure_ev")
+    @classmethod
+    def _ev(cls, v):
+        return _check_range(v, -10, 10)
+
+    @field_validator("white_balance")
+    @classmethod
+    def _wb(cls, v):
+        return _check_range(v, 0.25, 4)
+
+    @field_validator("full_well_e")
+    @classmethod
+    def _fw(cls, v):
+        return _check_range(v, 10, 1e7)
+
+    @field_validator("read_noise_e")
+    @classmethod
+    def _rn(cls, v):
+        return _check_range(v, 0, 1e4)
+
+    @field_validator("motion_blur_px")
+    @classmethod
+    def _mb(cls, v):
+        return _check_range(v, 0, 64)
+
+    @field_validator("defocus_fstop")
+    @classmethod
+    def _fs(cls, v):
+        return v if v is None else _check_range(v, 0.5, 128)
+
+    @field_validator("jpeg_quality")
+    @classmethod
+    def _jq(cls, v):
+        return v if v is None else _check_range(v, 1, 100)
+
+
 class SensorCfg(Strict):
     depth: Literal["exact", "kinect_azure"] = Field("exact", description=(
         "exact: only the exact depth/; kinect_azure: also depth_sensor/ (and depth_sensor_marker/, "
@@ -385,6 +441,7 @@ class SensorCfg(Strict):
     dark_below: float = Field(0.04, ge=0, le=1, description="no depth where the image's grey level is below this (0-1)")
     grazing_deg: float = Field(80.0, gt=0, le=90, description="no depth where the surface is seen this far off its normal")
     range_mm: Range = Field((250.0, 5460.0), description="working range (mm); no depth outside it")
+    rgb: RgbSensorCfg = RgbSensorCfg()
 
     @model_validator(mode="after")
     def _ranges(self):

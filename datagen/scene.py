@@ -19,7 +19,7 @@ from .recipe import Recipe
 
 SPLITS = {"train_pbr": 0, "test": 1, "val": 2}
 PATTERNS = ("noise", "voronoi", "wave", "checker", "brick", "magic")
-SUBSYSTEMS = ("objects", "physics", "materials", "lights", "cameras", "markers", "cycles", "sensor")  # append only
+SUBSYSTEMS = ("objects", "physics", "materials", "lights", "cameras", "markers", "cycles", "sensor", "camera")  # append only
 
 
 def scene_rngs(seed: int, split: str, scene_id: int) -> dict[str, np.random.Generator]:

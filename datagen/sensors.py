@@ -1,4 +1,5 @@
-"""Depth-sensor models applied to the exact rendered depth (plain numpy, seeded).
+"""Sensor models applied to what Cycles renders (plain numpy, seeded): a depth camera's view of the
+exact depth, and a colour camera's view of the linear light.
 
 `kinect_azure`: a time-of-flight camera as BlenderProc models one. Each pixel reads the exact depth a
 Gaussian lateral shift away (~0.25 px: the sensor's footprint and calibration jitter), plus axial
@@ -12,6 +13,9 @@ depths differ only where their exact depth or image differ, i.e. near the marker
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
+import cv2
 import numpy as np
 
 from .markers.influence import surface_points
@@ -63,3 +67,92 @@ def sensor_depth(kind: str, depth_mm, rgb, K, seed: int, cfg) -> np.ndarray | No
     if kind == "kinect_azure":
         return kinect_azure(depth_mm, rgb, K, seed, cfg)
     raise ValueError(f"unknown depth sensor {kind!r}")
+
+
+@dataclass(frozen=True)
+class CameraDraw:
+    """One view's colour-camera settings (`sensor.rgb`), drawn once and shared by its three twins."""
+    exposure_ev: float
+    wb_gains: tuple[float, float, float]  # R, G, B multipliers of linear light; G is 1
+    full_well_e: float
+    read_noise_e: float
+    blur_px: float
+    blur_deg: float
+    fstop: float | None
+    jpeg_quality: int | None
+    noise_seed: int
+
+    def record(self) -> dict:
+        return asdict(self)
+
+
+def draw_camera(rng: np.random.Generator, cfg) -> CameraDraw:
+    """The view's draw: every field consumes its random numbers in a fixed order whatever the recipe sets
+    or turns off, so that changing one effect changes no other draw."""
+    def u(r):
+        return float(r[0] + (r[1] - r[0]) * rng.random())
+
+    ev = u(cfg.exposure_ev)
+    r, b = u(cfg.white_balance), u(cfg.white_balance)
+    fw, rn = u(cfg.full_well_e), u(cfg.read_noise_e)
+    blur, deg = u(cfg.motion_blur_px), u((0.0, 180.0))
+    fstop = u(cfg.defocus_fstop or (1.0, 1.0))
+    lo, hi = cfg.jpeg_quality or (1, 1)
+    q = min(int(lo + (hi - lo + 1) * rng.random()), hi)
+    seed = int(rng.integers(0, 2**63 - 1))
+    return CameraDraw(ev, (r, 1.0, b), fw, rn, blur, deg, fstop if cfg.defocus_fstop else None,
+                      q if cfg.jpeg_quality else None, seed)
+
+
+def blur_kernel(length_px: float, angle_deg: float) -> np.ndarray | None:
+    """A normalised streak `length_px` long (anti-aliased line): the image of a point while the camera
+    turns during the exposure; None below half a pixel."""
+    if length_px < 0.5:
+        return None
+    n = int(np.ceil(length_px)) | 1
+    n += 2
+    k = np.zeros((n, n), np.float32)
+    c, h = (n - 1) / 2.0, length_px / 2.0
+    dx, dy = h * np.cos(np.radians(angle_deg)), h * np.sin(np.radians(angle_deg))
+    S = 16  # cv2.line's sub-pixel shift: endpoints in 1/16 px
+    p0 = (int(round((c - dx) * S)), int(round((c - dy) * S)))
+    p1 = (int(round((c + dx) * S)), int(round((c + dy) * S)))
+    cv2.line(k, p0, p1, 1.0, 1, cv2.LINE_AA, 4)
+    return k / k.sum()
+
+
+def expose(linear: np.ndarray, d: CameraDraw) -> np.ndarray:
+    """What the sensor records of the linear light (H x W x 3 float): exposure and white-balance error,
+    the shake streak, then shot and read noise, before any tone curve (noise is signal-dependent only
+    in linear light). The noise field is drawn whole from the view's seed, so equal inputs give equal
+    outputs pixel by pixel: the twins differ only where their light does (plus the streak's length)."""
+    x = np.asarray(linear, np.float32) * np.float32(2.0 ** d.exposure_ev) * np.asarray(d.wb_gains, np.float32)
+    k = blur_kernel(d.blur_px, d.blur_deg)
+    if k is not None:
+        x = cv2.filter2D(x, -1, k, borderType=cv2.BORDER_REFLECT)
+    n = np.random.default_rng(d.noise_seed).standard_normal(x.shape, dtype=np.float32)
+    e = np.maximum(x, 0.0) * np.float32(d.full_well_e)  # electrons
+    sigma = np.sqrt(e + np.float32(d.read_noise_e) ** 2) / np.float32(d.full_well_e)
+    return np.maximum(x + sigma * n, 0.0)
+
+
+def compress(rgb: np.ndarray, d: CameraDraw) -> np.ndarray:
+    """The 8-bit image after the camera's JPEG encoder (baseline JPEG codes each 8x8 block, 16x16 with
+    chroma subsampling, on its own: twins differ only in the blocks their markers touch)."""
+    if d.jpeg_quality is None:
+        return rgb
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, d.jpeg_quality])
+    if not ok:
+        raise RuntimeError("OpenCV could not encode a JPEG")
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
+def coc_px(depth_mm: np.ndarray, focus_mm: float, fstop: float, lens_mm: float, fx: float) -> float:
+    """The largest circle of confusion (diameter, px) of a thin lens focused at `focus_mm` over the
+    view's depths: how far defocus can carry a marker's change across the image."""
+    z = depth_mm[depth_mm > 0]
+    if z.size == 0:
+        return 0.0
+    aperture = lens_mm / fstop
+    c = aperture * np.abs(z - focus_mm) / (z * max(focus_mm - lens_mm, 1e-6))  # on the sensor / lens_mm
+    return float(c.max() * fx)

@@ -1,4 +1,5 @@
-"""Depth-sensor models: the noise they claim on planes the tests make, and twins that share it."""
+"""Sensor models: the noise the depth and colour cameras claim, on images the tests make, and twins
+that share it."""
 from __future__ import annotations
 
 import json
@@ -10,8 +11,8 @@ import pytest
 import yaml
 
 from datagen.geometry import Intrinsics
-from datagen.recipe import SensorCfg
-from datagen.sensors import kinect_azure
+from datagen.recipe import RgbSensorCfg, SensorCfg
+from datagen.sensors import CameraDraw, blur_kernel, coc_px, compress, draw_camera, expose, kinect_azure
 
 from conftest import TINY, datagen
 from helpers import scenes
@@ -74,18 +75,110 @@ def test_lateral_shift_moves_edges_by_about_its_sigma():
     assert not np.array_equal(d, kinect_azure(exact, grey, K, 6, cfg)[2:-2])
 
 
-@pytest.fixture(scope="module")
-def sensor_dataset(tmp_path_factory):
-    """One tiny scene (2 views, 160x120) rendered with sensor.depth: kinect_azure."""
-    root = tmp_path_factory.mktemp("sensor")
+# ---- the colour camera (numpy)
+
+def _draw(**kw) -> CameraDraw:
+    base = dict(exposure_ev=0.0, wb_gains=(1.0, 1.0, 1.0), full_well_e=5000.0, read_noise_e=4.0, blur_px=0.0,
+                blur_deg=0.0, fstop=None, jpeg_quality=None, noise_seed=11)
+    return CameraDraw(**{**base, **kw})
+
+
+def test_sensor_noise_is_poisson_gaussian_in_linear_light():
+    """On flat linear images the recorded variance is x / e + (r / e)^2 (shot noise of e electrons at
+    1.0, read noise r): within 3 % at four levels over 40,000 samples per channel (the standard error of
+    a sample variance here is 0.7 %); the mean is the exposed light, 2^ev times the white-balance gain,
+    within 4 standard errors."""
+    d = _draw(exposure_ev=0.5, wb_gains=(1.05, 1.0, 0.9))
+    gain = 2 ** 0.5 * np.array([1.05, 1.0, 0.9])
+    for x in (0.002, 0.05, 0.3, 0.8):
+        out = expose(np.full((200, 200, 3), x, np.float32), d).astype(np.float64)
+        for c in range(3):
+            mu = x * gain[c]
+            want = mu / 5000.0 + (4.0 / 5000.0) ** 2
+            got = out[..., c].var()
+            assert abs(got / want - 1) < 0.03, (x, c, got, want)
+            assert abs(out[..., c].mean() - mu) < 4 * np.sqrt(want / 40000), (x, c)
+
+
+def _blocks(mask: np.ndarray, n: int = 16) -> np.ndarray:
+    """The JPEG blocks (n x n from the top-left corner: 16 with 4:2:0 chroma) holding a pixel of `mask`,
+    and the 1 px around them that the decoder's chroma upsampling blends across a block's edge."""
+    out = np.zeros_like(mask)
+    for y, x in zip(*np.nonzero(mask)):
+        out[max(y // n * n - 1, 0):(y // n + 1) * n + 1, max(x // n * n - 1, 0):(x // n + 1) * n + 1] = True
+    return out
+
+
+def test_equal_light_gives_equal_pixels_and_the_streak_and_jpeg_stay_local():
+    """Two linear images that differ in one pixel: after the camera (1.9 px streak, JPEG q 85) they are
+    byte-identical outside the JPEG blocks within the streak's reach of that pixel (16x16, and the 1 px
+    the decoder blends across their edges), and differ inside; the same view seed gives the same image, another seed another."""
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.05, 0.6, (64, 96, 3)).astype(np.float32)
+    b = a.copy()
+    b[30, 50] += 0.3
+    d = _draw(blur_px=1.9, blur_deg=30.0, jpeg_quality=85)
+
+    def shoot(x, draw):
+        return compress(np.clip(np.sqrt(expose(x, draw)) * 255 + 0.5, 0, 255).astype(np.uint8), draw)  # any fixed curve
+
+    ia, ib = shoot(a, d), shoot(b, d)
+    assert np.array_equal(ia, shoot(a, d))
+    assert not np.array_equal(ia, shoot(a, _draw(blur_px=1.9, blur_deg=30.0, jpeg_quality=85, noise_seed=12)))
+    reach = np.zeros((64, 96), bool)
+    reach[28:32, 48:53] = True  # the streak: under 2 px from the pixel (rows 29-31 measured)
+    blocks = _blocks(reach)
+    assert blocks.sum() == 18 * 18  # one block and its decoder's 1 px spill
+    diff = np.abs(ia.astype(int) - ib.astype(int)).max(-1) > 0
+    assert diff[blocks].any() and not diff[~blocks].any()
+
+
+def test_streak_kernel_and_circle_of_confusion():
+    """The streak is a unit-sum line as long as asked (a horizontal 7 px streak spans 7-9 columns in one
+    to three rows); a thin lens's circle of confusion is 0 at the focus and f^2 / (N (z_f - f)) on the
+    sensor at infinity (f 25 mm, N 2, focus 500 mm: 0.658 mm, 26.3 px at 1000 px per focal length)."""
+    assert blur_kernel(0.4, 0.0) is None
+    k = blur_kernel(7.0, 0.0)
+    assert abs(k.sum() - 1) < 1e-6
+    cols, rows = (k.sum(0) > 0.01).sum(), (k.sum(1) > 0.01).sum()
+    assert 7 <= cols <= 9 and 1 <= rows <= 3, k.round(3)
+    assert coc_px(np.full((4, 4), 500.0), 500.0, 2.0, 25.0, 1000.0) == 0.0
+    far = coc_px(np.full((4, 4), 1e9), 500.0, 2.0, 25.0, 1000.0)
+    assert abs(far - 1000.0 * 12.5 / 475.0) < 1e-3
+
+
+def test_camera_draws_are_seeded_and_effects_draw_independently():
+    """A view's draw depends on its seed alone, and turning JPEG or defocus on changes no other field."""
+    off = RgbSensorCfg(model="realistic")
+    on = RgbSensorCfg(model="realistic", jpeg_quality=(70, 90), defocus_fstop=(2.0, 8.0))
+    a, b = draw_camera(np.random.default_rng(5), off), draw_camera(np.random.default_rng(5), on)
+    assert a.jpeg_quality is None and a.fstop is None and 70 <= b.jpeg_quality <= 90 and 2 <= b.fstop <= 8
+    for f in ("exposure_ev", "wb_gains", "full_well_e", "read_noise_e", "blur_px", "blur_deg", "noise_seed"):
+        assert getattr(a, f) == getattr(b, f), f
+    assert draw_camera(np.random.default_rng(5), off) == a != draw_camera(np.random.default_rng(6), off)
+
+
+# ---- renders
+
+CAMERA = {"model": "realistic", "motion_blur_px": [1.0, 2.0], "defocus_fstop": [1.4, 2.0], "jpeg_quality": [80, 90]}
+
+
+def _render(root, name: str, sensor: dict, *flags):
     data = yaml.safe_load(TINY.read_text())
     data.update(scenes=1)
-    data["sensor"] = {"depth": "kinect_azure"}
-    rec = root / "recipe.yaml"
+    data["sensor"] = sensor
+    rec = root / f"{name}.yaml"
     rec.write_text(yaml.safe_dump(data))
-    out = root / "ds"
-    datagen("render", rec, "--out", out, "--resolution", "160x120", "--no-progress")
+    out = root / name
+    datagen("render", rec, "--out", out, "--resolution", "160x120", "--no-progress", *flags)
     return out
+
+
+@pytest.fixture(scope="module")
+def sensor_dataset(tmp_path_factory):
+    """One tiny scene (2 views, 160x120) rendered with sensor.depth: kinect_azure and a realistic colour
+    camera (noise, exposure and white-balance error, streaks, defocus at f/1.4-2, JPEG)."""
+    return _render(tmp_path_factory.mktemp("sensor"), "ds", {"depth": "kinect_azure", "rgb": CAMERA})
 
 
 def _read(sd, d, n):
@@ -135,3 +228,69 @@ def test_masks_against_the_sensor_depth(sensor_dataset):
     shutil.rmtree(scenes(plain)[0] / "depth_sensor_marker")
     p = datagen("masks", plain, "--variant", "marker", "--depth", "sensor", "--no-progress", check=False)
     assert p.returncode == 2 and "depth_sensor_marker" in p.stderr and "kinect_azure" in p.stderr, p.stderr
+
+
+@pytest.fixture(scope="module")
+def camera_renders(tmp_path_factory):
+    """The scene of `sensor_dataset` with the ideal camera, with a realistic camera whose every effect is
+    off (exposure 0, gains 1, 10^7 electrons, no read noise, no streak), and with the full camera in
+    full twins (the defocus reach of influence twins is checked against them)."""
+    root = tmp_path_factory.mktemp("camera")
+    null = {"model": "realistic", "exposure_ev": [0, 0], "white_balance": [1, 1], "full_well_e": [1e7, 1e7],
+            "read_noise_e": [0, 0], "motion_blur_px": [0, 0]}
+    return {"ideal": _render(root, "ideal", {"depth": "kinect_azure"}),
+            "null": _render(root, "null", {"depth": "kinect_azure", "rgb": null}),
+            "full": _render(root, "full", {"depth": "kinect_azure", "rgb": CAMERA}, "--twins", "full")}
+
+
+def test_camera_model_keeps_labels_and_its_null_is_cycles_own_image(sensor_dataset, camera_renders):
+    """The colour camera changes the images and nothing else: labels, masks, exact depth and marker truth
+    are byte-identical to the ideal camera's. With every effect off its linear render goes through the
+    scene's own tone curve (AgX) to within 1/255 of Cycles' 8-bit output (the noise left at 10^7
+    electrons is 0.03 % of full scale), so the camera model starts from the light Cycles computed.
+    Each view's draws are recorded in scene_sensor.json; the realistic images differ from the ideal."""
+    ideal, null = scenes(camera_renders["ideal"])[0], scenes(camera_renders["null"])[0]
+    real = scenes(sensor_dataset)[0]
+    for f in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json", "scene_markers.json"):
+        assert (real / f).read_bytes() == (ideal / f).read_bytes() == (null / f).read_bytes(), f
+    for d in ("depth", "mask", "mask_visib", "mask_marker", "depth_marker", "mask_markeraug_id"):
+        for p in sorted((ideal / d).iterdir()):
+            assert (real / d / p.name).read_bytes() == p.read_bytes(), (d, p.name)
+    assert not (ideal / "scene_sensor.json").exists()
+    rec = json.loads((real / "scene_sensor.json").read_text())
+    assert sorted(rec) == ["0", "1"] and all(r["fstop"] and r["jpeg_quality"] and r["focus_mm"] > 0 for r in rec.values())
+    for d in ("rgb", "rgb_marker", "rgb_markeraug"):
+        for p in sorted((ideal / d).iterdir()):
+            a, b = _read(ideal, d, p.name), _read(null, d, p.name)
+            assert np.abs(a - b).max() <= 1, (d, p.name)
+            assert np.abs(_read(real, d, p.name) - a).mean() > 2, (d, p.name)
+
+
+def test_camera_twins_differ_only_near_their_markers_and_meet_the_twin_bound(sensor_dataset, camera_renders):
+    """The three twins share the view's camera draw and noise field: outside the 16 px JPEG blocks within
+    the streak's reach of the twin's render borders (and the decoder's 1 px spill) their images are
+    byte-identical. Under defocus the
+    influence twins still meet the twins bound against full twins (the borders grow by the largest
+    circle of confusion), with labels byte-identical."""
+    from datagen.bench import twin_bound
+    from datagen.markers.influence import boxes_mask
+    sd = scenes(sensor_dataset)[0]
+    twins = json.loads((sd / "scene_twins.json").read_text())["boxes"]
+    rec = json.loads((sd / "scene_sensor.json").read_text())
+    compared = 0
+    for im_key, per_variant in twins.items():
+        name = f"{int(im_key):06d}.png"
+        plain = _read(sd, "rgb", name)
+        for v, boxes in per_variant.items():
+            r = int(np.ceil(rec[im_key]["blur_px"])) + 1
+            near = cv2.dilate(boxes_mask(boxes, plain.shape[:2]).astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8))
+            blocks = _blocks(near > 0)
+            twin = _read(sd, f"rgb_{v}", name)
+            assert np.array_equal(twin[~blocks], plain[~blocks]), (name, v)
+            assert (twin != plain).any()
+            compared += int((~blocks).sum())
+    assert compared > 0
+    b = twin_bound(sensor_dataset, camera_renders["full"])
+    assert b["meets_bound"] and b["twins"] == 4, b
+    for f in ("scene_gt.json", "scene_markers.json", "scene_sensor.json"):
+        assert (sd / f).read_bytes() == (scenes(camera_renders["full"])[0] / f).read_bytes(), f

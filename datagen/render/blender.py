@@ -126,6 +126,7 @@ class BlenderScene:
         self.objects: dict[str, bpy.types.Object] = {}
         self.markers: dict[str, list[bpy.types.Object]] = {}
         self.pass_index: dict[str, int] = {}
+        self.focus: tuple[float, float] | None = None  # (focus mm, f-number) of the beauty renders
         self._tmp = Path(tempfile.mkdtemp(prefix="datagen_render_"))
 
     # ------------------------------------------------------------------ build
@@ -438,6 +439,15 @@ class BlenderScene:
     def set_camera(self, T_world_cam_cv_mm: np.ndarray) -> None:
         _set_matrix(self.camera, _to_m(opencv_cam_world_to_blender(np.asarray(T_world_cam_cv_mm, float))))
 
+    def set_focus(self, focus_mm: float | None, fstop: float | None = None) -> None:
+        """Depth of field for the beauty renders (a thin lens at the intrinsics' focal length, focused
+        `focus_mm` along the optical axis at `fstop`); None: a pinhole. Label renders stay pinhole."""
+        self.focus = None if focus_mm is None else (float(focus_mm), float(fstop))
+
+    @property
+    def lens_mm(self) -> float:
+        return float(self.camera.data.lens)
+
     def render_beauty(self, cfg, seed: int, region: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, float]:
         """Path-traced RGB (uint8, H x W x 3) and the render seconds.
 
@@ -454,15 +464,16 @@ class BlenderScene:
         self.sc.render.use_border = False
         return read_image(raw), dt
 
-    def render_passes(self, cfg, seed: int, region: tuple[int, int, int, int] | None = None
-                      ) -> tuple[dict[str, np.ndarray], float]:
+    def render_passes(self, cfg, seed: int, region: tuple[int, int, int, int] | None = None,
+                      guides: bool = True) -> tuple[dict[str, np.ndarray], float]:
         """The noisy beauty as the denoiser takes it: linear RGB, albedo and normal guides (float32,
         H x W x 3 each, top row first) and the render seconds. Twins composited from these in their
         borders and denoised afterwards (`denoise`) agree with denoised full twins; a frame denoised
-        inside its border does not (OIDN sees only the border)."""
+        inside its border does not (OIDN sees only the border). `guides=False`: the linear RGB alone
+        (what a camera model takes)."""
         self._setup_beauty(cfg, seed, region, denoise=False)
         vl = self.sc.view_layers[0]
-        vl.cycles.denoising_store_passes = True
+        vl.cycles.denoising_store_passes = guides
         s = self.sc.render.image_settings
         s.media_type = "MULTI_LAYER_IMAGE"
         s.file_format, s.color_depth, s.exr_codec = "OPEN_EXR_MULTILAYER", "32", "ZIP"
@@ -476,51 +487,77 @@ class BlenderScene:
             self.sc.render.use_border = False
         dt = time.perf_counter() - t0
         want = {"rgb": ("Combined", "RGB"), "albedo": ("Denoising Albedo", "RGB"), "normal": ("Denoising Normal", "XYZ")}
+        if not guides:
+            want = {"rgb": want["rgb"]}
         ch = _exr_channels(path, [f"{p}.{c}" for p, comps in want.values() for c in comps])
         return {k: np.stack([ch[f"{p}.{c}"] for c in comps], -1).astype(np.float32)
                 for k, (p, comps) in want.items()}, dt
 
-    def denoise(self, passes: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+    def denoise(self, passes: dict[str, np.ndarray], linear: bool = False) -> tuple[np.ndarray, float]:
         """OpenImageDenoise on full-frame passes (the compositor's Denoise node: albedo and normal
         guides, accurate prefilter, high quality, HDR), then the scene's view transform to uint8 RGB,
-        as `render_beauty` writes it. Returns the image and the seconds."""
+        as `render_beauty` writes it (`linear`: the denoised linear RGB, float32, for a camera model).
+        Returns the image and the seconds."""
+        return self._composite("denoise", passes, linear)
+
+    def tone_map(self, linear: np.ndarray) -> tuple[np.ndarray, float]:
+        """Linear RGB (H x W x 3 float) through the scene's view transform (AgX or Standard) to uint8
+        RGB, exactly as Cycles' own output is: the camera model's noise goes in before the tone curve."""
+        return self._composite("tonemap", {"rgb": linear}, False)
+
+    def _composite(self, kind: str, passes: dict[str, np.ndarray], linear: bool) -> tuple[np.ndarray, float]:
+        """Run a compositor-only scene (`denoise`: the Denoise node; `tonemap`: nothing) on float images."""
         sc, W, H = self.sc, self.intr.width, self.intr.height
-        ds = bpy.data.scenes.get("datagen_denoise")
+        name = f"datagen_{kind}"
+        keys = ("rgb", "albedo", "normal") if kind == "denoise" else ("rgb",)
+        ds = bpy.data.scenes.get(name)
         if ds is None:  # a scene with no render layers: rendering it only runs its compositor
-            ds = bpy.data.scenes.new("datagen_denoise")
+            ds = bpy.data.scenes.new(name)
             ds.render.resolution_x, ds.render.resolution_y, ds.render.resolution_percentage = W, H, 100
             _repeatable_output(ds)
             ds.view_settings.view_transform = sc.view_settings.view_transform
             ds.view_settings.look = sc.view_settings.look
             ds.render.compositor_denoise_final_quality = "HIGH"
-            tree = bpy.data.node_groups.new("datagen_denoise", "CompositorNodeTree")
+            tree = bpy.data.node_groups.new(name, "CompositorNodeTree")
             ds.compositing_node_group = tree
             tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-            node = tree.nodes.new("CompositorNodeDenoise")
-            node.inputs["Prefilter"].default_value = "Accurate"
-            node.inputs["HDR"].default_value = True
             out = tree.nodes.new("NodeGroupOutput")
-            tree.links.new(node.outputs["Image"], out.inputs[0])
-            for key, sock in (("rgb", "Image"), ("albedo", "Albedo"), ("normal", "Normal")):
-                im = bpy.data.images.new(f"datagen_denoise_{key}", W, H, alpha=True, float_buffer=True)
+            node = None
+            if kind == "denoise":
+                node = tree.nodes.new("CompositorNodeDenoise")
+                node.inputs["Prefilter"].default_value = "Accurate"
+                node.inputs["HDR"].default_value = True
+                tree.links.new(node.outputs["Image"], out.inputs[0])
+            for key, sock in zip(keys, ("Image", "Albedo", "Normal")):
+                im = bpy.data.images.new(f"{name}_{key}", W, H, alpha=True, float_buffer=True)
                 im.colorspace_settings.name = "Non-Color" if key == "normal" else "Linear Rec.709"
                 n = tree.nodes.new("CompositorNodeImage")
                 n.image = im
-                tree.links.new(n.outputs["Image"], node.inputs[sock])
-            _png_output(ds)
+                tree.links.new(n.outputs["Image"], node.inputs[sock] if node is not None else out.inputs[0])
+        ds.view_settings.view_transform = sc.view_settings.view_transform  # the room style may change it
         gpu = self.device is not None and self.device.type != "CPU"
         ds.render.compositor_device = "CPU"  # the GPU compositor needs a GPU context headless bpy may lack
         ds.render.compositor_denoise_device = "AUTO" if gpu else "CPU"  # OIDN itself on the rendering GPU
         t0 = time.perf_counter()
-        for key in ("rgb", "albedo", "normal"):
-            im = bpy.data.images[f"datagen_denoise_{key}"]
+        for key in keys:
+            im = bpy.data.images[f"{name}_{key}"]
             rgba = np.ones((H, W, 4), np.float32)
             rgba[..., :3] = passes[key]
             im.pixels.foreach_set(rgba[::-1].ravel())  # Blender's rows run bottom up
             im.pack()  # the compositor reads the packed buffer, not the unsaved pixels
-        raw = self._tmp / f"denoised_{os.getpid()}.png"
+        if linear:
+            s = ds.render.image_settings
+            s.media_type = "IMAGE"
+            s.file_format, s.color_depth, s.exr_codec, s.color_mode = "OPEN_EXR", "32", "ZIP", "RGB"
+            raw = self._tmp / f"{kind}_{os.getpid()}.exr"
+        else:
+            _png_output(ds)
+            raw = self._tmp / f"{kind}_{os.getpid()}.png"
         ds.render.filepath = str(raw)
         bpy.ops.render.render(write_still=True, scene=ds.name)
+        if linear:
+            ch = _exr_channels(raw, ["R", "G", "B"])
+            return np.stack([ch["R"], ch["G"], ch["B"]], -1).astype(np.float32), time.perf_counter() - t0
         return read_image(raw), time.perf_counter() - t0
 
     def _setup_beauty(self, cfg, seed: int, region, denoise: bool) -> None:
@@ -552,6 +589,10 @@ class BlenderScene:
         c.use_light_tree = cfg.light_tree
         c.filter_width = 1.5
         c.seed = seed
+        dof = self.camera.data.dof
+        dof.use_dof = self.focus is not None
+        if dof.use_dof:
+            dof.focus_distance, dof.aperture_fstop = self.focus[0] * MM, self.focus[1]
 
     def render_labels(self, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
         """Exact per-pixel Z depth (mm, 0 = none) and object pass index at pixel centres.
@@ -567,6 +608,7 @@ class BlenderScene:
         c.max_bounces = 0
         c.filter_width = 0.01
         c.seed = seed
+        self.camera.data.dof.use_dof = False  # depth and masks of the ray through each pixel centre
         s = sc.render.image_settings
         s.media_type = "MULTI_LAYER_IMAGE"
         s.file_format = "OPEN_EXR_MULTILAYER"

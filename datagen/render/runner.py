@@ -29,13 +29,13 @@ from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atom
 from ..geometry import Intrinsics, invert_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir, write_content_record
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
-from ..markers.influence import camera_lights, influence_region, region_boxes
+from ..markers.influence import PAD_PX, camera_lights, influence_region, region_boxes
 from ..markers.placement import Obstacle, sample_markers_on_host
 from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
-from ..sensors import sensor_depth
+from ..sensors import coc_px, compress, draw_camera, expose, sensor_depth
 
 log = logging.getLogger("datagen.render")
 VARIANTS = ("marker", "markeraug")
@@ -179,7 +179,7 @@ class SceneRenderer:
         R = self.recipe
         t = {"build": 0.0, "physics": 0.0, "camera_sampling": 0.0, "labels": 0.0, "markers": 0.0,
              "render_rgb": 0.0, "render_rgb_marker": 0.0, "render_rgb_markeraug": 0.0, "twin_regions": 0.0,
-             "denoise": 0.0, "write": 0.0}
+             "denoise": 0.0, "camera_model": 0.0, "write": 0.0}
         t0 = time.perf_counter()
         desc = sample_scene(R, self.library, scene_id, split, seed)
         rngs = scene_rngs(seed, split, scene_id)
@@ -226,7 +226,9 @@ class SceneRenderer:
         sensing = R.sensor.depth != "exact"
         if sensing:  # the depth sensor's view of each twin, beside the exact depths
             dirs += ["depth_sensor", "depth_sensor_marker", "depth_sensor_markeraug"]
-        srng = rngs["sensor"]
+        srng, camrng = rngs["sensor"], rngs["camera"]
+        realistic = R.sensor.rgb.model == "realistic"
+        scene_sensor = {}
         for d in dirs:
             (folder / d).mkdir(parents=True, exist_ok=True)
         scene_gt, scene_camera, scene_info, scene_markers, cams, twin_boxes = {}, {}, {}, {}, [], {}
@@ -235,6 +237,7 @@ class SceneRenderer:
         for im_id in range(C.views_per_scene):
             view_seed = desc.cycles_seed + im_id
             sensor_seed = int(srng.integers(0, 2**63 - 1))  # one per view, the same for its three twins
+            cdraw = draw_camera(camrng, R.sensor.rgb) if realistic else None  # likewise shared
             # ---- camera: sample until the looked-at target is visible enough
             t0 = time.perf_counter()
             lab_time = 0.0
@@ -272,7 +275,7 @@ class SceneRenderer:
                 visib = index == self.bs.pass_index[look.name]
                 frac = visib.sum() / full.sum() if full is not None and full.sum() > 0 else 0.0
                 if frac >= C.min_visib_fract and visib.sum() > 0:
-                    accepted = (Twc, Tcw, depth, index, sil, poses_c, boxes, crossing)
+                    accepted = (Twc, Tcw, depth, index, sil, poses_c, boxes, crossing, float(pc[2]))
                     break
             t["labels"] += lab_time
             t["camera_sampling"] += time.perf_counter() - t0 - lab_time
@@ -281,7 +284,13 @@ class SceneRenderer:
                     f"scene {scene_id} view {im_id}: no camera met the constraints in cameras.max_tries="
                     f"{C.max_tries} tries (cameras.min_visib_fract={C.min_visib_fract}, cameras.distance_mm="
                     f"{list(C.distance_mm)}, cameras.elevation_deg={list(C.elevation_deg)}); relax them")
-            Twc, Tcw, depth, index, sil, poses_c, boxes, crossing = accepted
+            Twc, Tcw, depth, index, sil, poses_c, boxes, crossing, focus_mm = accepted
+            pad = PAD_PX
+            if cdraw is not None:
+                scene_sensor[str(im_id)] = {**cdraw.record(), "focus_mm": focus_mm if cdraw.fstop else None}
+                if cdraw.fstop is not None:  # defocus carries a marker's change up to a blur radius away
+                    self.bs.set_focus(focus_mm, cdraw.fstop)
+                    pad += int(np.ceil(coc_px(depth, focus_mm, cdraw.fstop, self.bs.lens_mm, K[0, 0]) / 2)) + 1
 
             # ---- random markers for this view
             t0 = time.perf_counter()
@@ -303,14 +312,32 @@ class SceneRenderer:
             rc = R.render
             self.bs.show_markers(None)
             passes = rc.denoiser == "oidn"  # denoised after compositing: twins agree with full ones
-            with quiet_stdout():
+            layered = passes or realistic  # float images, composited before denoising and the camera model
+
+            def beauty(border):
+                if layered:
+                    return self.bs.render_passes(rc, view_seed, border, guides=passes)
+                return self.bs.render_beauty(rc, view_seed, border)
+
+            def finish(img):
+                """The written 8-bit image of a composited twin: denoised, then the camera model."""
                 if passes:
-                    plain_p, dt = self.bs.render_passes(rc, view_seed)
-                    plain, dt_d = self.bs.denoise(plain_p)
+                    img, dt_d = self.bs.denoise(img, linear=realistic)
                     t["denoise"] += dt_d
-                else:
-                    plain, dt = self.bs.render_beauty(rc, view_seed)
-            t["render_rgb"] += dt
+                elif realistic:
+                    img = img["rgb"]
+                if not realistic:
+                    return img
+                t0 = time.perf_counter()
+                out, _ = self.bs.tone_map(expose(img, cdraw))
+                out = compress(out, cdraw)
+                t["camera_model"] += time.perf_counter() - t0
+                return out
+
+            with quiet_stdout():
+                plain_p, dt = beauty(None)
+                t["render_rgb"] += dt
+                plain = finish(plain_p)
             write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
             variant_passes, variant_rgb = {}, {}
             lights = camera_lights(desc.lights(), Tcw) if rc.twins == "influence" else []
@@ -324,34 +351,32 @@ class SceneRenderer:
                 if rc.twins == "influence":  # only where these markers can change the image
                     t0 = time.perf_counter()
                     region = influence_region(depth, K, np.reshape(centers, (-1, 3)), [m["radius"] for m in spec],
-                                              lights, i_v >= MARKER_BASE)
+                                              lights, i_v >= MARKER_BASE, pad=pad)
                     borders = region_boxes(region)
                     t["twin_regions"] += time.perf_counter() - t0
                 else:
                     borders = [(0, 0, W, H)]
-                img = {k: a.copy() for k, a in plain_p.items()} if passes else plain.copy()
+                img = {k: a.copy() for k, a in plain_p.items()} if layered else plain_p.copy()
                 dt = 0.0
                 for box in borders:
                     x0, y0, x1, y1 = box
                     border = None if box == (0, 0, W, H) else box
                     with quiet_stdout():
-                        if passes:
-                            part, dt_box = self.bs.render_passes(rc, view_seed, border)
-                            for k in img:
-                                img[k][y0:y1, x0:x1] = part[k][y0:y1, x0:x1]
-                        else:
-                            part, dt_box = self.bs.render_beauty(rc, view_seed, border)
-                            img[y0:y1, x0:x1] = part[y0:y1, x0:x1]
+                        part, dt_box = beauty(border)
+                    if layered:
+                        for k in img:
+                            img[k][y0:y1, x0:x1] = part[k][y0:y1, x0:x1]
+                    else:
+                        img[y0:y1, x0:x1] = part[y0:y1, x0:x1]
                     dt += dt_box
                 t[f"render_rgb_{variant}"] += dt
-                if passes:
-                    with quiet_stdout():
-                        img, dt_d = self.bs.denoise(img)
-                    t["denoise"] += dt_d
+                with quiet_stdout():
+                    img = finish(img)
                 write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
                 variant_rgb[variant] = img
                 twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
                 variant_passes[variant] = (d_v, i_v, spec, centers)
+            self.bs.set_focus(None)
             self.bs.show_markers(None)
 
             # ---- labels
@@ -412,6 +437,8 @@ class SceneRenderer:
         write_json_atomic(folder / "scene_markers.json", scene_markers)
         # the render borders each twin was rendered in (x0, y0, x1, y1), composited onto rgb/
         write_json_atomic(folder / "scene_twins.json", {"mode": R.render.twins, "boxes": twin_boxes})
+        if realistic:  # each view's colour-camera draw (sensor.rgb), shared by its three twins
+            write_json_atomic(folder / "scene_sensor.json", scene_sensor)
         world = desc.to_json()
         world["physics"] = physics
         world["cameras_world"] = cams
