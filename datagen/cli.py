@@ -61,6 +61,28 @@ def cmd_sheet_materials(a) -> int:
     return 0
 
 
+def cmd_image_stats(a) -> int:
+    from .fileio import write_bytes_atomic, write_json_atomic
+    from .guard import check_out
+    from .imstats import summarise, table
+    sets = {}
+    for item in a.sets:
+        name, sep, source = item.partition("=")
+        if not sep or not name or not source:
+            raise DatagenError(f"image-stats: '{item}' is not NAME=SOURCE (e.g. realistic=output/default, "
+                               f"photos=skimage)")
+        sets[name] = source
+    res = summarise(sets, a.n, a.short_side)
+    text = table(res)
+    if a.out:
+        out = check_out(a.out, "--out", tuple(v for v in sets.values() if v != "skimage"))
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "image_stats.json", res)
+        write_bytes_atomic(out / "image_stats.md", (text + "\n").encode())
+    print(text)
+    return 0
+
+
 def cmd_objects(a) -> int:
     from .objects import build_shipped_library
     out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
@@ -517,6 +539,15 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--samples", type=int_in(1, 65_536, " (Cycles' limit)"), default=16, help="Cycles samples per tile")
     sm.add_argument("--seed", type=SEED, default=0, help="seed of the families' parameters and of Cycles")
     sm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0, help="CPU threads (0: all cores)")
+
+    st = _command(sub, "image-stats", "saturation, colourfulness and power-spectrum slope and peak of image sets",
+                  "datagen image-stats realistic=output/default photos=skimage --short-side 480", cmd_image_stats)
+    st.add_argument("sets", nargs="+", help="NAME=SOURCE: a dataset (its markerless rgb/), a folder of images, "
+                    "or 'skimage' (its six bundled colour photographs)")
+    st.add_argument("--n", type=int_in(1, 100_000), default=50, help="images per set (the first, in order)")
+    st.add_argument("--short-side", type=int_in(32, 8192), default=None,
+                    help="resize every image to this short side first (compare sets at one scale)")
+    st.add_argument("--out", default=None, help="folder for image_stats.json and image_stats.md")
 
     o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
                  "datagen objects --out objects", cmd_objects)

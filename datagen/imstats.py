@@ -1,0 +1,114 @@
+"""Image statistics that tell renders from photographs (plain numpy): how colourful, and how the power
+spectrum falls.
+
+Natural images have a radial power spectrum close to a power law, P(f) ~ f^slope with slope near -2
+(-1.6 to -3 across scenes); repeating patterns put sharp peaks into it, and render noise flattens its
+top. Saturated domain-randomised textures show as high saturation and colourfulness (Hasler and
+Suesstrunk's metric, 2003: about 15 is "slightly colourful", 33 "moderately", 59 "highly").
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from skimage.color import rgb2gray, rgb2hsv
+
+from .errors import DatagenError
+from .bop.reader import IMAGE_EXTS
+from .fileio import read_image
+
+# skimage's bundled colour photographs of real scenes (no download): people, animals, objects, a room
+SKIMAGE_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "motorcycle_left", "motorcycle_right")
+BAND = (4.0, 0.25)  # fitted band: 4 cycles per image to a quarter of the sampling rate (cycles per pixel)
+
+
+def colourfulness(rgb: np.ndarray) -> float:
+    """Hasler and Suesstrunk's colourfulness of an 8-bit RGB image."""
+    x = rgb.astype(np.float64)
+    rg = x[..., 0] - x[..., 1]
+    yb = 0.5 * (x[..., 0] + x[..., 1]) - x[..., 2]
+    return float(np.hypot(rg.std(), yb.std()) + 0.3 * np.hypot(rg.mean(), yb.mean()))
+
+
+def spectrum(rgb: np.ndarray) -> tuple[float, float]:
+    """The radial power spectrum's log-log slope over `BAND`, fitted to log-spaced ring means, and its
+    largest peak: the most any one frequency stands above the mean of its ring (dB). Luminance, mean
+    removed, under a Hann window (no edge cross)."""
+    g = rgb2gray(rgb).astype(np.float64)
+    H, W = g.shape
+    g = (g - g.mean()) * np.outer(np.hanning(H), np.hanning(W))
+    P = np.abs(np.fft.fftshift(np.fft.fft2(g))) ** 2
+    fy = np.fft.fftshift(np.fft.fftfreq(H))[:, None]
+    fx = np.fft.fftshift(np.fft.fftfreq(W))[None, :]
+    f = np.hypot(fx, fy)
+    lo, hi = BAND[0] / min(H, W), BAND[1]
+    edges = np.geomspace(lo, hi, 21)
+    ring = np.digitize(f, edges) - 1  # -1 below the band, 20 above it
+    inside = (ring >= 0) & (ring < 20)
+    means = np.array([P[ring == k].mean() if (ring == k).any() else np.nan for k in range(20)])
+    centres = np.sqrt(edges[:-1] * edges[1:])
+    ok = np.isfinite(means) & (means > 0)
+    if ok.sum() < 3:
+        raise DatagenError(f"an image of {W}x{H} is too small for its spectrum (needs > {int(4 / BAND[1]) * 4} px)")
+    slope = float(np.polyfit(np.log(centres[ok]), np.log(means[ok]), 1)[0])
+    ratio = P[inside] / means[ring[inside]]
+    peak = float(10 * np.log10(np.nanmax(ratio)))
+    return slope, peak
+
+
+def image_stats(rgb: np.ndarray) -> dict[str, float]:
+    slope, peak = spectrum(rgb)
+    return {"saturation": float(rgb2hsv(rgb)[..., 1].mean()), "colourfulness": colourfulness(rgb),
+            "spectrum_slope": slope, "spectrum_peak_db": peak}
+
+
+def _resized(rgb: np.ndarray, short_side: int | None) -> np.ndarray:
+    import cv2
+    if not short_side or min(rgb.shape[:2]) == short_side:
+        return rgb
+    s = short_side / min(rgb.shape[:2])
+    size = (max(1, round(rgb.shape[1] * s)), max(1, round(rgb.shape[0] * s)))
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+
+
+def image_set(source: str, n: int) -> list[tuple[str, np.ndarray]]:
+    """Up to `n` images by name: `skimage` (its bundled photographs), a dataset root (the markerless
+    rgb/ of every scene, in order), or a folder of images."""
+    if source == "skimage":
+        from skimage import data
+        left, right, _ = data.stereo_motorcycle()
+        photos = {"motorcycle_left": left, "motorcycle_right": right}
+        return [(name, photos[name] if name in photos else getattr(data, name)()) for name in SKIMAGE_PHOTOS][:n]
+    root = Path(source)
+    if not root.is_dir():
+        raise DatagenError(f"{root}: not a folder; give a dataset, a folder of images or 'skimage'")
+    paths = [p for p in sorted(root.glob("*/*/rgb/*")) if p.suffix.lower() in IMAGE_EXTS] or \
+        [p for p in sorted(root.iterdir()) if p.suffix.lower() in IMAGE_EXTS]
+    if not paths:
+        raise DatagenError(f"{root}: no images (looked for a dataset's */*/rgb/ and images in the folder)")
+    out = []
+    for p in paths[:n]:
+        im = read_image(p)
+        out.append((str(p.relative_to(root)), im[..., :3] if im.ndim == 3 else np.repeat(im[..., None], 3, -1)))
+    return out
+
+
+def summarise(sets: dict[str, str], n: int = 50, short_side: int | None = None) -> dict[str, dict]:
+    """Per set: the number of images and each statistic's mean and standard deviation (photos resized
+    to `short_side` first, so the fitted band covers the same image scales)."""
+    out = {}
+    for name, source in sets.items():
+        rows = [image_stats(_resized(im, short_side)) for _, im in image_set(source, n)]
+        out[name] = {"images": len(rows), "source": source,
+                     **{k: {"mean": float(np.mean([r[k] for r in rows])), "std": float(np.std([r[k] for r in rows]))}
+                        for k in rows[0]}}
+    return out
+
+
+def table(summary: dict[str, dict]) -> str:
+    keys = ("saturation", "colourfulness", "spectrum_slope", "spectrum_peak_db")
+    lines = ["| set | images | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
+    for name, s in summary.items():
+        lines.append(f"| {name} | {s['images']} | " +
+                     " | ".join(f"{s[k]['mean']:.3g} ± {s[k]['std']:.2g}" for k in keys) + " |")
+    return "\n".join(lines)
