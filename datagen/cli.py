@@ -346,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="visibility tolerance in marker radii (plus depth_scale)")
     m.add_argument("--depth", default="exact", choices=["exact", "sensor"],
                    help="depth the visibility test reads: the twin's exact depth, or the depth sensor's "
-                        "(depth_sensor_<variant>/, a render with sensor.depth: kinect_azure), as on a real capture")
+                        "(depth_sensor_<variant>/, a render with sensor.depth: kinect_azure or stereo), as on a real capture")
     _progress(m)
 
     from .inpaint.backends import BACKENDS

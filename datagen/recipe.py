@@ -431,10 +431,14 @@ class RgbSensorCfg(Strict):
 
 
 class SensorCfg(Strict):
-    depth: Literal["exact", "kinect_azure"] = Field("exact", description=(
+    depth: Literal["exact", "kinect_azure", "stereo"] = Field("exact", description=(
         "exact: only the exact depth/; kinect_azure: also depth_sensor/ (and depth_sensor_marker/, "
         "depth_sensor_markeraug/), a time-of-flight model (datagen/sensors.py): lateral shifts, distance-"
-        "dependent axial noise, holes on dark and grazing surfaces and outside the range; labels stay exact"))
+        "dependent axial noise, holes on dark and grazing surfaces and outside the range; stereo: the same "
+        "folders from a second camera stereo_baseline_mm to the right (each twin rendered there too) and "
+        "OpenCV's semi-global matching; labels stay exact"))
+    stereo_baseline_mm: float = Field(50.0, ge=5, le=1000, description="stereo: the right camera's offset (mm)")
+    stereo_block_px: int = Field(5, ge=3, le=21, description="stereo: the matching block size (odd, px)")
     lateral_sigma_px: float = Field(0.25, ge=0, le=5, description="Gaussian lateral shift of each depth pixel (px)")
     axial_sigma_mm: tuple[float, float, float] = Field((0.5, 0.233, 0.267), description=(
         "axial noise sigma = a + b z + c z^2 (mm, z in m): 0.6 mm at 0.4 m, 1 mm at 1 m, 3.6 mm at 3 m"))
@@ -446,6 +450,8 @@ class SensorCfg(Strict):
     @model_validator(mode="after")
     def _ranges(self):
         _check_range(self.range_mm, 0, MAX_MM)
+        if self.stereo_block_px % 2 == 0:
+            raise ValueError(f"stereo_block_px {self.stereo_block_px} must be odd (OpenCV's block matcher)")
         if min(self.axial_sigma_mm) < 0 or max(self.axial_sigma_mm) > 100:
             raise ValueError("axial_sigma_mm coefficients must be in [0, 100] (mm, mm/m, mm/m^2)")
         return self

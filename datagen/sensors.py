@@ -60,12 +60,43 @@ def kinect_azure(depth_mm: np.ndarray, rgb: np.ndarray, K: np.ndarray, seed: int
     return out
 
 
-def sensor_depth(kind: str, depth_mm, rgb, K, seed: int, cfg) -> np.ndarray | None:
-    """The recipe's depth sensor applied to one image, or None for `exact` (no sensor output)."""
+def stereo_disparities(fx: float, baseline_mm: float, near_mm: float, width: int) -> int:
+    """The disparity search range (a multiple of 16, as OpenCV needs) that reaches the nearest depth of
+    the working range, at most half the image width."""
+    need = fx * baseline_mm / max(near_mm, 1e-6)
+    return int(min(max(16, np.ceil(need / 16) * 16), max(16, width // 2 // 16 * 16)))
+
+
+def stereo(left: np.ndarray, right: np.ndarray, K: np.ndarray, cfg) -> np.ndarray:
+    """Depth (mm, float64, 0 = none) of the left camera from a rectified pair (8-bit RGB; the right
+    camera `cfg.stereo_baseline_mm` to the right, same intrinsics) by OpenCV's semi-global matching:
+    Z = fx B / d. No depth where matching fails (too little texture, occluded in the right image, the
+    left band no disparity reaches) or outside the working range. Deterministic."""
+    H, W = left.shape[:2]
+    fx, B = float(K[0, 0]), float(cfg.stereo_baseline_mm)
+    n = stereo_disparities(fx, B, cfg.range_mm[0], W)
+    bs = int(cfg.stereo_block_px)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=n, blockSize=bs, P1=8 * 3 * bs * bs,
+                                 P2=32 * 3 * bs * bs, disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100,
+                                 speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    d = sgbm.compute(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY))
+    d = d.astype(np.float64) / 16.0  # OpenCV's fixed point: 4 fractional bits
+    z = np.zeros((H, W), np.float64)
+    ok = d > 0
+    z[ok] = fx * B / d[ok]
+    z[(z < cfg.range_mm[0]) | (z > cfg.range_mm[1])] = 0.0
+    return z
+
+
+def sensor_depth(kind: str, depth_mm, rgb, K, seed: int, cfg, right=None) -> np.ndarray | None:
+    """The recipe's depth sensor applied to one image (`right`: the stereo pair's right image), or None
+    for `exact` (no sensor output)."""
     if kind == "exact":
         return None
     if kind == "kinect_azure":
         return kinect_azure(depth_mm, rgb, K, seed, cfg)
+    if kind == "stereo":
+        return stereo(rgb, right, K, cfg)
     raise ValueError(f"unknown depth sensor {kind!r}")
 
 

@@ -12,7 +12,8 @@ import yaml
 
 from datagen.geometry import Intrinsics
 from datagen.recipe import RgbSensorCfg, SensorCfg
-from datagen.sensors import CameraDraw, blur_kernel, coc_px, compress, draw_camera, expose, kinect_azure
+from datagen.sensors import (CameraDraw, blur_kernel, coc_px, compress, draw_camera, expose, kinect_azure, sensor_depth,
+                             stereo_disparities)
 
 from conftest import TINY, datagen
 from helpers import scenes
@@ -294,3 +295,66 @@ def test_camera_twins_differ_only_near_their_markers_and_meet_the_twin_bound(sen
     assert b["meets_bound"] and b["twins"] == 4, b
     for f in ("scene_gt.json", "scene_markers.json", "scene_sensor.json"):
         assert (sd / f).read_bytes() == (scenes(camera_renders["full"])[0] / f).read_bytes(), f
+
+
+# ---- stereo
+
+def test_stereo_recovers_a_plane_from_a_rectified_pair():
+    """A textured fronto-parallel plane seen by a rectified pair (the right image is the left moved by
+    the disparity d = fx B / z): semi-global matching gives z within 1 % on 95 % of the pixels right of
+    the band no disparity reaches (measured: every such pixel within 0.3 %), nothing in that band, and
+    nothing for a plane beyond the working range."""
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (120, 200)).astype(np.float32), (0, 0), 1.2)
+    cfg = SensorCfg(depth="stereo", range_mm=(250.0, 5000.0))
+    K = np.array([[150.0, 0, 99.5], [0, 150.0, 59.5], [0, 0, 1]])
+    for d in (10, 24):
+        z = 150.0 * 50.0 / d
+        left = np.repeat(np.clip(tex, 0, 255).astype(np.uint8)[..., None], 3, -1)
+        right = np.roll(left, -d, axis=1)
+        out = sensor_depth("stereo", None, left, K, 0, cfg, right)
+        n = stereo_disparities(150.0, 50.0, 250.0, 200)
+        core = out[10:-10, n + 10:-10]
+        assert (np.abs(core - z) < 0.01 * z).mean() > 0.95, (d, np.median(core))
+        assert (out[:, :n - 2] == 0).all()
+        far = sensor_depth("stereo", None, left, K, 0, SensorCfg(depth="stereo", range_mm=(250.0, 500.0)), right)
+        assert (far == 0).all() if z > 500 else (far > 0).any()
+
+
+@pytest.fixture(scope="module")
+def stereo_dataset(tmp_path_factory):
+    return _render(tmp_path_factory.mktemp("stereo"), "st", {"depth": "stereo"})
+
+
+def test_stereo_render_sees_the_targets_and_twins_differ_only_within_matching_reach(stereo_dataset):
+    """With sensor.depth: stereo each twin is rendered from the right camera too (rgb_right*/). The stereo
+    depth covers at least half of each target's visible pixels right of the band no disparity reaches
+    (measured here: 76-99 %), with a median error under 5 % of the exact depth (measured 1.4-2.2 %; a
+    quarter pixel of disparity is 1.7 % at 500 mm here). The twins' stereo depths are identical outside the
+    pixels their images change (left, or right over the disparity range) grown by 10 px, but for under
+    1 % of the image: semi-global matching carries a change along its paths past the block (measured
+    0-0.34 %)."""
+    from datagen.sensors import stereo_disparities
+    sd = scenes(stereo_dataset)[0]
+    K = np.array(json.loads((sd / "scene_camera.json").read_text())["0"]["cam_K"]).reshape(3, 3)
+    n = stereo_disparities(K[0, 0], 50.0, 250.0, 160)
+    for p in sorted((sd / "depth").iterdir()):
+        exact, st = _read(sd, "depth", p.name), _read(sd, "depth_sensor", p.name)
+        for m in sorted((sd / "mask_visib").glob(f"{p.stem}_*.png")):
+            vis = cv2.imread(str(m), cv2.IMREAD_UNCHANGED) > 0
+            vis[:, :n] = False  # the left band no disparity reaches
+            if vis.sum() < 50:
+                continue
+            ok = vis & (st > 0)
+            assert ok.sum() >= 0.5 * vis.sum(), (m.name, ok.sum() / vis.sum())
+            assert np.median(np.abs(st - exact)[ok] / exact[ok]) < 0.05, m.name
+        left, right = _read(sd, "rgb", p.name), _read(sd, "rgb_right", p.name)
+        for v in ("marker", "markeraug"):
+            cl = np.abs(_read(sd, f"rgb_{v}", p.name) - left).max(-1) > 0
+            cr = np.abs(_read(sd, f"rgb_right_{v}", p.name) - right).max(-1) > 0
+            k = np.zeros((1, 2 * n + 1), np.uint8)
+            k[0, :n + 1] = 1  # left pixel x matches right pixels x - n .. x
+            reach = (cv2.dilate(cr.astype(np.uint8), k, anchor=(n, 0)) > 0) | cl
+            reach = cv2.dilate(reach.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
+            differ = _read(sd, f"depth_sensor_{v}", p.name) != st
+            assert differ.any() and (differ & ~reach).mean() < 0.01, (p.name, v, (differ & ~reach).mean())

@@ -83,7 +83,7 @@ def plan_masks(dataset: Path, split: str, variant: str, markers_file: Path | Non
                 raise DatagenError(f"{sd / image_folder(sd, variant)}: image {im_id:06d} missing")
             dpath = find_image(sd, depth_folder(sd, variant, depth), im_id)
             if dpath is None:
-                hint = " (--depth sensor needs a render with sensor.depth: kinect_azure)" if depth == "sensor" else ""
+                hint = " (--depth sensor needs a render with sensor.depth: kinect_azure or stereo)" if depth == "sensor" else ""
                 raise DatagenError(f"{sd / depth_folder(sd, variant, depth)}: depth {im_id:06d} missing; the depth "
                                    f"image is needed to test marker visibility{hint}")
             if mf is None:

@@ -14,6 +14,7 @@ import resource
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from .. import interrupt
 from ..errors import DatagenError
 from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atomic, write_image_atomic, \
     write_json_atomic
-from ..geometry import Intrinsics, invert_pose
+from ..geometry import Intrinsics, invert_pose, make_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir, write_content_record
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
 from ..markers.influence import PAD_PX, camera_lights, influence_region, region_boxes
@@ -179,7 +180,7 @@ class SceneRenderer:
         R = self.recipe
         t = {"build": 0.0, "physics": 0.0, "camera_sampling": 0.0, "labels": 0.0, "markers": 0.0,
              "render_rgb": 0.0, "render_rgb_marker": 0.0, "render_rgb_markeraug": 0.0, "twin_regions": 0.0,
-             "denoise": 0.0, "camera_model": 0.0, "write": 0.0}
+             "render_rgb_right": 0.0, "denoise": 0.0, "camera_model": 0.0, "write": 0.0}
         t0 = time.perf_counter()
         desc = sample_scene(R, self.library, scene_id, split, seed)
         rngs = scene_rngs(seed, split, scene_id)
@@ -226,6 +227,8 @@ class SceneRenderer:
         sensing = R.sensor.depth != "exact"
         if sensing:  # the depth sensor's view of each twin, beside the exact depths
             dirs += ["depth_sensor", "depth_sensor_marker", "depth_sensor_markeraug"]
+        if R.sensor.depth == "stereo":  # the pair's right images of the three twins
+            dirs += ["rgb_right", "rgb_right_marker", "rgb_right_markeraug"]
         srng, camrng = rngs["sensor"], rngs["camera"]
         realistic = R.sensor.rgb.model == "realistic"
         scene_sensor = {}
@@ -319,7 +322,7 @@ class SceneRenderer:
                     return self.bs.render_passes(rc, view_seed, border, guides=passes)
                 return self.bs.render_beauty(rc, view_seed, border)
 
-            def finish(img):
+            def finish(img, draw=cdraw):
                 """The written 8-bit image of a composited twin: denoised, then the camera model."""
                 if passes:
                     img, dt_d = self.bs.denoise(img, linear=realistic)
@@ -329,8 +332,8 @@ class SceneRenderer:
                 if not realistic:
                     return img
                 t0 = time.perf_counter()
-                out, _ = self.bs.tone_map(expose(img, cdraw))
-                out = compress(out, cdraw)
+                out, _ = self.bs.tone_map(expose(img, draw))
+                out = compress(out, draw)
                 t["camera_model"] += time.perf_counter() - t0
                 return out
 
@@ -376,6 +379,19 @@ class SceneRenderer:
                 variant_rgb[variant] = img
                 twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
                 variant_passes[variant] = (d_v, i_v, spec, centers)
+            right = {}
+            if R.sensor.depth == "stereo":  # the pair's right camera sees every twin too, with its own noise
+                t0 = time.perf_counter()
+                self.bs.set_camera(Twc @ make_pose(np.eye(3), [R.sensor.stereo_baseline_mm, 0.0, 0.0]))
+                rdraw = replace(cdraw, noise_seed=(cdraw.noise_seed + 1) % 2**63) if cdraw is not None else None
+                for sub, variant in (("", None), ("_marker", "marker"), ("_markeraug", "markeraug")):
+                    self.bs.show_markers(variant)
+                    with quiet_stdout():
+                        right[sub] = finish(beauty(None)[0], rdraw)
+                    write_image_atomic(folder / f"rgb_right{sub}" / name, right[sub], R.output.jpg_quality)
+                self.bs.show_markers(None)
+                self.bs.set_camera(Twc)
+                t["render_rgb_right"] += time.perf_counter() - t0
             self.bs.set_focus(None)
             self.bs.show_markers(None)
 
@@ -404,7 +420,7 @@ class SceneRenderer:
             if sensing:
                 for sub, d_exact, rgb in [("", depth, plain)] + [(f"_{v}", variant_passes[v][0], variant_rgb[v])
                                                                   for v in variant_passes]:
-                    noisy = sensor_depth(R.sensor.depth, d_exact, rgb, K, sensor_seed, R.sensor)
+                    noisy = sensor_depth(R.sensor.depth, d_exact, rgb, K, sensor_seed, R.sensor, right.get(sub))
                     write_image_atomic(folder / f"depth_sensor{sub}" / f"{im_id:06d}.png", depth_to_png(noisy, ds))
             markers_json = {}
             for variant, (d_v, i_v, spec, centers) in variant_passes.items():
