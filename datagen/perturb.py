@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .bop.reader import list_scenes
+from .bop.reader import label_pose, list_scenes
+from .bop.validate import require_valid
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
-from .bop.validate import require_valid
 from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock, write_content_record
 from .links import disk_usage, link_or_copy, link_tree
 
@@ -136,8 +136,7 @@ def _noisy_labels(dataset: Path, scenes: list[Path], options: dict) -> dict:
         for k in keys:
             new_gt[k], noise[k] = [], []
             for g, inst in enumerate(gt[k]):
-                R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
-                t = np.array(inst["cam_t_m2c"], float)
+                R, t = label_pose(inst, f"{sd / 'scene_gt.json'}: image {k} instance {g}")
                 R2 = R @ Rn[i] if sigma_r > 0 or model == "annotation" else R
                 t2 = t + dt[i] if sigma_t > 0 or model == "annotation" else t
                 diam = float((info.get(str(inst["obj_id"])) or {}).get("diameter", 100.0))

@@ -31,6 +31,16 @@ def scene_rngs(seed: int, split: str, scene_id: int) -> dict[str, np.random.Gene
     return {name: np.random.default_rng(s) for name, s in zip(SUBSYSTEMS, root.spawn(len(SUBSYSTEMS)))}
 
 
+CYCLES_SEED_MAX = 2**31 - 1  # Blender's int property limit for cycles.seed
+
+
+def cycles_view_seed(scene_seed: int, im_id: int) -> int:
+    """A view's Cycles seed: the scene's plus the view index, wrapped past Blender's limit (seeds within
+    it, every one before the wrap was added, are unchanged)."""
+    s = scene_seed + im_id
+    return s - (CYCLES_SEED_MAX + 1) if s > CYCLES_SEED_MAX else s
+
+
 def uniform(rng: np.random.Generator, r) -> float:
     return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
 
@@ -200,7 +210,7 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
         point_strength=uniform(rl, L.point_strength_w),
         point_color=tuple(uniform(rl, r) for r in L.point_color),
         point_location=(0.0, 0.0, 0.0), point_radius=float(rl.uniform(5, 100)),
-        cycles_seed=int(rngs["cycles"].integers(0, 2**31 - 1)),
+        cycles_seed=int(rngs["cycles"].integers(0, CYCLES_SEED_MAX)),
     )
     ang, rad = rl.uniform(0, 2 * np.pi), uniform(rl, L.point_radius_mm)
     desc.point_location = (float(rad * np.cos(ang)), float(rad * np.sin(ang)), uniform(rl, L.point_height_mm))

@@ -182,3 +182,16 @@ from datagen.cli import main
 rc = main(sys.argv[1:])
 print(rc, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
+
+
+def test_cycles_view_seeds_stay_within_blenders_limit():
+    """A view's Cycles seed is the scene's plus its index, wrapped past Blender's limit (2^31 - 1, which
+    bpy checks): every seed within the limit is unchanged, so no dataset rendered before changes."""
+    import bpy
+
+    from datagen.scene import CYCLES_SEED_MAX, cycles_view_seed
+    assert bpy.context.scene.cycles.bl_rna.properties["seed"].hard_max == CYCLES_SEED_MAX
+    assert cycles_view_seed(12345, 4) == 12349
+    assert cycles_view_seed(CYCLES_SEED_MAX - 4, 4) == CYCLES_SEED_MAX
+    assert cycles_view_seed(CYCLES_SEED_MAX - 1, 5) == 3
+    assert all(0 <= cycles_view_seed(CYCLES_SEED_MAX - 1, i) <= CYCLES_SEED_MAX for i in range(1000))

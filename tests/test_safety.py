@@ -532,8 +532,6 @@ def test_weight_files_torch_loads_but_we_did_not_write_are_named(ds, tmp_path):
                             ({**real_model, "model": GDRNet(5).state_dict()}, "has shape [")):  # 5 objects, not 2
         torch.save(planted, run / "model.pt")
         _fails(datagen(*predict, check=False), f"{run / 'model.pt'}: ", needle, "retrain")
-        if needle != "holds a list, not a datagen model":
-            continue
         _fails(datagen("train", ds, "--out", tmp_path / "ft", "--epochs", "1", "--init", run, "--no-progress",
                        check=False), f"{run / 'model.pt'}: ", needle, "--init")
     torch.save({**real_model, "model": other_net}, run / "model.pt")
@@ -736,3 +734,24 @@ def test_a_full_disk_names_the_output_being_written(ds, tmp_path, command):
         _fails(p, "No space left on device", f"error: {mnt}/")
         assert str(ds) + "/" not in p.stderr.split("No space")[0], p.stderr
         assert not any(mnt.rglob("*.tmp_*")) and not out.exists(), list(mnt.rglob("*"))
+
+
+def test_ctrl_c_while_the_command_starts_says_one_line(tmp_path):
+    """The `datagen` command (its entry point, as the console script calls it) routes Ctrl-C before it
+    loads numpy, OpenCV and the rest: a Ctrl-C sent while they load (seen in /proc: numpy's extension is
+    mapped, the import under way) ends with the one line and status 130, not an import traceback. The
+    command asked for would print its help and exit 0 had the Ctrl-C come after."""
+    code = "import sys; from datagen.entry import main; sys.argv[0] = 'datagen'; sys.exit(main())"
+    p = subprocess.Popen([sys.executable, "-c", code, "render", "--help"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    maps = Path(f"/proc/{p.pid}/maps")
+
+    def importing():
+        try:
+            return "_multiarray_umath" in maps.read_text()
+        except OSError:
+            return False
+    rc, dt, err = _ctrl_c(p, importing)
+    assert rc == 130 and dt < CTRL_C_S, (rc, dt, err)
+    assert "Traceback" not in err
+    _said_one_line(err)

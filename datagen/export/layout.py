@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..bop.reader import find_image, list_scenes, list_splits
+from ..bop.reader import find_image, label_pose, list_scenes, list_splits
 from ..bop.validate import require_valid, validate
 from ..bop.writer import targets_file
 from ..errors import DatagenError
@@ -170,8 +170,7 @@ def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[in
         K = np.asarray(cams[k]["cam_K"], float).reshape(3, 3)
         for i, inst in enumerate(gt[k]):
             oid = id_map[inst["obj_id"]]
-            R = np.asarray(inst["cam_R_m2c"], float).reshape(3, 3)
-            t = np.asarray(inst["cam_t_m2c"], float)
+            R, t = label_pose(inst, f"{sd / 'scene_gt.json'}: image {k} instance {i}")
             hits = cast_object(meshes[oid], K, R, t, shape)
             if trainer == "zebrapose":
                 img = code_image(shape, hits.ys, hits.xs, coded[oid].classify(hits.points))

@@ -35,7 +35,7 @@ from ..markers.placement import Obstacle, sample_markers_on_host
 from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
-from ..scene import SPLITS, sample_camera, sample_scene, scene_rngs, uniform
+from ..scene import SPLITS, cycles_view_seed, sample_camera, sample_scene, scene_rngs, uniform
 from ..sensors import coc_px, compress, draw_camera, expose, sensor_depth
 
 log = logging.getLogger("datagen.render")
@@ -238,7 +238,7 @@ class SceneRenderer:
         ext = R.output.rgb_format
         C = R.cameras
         for im_id in range(C.views_per_scene):
-            view_seed = desc.cycles_seed + im_id
+            view_seed = cycles_view_seed(desc.cycles_seed, im_id)
             sensor_seed = int(srng.integers(0, 2**63 - 1))  # one per view, the same for its three twins
             cdraw = draw_camera(camrng, R.sensor.rgb) if realistic else None  # likewise shared
             # ---- camera: sample until the looked-at target is visible enough
