@@ -28,11 +28,12 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
     per_view = {k: sum(r.get(k, 0.0) for r in rows) / views for k in keys} if rows else {}
     per_view["total"] = sum(per_view.values())
     beauty = sum(v for k, v in per_view.items() if k.startswith("render_rgb"))
+    twins = sum(per_view.get(k, 0.0) for k in ("render_rgb", "render_rgb_marker", "render_rgb_markeraug"))
     cycles = beauty + per_view.get("labels", 0.0)  # the label renders (masks, depth) are Cycles renders too
     devices = sorted({f"{r['device']['type']} ({', '.join(r['device']['names']) or 'CPU'})" for r in rows if "device" in r})
     return {"scenes": len(rows), "views": views, "seconds_per_view": per_view, "devices": devices,
             "views_per_second": 1.0 / per_view["total"] if per_view["total"] else None,
-            "twin_cost_ratio": beauty / per_view["render_rgb"] if per_view.get("render_rgb") else None,
+            "twin_cost_ratio": twins / per_view["render_rgb"] if per_view.get("render_rgb") else None,
             "cycles_seconds_per_view": cycles,
             "overhead_ratio": per_view["total"] / cycles if cycles else None,
             "overhead_ratio_beauty_only": per_view["total"] / beauty if beauty else None,
@@ -131,6 +132,25 @@ def bench_twins(recipe: Path, out: Path, scenes: int = 1, views: int = 3, resolu
     res["resolution"] = list(resolution) if resolution else None
     res["denoiser"] = load_recipe(out / f"{tag}influence" / "recipe.yaml").render.denoiser
     res["bound"] = twin_bound(out / f"{tag}influence", out / f"{tag}full")
+    return res
+
+
+STYLES = {"realistic": {"room.style": "realistic"}, "randomised": {"room.style": "randomised"},
+          "realistic + camera model": {"room.style": "realistic", "sensor.rgb.model": "realistic"},
+          "realistic + stereo": {"room.style": "realistic", "sensor.depth": "stereo"}}
+
+
+def bench_styles(recipe: Path, out: Path, scenes: int = 1, views: int = 3) -> dict:
+    """Seconds per view of the recipe in each room style, and with the colour camera and the stereo
+    sensor, on the same scenes and views (at the recipe's own resolution and samples)."""
+    from .render.runner import render_dataset
+    res = {}
+    for name, over in STYLES.items():
+        d = out / ("style_" + name.replace(" + ", "_").replace(" ", "_"))
+        render_dataset(recipe, d, scenes=scenes, views=views, progress=False, sheet=False, overrides=over)
+        r = bench_render(d)
+        res[name] = {"seconds_per_view": r["seconds_per_view"]["total"], "twin_cost_ratio": r["twin_cost_ratio"],
+                     "stages": r["seconds_per_view"], "views": r["views"]}
     return res
 
 
@@ -308,6 +328,7 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
            "remover": bench_masks_inpaint(dataset, backend="learned") if DEFAULT_MODEL.is_file() else None,
            "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
+        res["styles"] = bench_styles(recipe, out)
         res["twins"] = bench_twins(recipe, out)
         res["twins_denoised"] = bench_twins(recipe, out, views=3, resolution=(320, 240), denoiser="oidn")
         res["denoise"] = bench_denoise(recipe, out)
@@ -346,6 +367,15 @@ def markdown(res: dict) -> str:
                       f"mask {d['mask']}, mask_visib {d['mask_visib']}, marker masks {d['mask_marker']}, depth beyond "
                       f"depth_scale {d['depth']} of {rl['pixels']}; seconds per view {rl['seconds_per_view_cast']:.2f} "
                       f"cast vs {rl['seconds_per_view_cycles_labels']:.2f} Cycles (which includes rejected camera tries)"]
+    if "styles" in res:
+        lines += ["", "room styles and sensors (the same scenes and views of the recipe):", "",
+                  "| recipe | seconds per view | beauty (markerless) | twin cost ratio | right camera | camera model |",
+                  "|---|---|---|---|---|---|"]
+        for name, st in res["styles"].items():
+            g = st["stages"]
+            lines.append(f"| {name} | {st['seconds_per_view']:.2f} | {g.get('render_rgb', 0.0):.2f} | "
+                         f"{st['twin_cost_ratio']:.2f} | {g.get('render_rgb_right', 0.0):.2f} | "
+                         f"{g.get('camera_model', 0.0):.2f} |")
     for key in ("twins", "twins_denoised"):
         if key not in res:
             continue

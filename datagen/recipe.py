@@ -522,13 +522,17 @@ def load_recipe(path: str | Path, overrides: dict | None = None, flags: dict[str
         raise DatagenError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise DatagenError(f"{path}: a recipe must be a mapping of fields")
-    for key, val in (overrides or {}).items():
-        section, _, field = key.partition(".")
-        if field:
-            data.setdefault(section, {})
-            data[section][field] = val
+    for key, val in (overrides or {}).items():  # dotted names reach nested sections: sensor.rgb.model
+        *sections, field = key.split(".")
+        node = data
+        for sec in sections:
+            if node.get(sec) is None:
+                node[sec] = {}
+            node = node[sec]
+            if not isinstance(node, dict):
+                break  # a section that is no mapping: validation names it below
         else:
-            data[key] = val
+            node[field] = val
     base = path.parent
     try:
         recipe = Recipe.model_validate(data)

@@ -265,6 +265,31 @@ def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_p
     assert res["render"]["devices"] and "views per second" in md
 
 
+def test_bench_reports_both_room_styles_and_the_sensors(tmp_path):
+    """`make bench`'s style table on one tiny view each: both room styles, the colour camera and the
+    stereo sensor render the same scene (the same labels) and report their seconds per view and the
+    stages they add; the markdown names every row."""
+    from datagen.bench import STYLES, bench_styles, markdown
+    res = bench_styles(TINY, tmp_path, scenes=1, views=1)
+    assert list(res) == list(STYLES)
+    for name, st in res.items():
+        assert st["views"] == 1 and st["seconds_per_view"] > 0 and st["twin_cost_ratio"] > 1, (name, st)
+    assert res["realistic + stereo"]["stages"]["render_rgb_right"] > 0
+    assert res["realistic + camera model"]["stages"]["camera_model"] > 0
+    assert res["realistic"]["stages"]["render_rgb_right"] == res["realistic"]["stages"]["camera_model"] == 0
+    gts = {(tmp_path / d / "train_pbr" / "000000" / "scene_gt.json").read_bytes()
+           for d in ("style_realistic", "style_realistic_camera_model", "style_realistic_stereo")}
+    assert len(gts) == 1
+    md = markdown({"dataset": "x", "render": {"scenes": 0, "views": 0, "seconds_per_view": {}, "twin_cost_ratio": 1.0,
+                                               "overhead_ratio": 1.0, "overhead_ratio_beauty_only": 1.0,
+                                               "label_render_share": 0.0, "views_per_second": 0.0, "devices": []},
+                   "masks_inpaint": {"backend": "telea", "resolution": "80x60", "markers_per_image": 0.0,
+                                     "masks_ms_per_image": 0.0, "inpaint_ms_per_image": 0.0, "images_per_second": 0.0},
+                   "styles": res})
+    for name in STYLES:
+        assert f"| {name} |" in md
+
+
 def _peak_until_first_scene(out: Path, scenes: int) -> tuple[int, float]:
     """Peak resident memory (MiB, VmHWM) of a render until its first scene is in place, and the seconds
     that took; the render is then stopped with Ctrl-C."""
