@@ -269,7 +269,7 @@ def cmd_study(a) -> int:
         external.append((label, variant, csv))
     res = run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
                     estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs,
-                    real_tests=a.real_test)
+                    real_tests=a.real_test, removers=a.compare_remover)
     if a.prepare_only:  # no report: the datasets are the result
         for name, path in res["datasets"].items():
             print(f"{name}: {path}")
@@ -515,6 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--real-test", action="append", metavar="DIR[:SPLIT]",
                     help="also test every model of I-V on a real BOP test split (e.g. YCB-V's test; objects matched "
                          "by names.json or geometry, boxes from its scene_gt_info); repeatable; SPLIT defaults to test")
+    st.add_argument("--compare-remover", action="append", metavar="BACKEND",
+                    help="also build III with this inpainting backend (e.g. learned) as III-BACKEND, train on it and "
+                         "compare it with III and I (paired CIs); repeatable")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)

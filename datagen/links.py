@@ -61,13 +61,15 @@ def link_or_copy(src: Path, dst: Path) -> bool:
     return False
 
 
-def link_tree(src: Path, dst: Path) -> tuple[int, int]:
+def link_tree(src: Path, dst: Path, skip=None) -> tuple[int, int]:
     """Mirror a folder by links; returns (linked, copied) file counts. Hidden names (stage records,
-    locks, temporaries) stay behind: they describe the source folder, not the copy."""
+    locks, temporaries) stay behind: they describe the source folder, not the copy; so do the files
+    whose relative path `skip` accepts."""
     linked = copied = 0
     for p in sorted(Path(src).rglob("*")):
-        if p.is_file() and not any(s.startswith(".") for s in p.relative_to(src).parts):
-            if link_or_copy(p, Path(dst) / p.relative_to(src)):
+        rel = p.relative_to(src)
+        if p.is_file() and not any(s.startswith(".") for s in rel.parts) and not (skip and skip(rel)):
+            if link_or_copy(p, Path(dst) / rel):
                 linked += 1
             else:
                 copied += 1

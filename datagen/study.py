@@ -47,7 +47,7 @@ THRESHOLD_GRID = [(2.5, 0.0), (0.0, 4.0)]
 
 
 def _csv_name(dataset: str, seed: int, split: str) -> str:
-    return f"datagenposeS{seed}_{dataset.replace('.', 'p')}-{split}.csv"
+    return f"datagenposeS{seed}_{dataset.replace('.', 'p').replace('-', '_')}-{split}.csv"  # BOP: METHOD_DATASET-SPLIT
 
 
 class _Steps:
@@ -134,13 +134,15 @@ def _check_external(external: list[tuple[str, str, str]], sc: dict, noise: bool)
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
               progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
               estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None,
-              jobs: int | None = None, real_tests: list[str] | None = None) -> dict:
+              jobs: int | None = None, real_tests: list[str] | None = None, removers: list[str] | None = None) -> dict:
     """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
     trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
     test split; its numbers go in the report beside the built-in estimator's. `jobs`: models trained
     at once, each with cores // jobs threads (default: 2 on a CPU with 2 or more cores, else 1).
     `real_tests`: DIR[:SPLIT] of real BOP test splits every model of I-V is also tested on
-    (datagen.pose.realtest), with the same tables and paired comparisons."""
+    (datagen.pose.realtest), with the same tables and paired comparisons. `removers`: inpainting backends
+    (e.g. learned) that also build a variant III of their own, `III-<backend>`, trained and compared
+    with III (the default backend's) and with I: whether better removal changes what the estimator learns."""
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
@@ -150,6 +152,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     if jobs is not None and not 1 <= jobs <= 256:
         raise DatagenError(f"--jobs must be >= 1 and at most 256 (models trained at once), got {jobs}")
     reals = [parse_spec(r) for r in real_tests or []]
+    removers = _check_removers(removers or [])
     if reals:  # objects matched before any work (against the recipe's library, which the datasets' models come from)
         from .objects import ObjectLibrary
         from .recipe import load_recipe
@@ -177,6 +180,10 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         build_variants(render_dir, vdir, progress=progress)
     datasets = {v: vdir / v for v in VARIANTS}
     n_seeds = {v: 1 if v in sc.get("one_seed", ()) else seeds for v in VARIANTS}
+    for b in removers:  # III again, removed by another backend, from a linked view of the same render
+        with steps(f"variant III-{b}"):
+            datasets[f"III-{b}"] = _removal_variant(render_dir, out, b, progress)
+        n_seeds[f"III-{b}"] = n_seeds["III"]
     grid = []
     if noise:
         ndir = out / "noise"
@@ -247,18 +254,49 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         with steps("real test"):
             real.append(_real_test(root, split, out, datasets, order, rdir, cdir, device))
     with steps("statistics and report"):
-        comparisons = compare_orderings(results, grid)
+        comparisons = compare_orderings(results, grid, removers)
         for r in real:
-            r["comparisons"] = compare_orderings(r["results"], [])
+            r["comparisons"] = compare_orderings(r["results"], [], removers)
     from .pose.gdr import DEFAULT_SOLVER
     summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds,
                "estimator": estimator + (f", solver {DEFAULT_SOLVER}" if estimator == "gdr" else ""), "settings": sc,
                "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext,
-               "comparisons": comparisons, "real_tests": real, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
+               "comparisons": comparisons, "real_tests": real, "removers": removers, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
                "train_seconds": train_s, "step_seconds": {k: round(v, 1) for k, v in steps.times.items()}}
     write_json_atomic(out / "study.json", summary)
     write_report(out, summary)
     return summary
+
+
+def _check_removers(removers: list[str]) -> list[str]:
+    from .inpaint.backends import BACKENDS
+    from .inpaint.driver import DEFAULT_BACKEND
+    for b in removers:
+        if b not in BACKENDS or b == DEFAULT_BACKEND:
+            raise DatagenError(f"--compare-remover {b}: choose an inpainting backend other than the study's own "
+                               f"III ({DEFAULT_BACKEND}): one of {sorted(set(BACKENDS) - {DEFAULT_BACKEND})}")
+    if len(set(removers)) != len(removers):
+        raise DatagenError(f"--compare-remover: {removers} names a backend twice")
+    return removers
+
+
+def _removal_variant(render_dir: Path, out: Path, backend: str, progress: bool) -> Path:
+    """Variant III inpainted by `backend`: the render is mirrored by read-only links (images, labels and
+    masks shared, no copy) without its inpainted images and record, inpainted there, and laid out as
+    out/variants-<backend>/III."""
+    from .links import link_or_copy, link_tree
+    view = out / f"render-{backend}"
+    if not (view / "camera.json").is_file():  # written last: a view cut short is made again
+        tmp = out / f".render-{backend}.tmp"
+        if tmp.exists():
+            import shutil
+            shutil.rmtree(tmp)
+        link_tree(render_dir, tmp, skip=lambda rel: rel.parts[0] in ("inpaint.json", "camera.json") or
+                  any(p.startswith("rgb_inpaint") for p in rel.parts))
+        link_or_copy(render_dir / "camera.json", tmp / "camera.json")
+        tmp.rename(view)
+    build_variants(view, out / f"variants-{backend}", inpaint_backend=backend, variants=("III",), progress=progress)
+    return out / f"variants-{backend}" / "III"
 
 
 def _real_test(root: Path, split: str, out: Path, datasets: dict, order: list, rdir: Path, cdir: Path,
@@ -301,9 +339,12 @@ ORDERINGS = [("I", ">", "II", "Table 2: markerless training beats fixed markers"
              ("VII", ">", "VI", "Table 3: on marker test images, the marker-trained model wins")]
 
 
-def compare_orderings(results: dict, grid) -> list[dict]:
+def compare_orderings(results: dict, grid, removers=()) -> list[dict]:
     """Paired differences (A - B) with 95 % bootstrap CIs, McNemar and a verdict, for each ordering."""
     todo = list(ORDERINGS)
+    for b in removers:
+        todo += [(f"III-{b}", ">", "III", f"removal: III inpainted by {b} beats III by the default backend"),
+                 (f"III-{b}", "~", "I", f"removal: III inpainted by {b} is as good as no markers")]
     for r, t, name in grid:
         if (r, t) != (0.0, 0.0) and (r >= 2.5 or t >= 4.0):
             todo.append(("I", ">", name, f"Figures 5/6: label noise sigma_R {r:g} deg, sigma_t {t:g} mm falls below "
@@ -507,7 +548,8 @@ def write_report(out: Path, summary: dict) -> None:
              "|---|---|---|---|---|---|---|---|"]
     names = {"I": "w/o marker", "II": "w marker", "III": "inpainting", "IV": "marker aug.", "V": "aug. + marker",
              "VI": "w/o marker", "VII": "w marker", "mean pose": "training mean pose (floor)"}
-    for v in ("I", "II", "III", "IV", "V", "mean pose"):
+    names.update({f"III-{b}": f"inpainting ({b})" for b in summary.get("removers", [])})
+    for v in ("I", "II", "III", *(f"III-{b}" for b in summary.get("removers", [])), "IV", "V", "mean pose"):
         if v in res:
             rows = res[v]
             p = PAPER_T2.get(v)
@@ -547,7 +589,7 @@ def write_report(out: Path, summary: dict) -> None:
                   f"scene_gt_info.json (oracle detector).", "",
                   "| | trained on | AUC of ADD-S | AUC of ADD-(S) | ADD-(S) | rot err (deg) | trans err (mm) |",
                   "|---|---|---|---|---|---|---|"]
-        for v in VARIANTS:
+        for v in (*VARIANTS, *(f"III-{b}" for b in summary.get("removers", []))):
             if v in r["results"]:
                 rows = r["results"][v]
                 lines.append(f"| {v} | {names[v]} | {_cell(rows, 'auc_adds')} | {_cell(rows, 'auc_add_s')} | "

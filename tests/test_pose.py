@@ -113,16 +113,22 @@ def _foreign_layout(src, dst, ids: dict[int, int]):
 def test_tiny_study_end_to_end(tmp_path):
     out = tmp_path / "study"
     # --prepare-only (make bench-pose's first step): the datasets and no report; the full run resumes from them
-    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress", "--prepare-only")
+    rem = ("--compare-remover", "learned")  # III again, by the shipped learned remover, beside fsr's III
+    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress", "--prepare-only",
+                *rem)
     assert f"I: {out / 'variants' / 'I'}" in p.stdout and not (out / "report.md").exists(), p.stdout[-2000:]
+    assert f"III-learned: {out / 'variants-learned' / 'III'}" in p.stdout, p.stdout[-2000:]
+    assert json.loads((out / "render-learned" / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["backend"] == "learned"
+    assert json.loads((out / "render" / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["backend"] == "fsr"
+    datagen("validate", out / "variants-learned" / "III")
     assert not (out / "runs").exists()
     datagen("validate", out / "variants" / "I")
-    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress")
+    p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress", *rem)
     if (os.cpu_count() or 1) >= 2:  # two models at a time on a CPU, one thread each
         assert "2 at a time" in p.stdout, p.stdout[-2000:]
     report = (out / "report.md").read_text()
     summary = json.loads((out / "study.json").read_text())
-    for v in ("I", "II", "III", "IV", "V", "VI", "VII"):
+    for v in ("I", "II", "III", "III-learned", "IV", "V", "VI", "VII"):
         row = [ln for ln in report.splitlines() if ln.startswith(f"| {v} |")]
         assert row, v
         cells = [c.strip() for c in row[0].split("|")[3:6]]
@@ -132,7 +138,8 @@ def test_tiny_study_end_to_end(tmp_path):
     # every ordering of the paper with a paired CI and a verdict
     orderings = {(c["a"], c["relation"], c["b"]): c for c in summary["comparisons"]}
     for key in [("I", ">", "II"), ("III", ">", "II"), ("IV", ">", "II"), ("V", ">", "II"), ("IV", ">", "V"),
-                ("III", "~", "I"), ("VII", ">", "VI"), ("I", ">", "noiseR2.5t0"), ("I", ">", "noiseR0t4")]:
+                ("III", "~", "I"), ("VII", ">", "VI"), ("I", ">", "noiseR2.5t0"), ("I", ">", "noiseR0t4"),
+                ("III-learned", ">", "III"), ("III-learned", "~", "I")]:
         c = orderings[key]
         assert c["add_s"]["lo"] <= c["add_s"]["diff"] <= c["add_s"]["hi"] and 0 <= c["mcnemar_p"] <= 1
         assert c["verdict"] in ("holds", "reversed", "not separable at this scale", "differs") or \
@@ -168,7 +175,7 @@ def test_tiny_study_end_to_end(tmp_path):
     model_mtime = (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns
     first = summary["step_seconds"]
     datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress",
-            "--external", f"gdrnet:I={csv}")
+            "--external", f"gdrnet:I={csv}", *rem)
     assert (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns == model_mtime
     again = json.loads((out / "study.json").read_text())["step_seconds"]  # the rerun's time adds to the first's
     assert again["train"] >= first["train"] > 0 and again["render train"] >= first["render train"] > 0, (first, again)
@@ -177,7 +184,7 @@ def test_tiny_study_end_to_end(tmp_path):
     # a real test split in a foreign layout (other ids, jpg, an object the study does not know) adds its tables
     real = _foreign_layout(out / "variants" / "I", tmp_path / "foreign", {1: 7, 2: 3})
     datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress",
-            "--real-test", f"{real}:test")
+            "--real-test", f"{real}:test", *rem)
     summary = json.loads((out / "study.json").read_text())
     rt = summary["real_tests"][0]
     assert rt["matched"] == {"3": 2, "7": 1} and (out / "runs" / "I" / "seed0" / "model.pt").stat().st_mtime_ns == model_mtime
