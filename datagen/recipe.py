@@ -394,40 +394,17 @@ class RgbSensorCfg(Strict):
         "intrinsics); null: everything sharp"))
     jpeg_quality: Optional[IntRange] = Field(None, description="JPEG quality each view is compressed at; null: none")
 
-    @field_validator("exposure_ev")
+    @field_validator("exposure_ev", "white_balance", "full_well_e", "read_noise_e", "motion_blur_px", "defocus_fstop",
+                     "jpeg_quality")
     @classmethod
-    def _ev(cls, v):
-        return _check_range(v, -10, 10)
+    def _bounded(cls, v, info):
+        return v if v is None else _check_range(v, *_CAMERA_BOUNDS[info.field_name])
 
-    @field_validator("white_balance")
-    @classmethod
-    def _wb(cls, v):
-        return _check_range(v, 0.25, 4)
 
-    @field_validator("full_well_e")
-    @classmethod
-    def _fw(cls, v):
-        return _check_range(v, 10, 1e7)
-
-    @field_validator("read_noise_e")
-    @classmethod
-    def _rn(cls, v):
-        return _check_range(v, 0, 1e4)
-
-    @field_validator("motion_blur_px")
-    @classmethod
-    def _mb(cls, v):
-        return _check_range(v, 0, 64)
-
-    @field_validator("defocus_fstop")
-    @classmethod
-    def _fs(cls, v):
-        return v if v is None else _check_range(v, 0.5, 128)
-
-    @field_validator("jpeg_quality")
-    @classmethod
-    def _jq(cls, v):
-        return v if v is None else _check_range(v, 1, 100)
+# what each colour-camera range may span: stops, gains, electrons, pixels, f-numbers, JPEG's scale
+_CAMERA_BOUNDS = {"exposure_ev": (-10, 10), "white_balance": (0.25, 4), "full_well_e": (10, 1e7),
+                  "read_noise_e": (0, 1e4), "motion_blur_px": (0, 64), "defocus_fstop": (0.5, 128),
+                  "jpeg_quality": (1, 100)}
 
 
 class SensorCfg(Strict):

@@ -90,6 +90,13 @@ OUT_OF_RANGE = [
     ("markers: {random_count: [1, 1000000]}\n", "markers.random_count"),
     ("markers: {max_tries: 1000000000}\n", "markers.max_tries"),
     ("markers: {material: {grey: [0.5, 3]}}\n", "markers.material.grey"),
+    ("sensor: {stereo_baseline_mm: 1e9}\n", "sensor.stereo_baseline_mm"),
+    ("sensor: {stereo_block_px: 4}\n", "sensor"),
+    ("sensor: {rgb: {exposure_ev: [-100, 0]}}\n", "sensor.rgb.exposure_ev"),
+    ("sensor: {rgb: {full_well_e: [1, 1e12]}}\n", "sensor.rgb.full_well_e"),
+    ("sensor: {rgb: {motion_blur_px: [0, 1e6]}}\n", "sensor.rgb.motion_blur_px"),
+    ("sensor: {rgb: {defocus_fstop: [0, 2]}}\n", "sensor.rgb.defocus_fstop"),
+    ("sensor: {rgb: {jpeg_quality: [50, 1000]}}\n", "sensor.rgb.jpeg_quality"),
     ("output: {depth_scale: 1e-9}\n", "output.depth_scale"),
     ("output: {jpg_quality: 1000}\n", "output.jpg_quality"),
 ]
