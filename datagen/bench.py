@@ -373,8 +373,9 @@ def markdown(res: dict) -> str:
                   "|---|---|---|---|---|---|"]
         for name, st in res["styles"].items():
             g = st["stages"]
+            ratio = f"{st['twin_cost_ratio']:.2f}" if st["twin_cost_ratio"] is not None else "-"
             lines.append(f"| {name} | {st['seconds_per_view']:.2f} | {g.get('render_rgb', 0.0):.2f} | "
-                         f"{st['twin_cost_ratio']:.2f} | {g.get('render_rgb_right', 0.0):.2f} | "
+                         f"{ratio} | {g.get('render_rgb_right', 0.0):.2f} | "
                          f"{g.get('camera_model', 0.0):.2f} |")
     for key in ("twins", "twins_denoised"):
         if key not in res:

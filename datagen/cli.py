@@ -71,6 +71,8 @@ def cmd_image_stats(a) -> int:
         if not sep or not name or not source:
             raise DatagenError(f"image-stats: '{item}' is not NAME=SOURCE (e.g. realistic=output/default, "
                                f"photos=skimage)")
+        if name in sets:
+            raise DatagenError(f"image-stats: the set name '{name}' is given twice; give each set its own name")
         sets[name] = source
     res = summarise(sets, a.n, a.short_side)
     text = table(res)

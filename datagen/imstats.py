@@ -36,6 +36,8 @@ def spectrum(rgb: np.ndarray) -> tuple[float, float]:
     removed, under a Hann window (no edge cross)."""
     g = rgb2gray(rgb).astype(np.float64)
     H, W = g.shape
+    if g.std() < 1e-6:
+        return float("nan"), float("nan")  # a flat image has no spectrum to fit
     g = (g - g.mean()) * np.outer(np.hanning(H), np.hanning(W))
     P = np.abs(np.fft.fftshift(np.fft.fft2(g))) ** 2
     fy = np.fft.fftshift(np.fft.fftfreq(H))[:, None]
@@ -54,6 +56,18 @@ def spectrum(rgb: np.ndarray) -> tuple[float, float]:
     ratio = P[inside] / means[ring[inside]]
     peak = float(10 * np.log10(np.nanmax(ratio)))
     return slope, peak
+
+
+def as_rgb8(im: np.ndarray) -> np.ndarray:
+    """Any image read from disk as 8-bit RGB: grey (with or without alpha) repeated, alpha dropped,
+    16-bit scaled down."""
+    if im.dtype == np.uint16:
+        im = (im.astype(np.float64) / 257.0 + 0.5).astype(np.uint8)
+    if im.ndim == 2:
+        im = im[..., None]
+    if im.shape[2] in (1, 2):
+        im = np.repeat(im[..., :1], 3, -1)
+    return np.ascontiguousarray(im[..., :3])
 
 
 def image_stats(rgb: np.ndarray) -> dict[str, float]:
@@ -87,10 +101,7 @@ def image_set(source: str, n: int) -> list[tuple[str, np.ndarray]]:
     if not paths:
         raise DatagenError(f"{root}: no images (looked for a dataset's */*/rgb/ and images in the folder)")
     out = []
-    for p in paths[:n]:
-        im = read_image(p)
-        out.append((str(p.relative_to(root)), im[..., :3] if im.ndim == 3 else np.repeat(im[..., None], 3, -1)))
-    return out
+    return [(str(p.relative_to(root)), as_rgb8(read_image(p, unchanged=True))) for p in paths[:n]]
 
 
 def summarise(sets: dict[str, str], n: int = 50, short_side: int | None = None) -> dict[str, dict]:
@@ -99,8 +110,8 @@ def summarise(sets: dict[str, str], n: int = 50, short_side: int | None = None) 
     out = {}
     for name, source in sets.items():
         rows = [image_stats(_resized(im, short_side)) for _, im in image_set(source, n)]
-        out[name] = {"images": len(rows), "source": source,
-                     **{k: {"mean": float(np.mean([r[k] for r in rows])), "std": float(np.std([r[k] for r in rows]))}
+        out[name] = {"images": len(rows), "source": source,  # flat images (no spectrum) count out of its figures
+                     **{k: {"mean": float(np.nanmean([r[k] for r in rows])), "std": float(np.nanstd([r[k] for r in rows]))}
                         for k in rows[0]}}
     return out
 

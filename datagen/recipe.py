@@ -400,6 +400,15 @@ class RgbSensorCfg(Strict):
     def _bounded(cls, v, info):
         return v if v is None else _check_range(v, *_CAMERA_BOUNDS[info.field_name])
 
+    @model_validator(mode="after")
+    def _used(self):
+        unused = [k for k, f in type(self).model_fields.items()  # a written recipe holds every default
+                  if k != "model" and self.model == "ideal" and getattr(self, k) != f.default]
+        if unused:
+            raise ValueError(f"{', '.join(unused)} act only with model: realistic (the ideal camera writes Cycles' "
+                             f"image as it is); set model: realistic or remove them")
+        return self
+
 
 # what each colour-camera range may span: stops, gains, electrons, pixels, f-numbers, JPEG's scale
 _CAMERA_BOUNDS = {"exposure_ev": (-10, 10), "white_balance": (0.25, 4), "full_well_e": (10, 1e7),
@@ -463,6 +472,10 @@ class Recipe(Strict):
         dr = self.physics.drop_region_mm
         if 2 * max(dr) > min(room[0], room[1]):
             raise ValueError(f"physics.drop_region_mm {list(dr)} is larger than the room")
+        if self.sensor.rgb.model == "realistic" and self.render.denoiser == "optix":
+            raise ValueError("sensor.rgb.model: realistic needs the linear light before denoising, which Cycles' "
+                             "built-in OptiX denoiser does not give; use render.denoiser: oidn (the same OIDN "
+                             "network, run after compositing) or none")
         return self
 
     def hash(self) -> str:

@@ -281,19 +281,26 @@ def _check_removers(removers: list[str]) -> list[str]:
 
 
 def _removal_variant(render_dir: Path, out: Path, backend: str, progress: bool) -> Path:
-    """Variant III inpainted by `backend`: the render is mirrored by read-only links (images, labels and
-    masks shared, no copy) without its inpainted images and record, inpainted there, and laid out as
-    out/variants-<backend>/III."""
-    from .links import link_or_copy, link_tree
+    """Variant III inpainted by `backend`: the render is mirrored by read-only links (images and labels
+    shared, not copied) without its inpainted images and record, inpainted there (its masks made again,
+    as the stage records stay with the render), and laid out as out/variants-<backend>/III. The view is
+    made again when the render's scenes or recipe changed since."""
+    import shutil
+
+    from .links import link_tree
     view = out / f"render-{backend}"
-    if not (view / "camera.json").is_file():  # written last: a view cut short is made again
+    made_from = {"recipe": (render_dir / "recipe.yaml").read_text(),
+                 "scenes": sorted(str(p.relative_to(render_dir)) for p in render_dir.glob("*/[0-9]*") if p.is_dir())}
+    stamp = view / "view_of_render.json"  # written last: a view cut short, or of another render, is made again
+    if not stamp.is_file() or read_json(stamp) != made_from:
         tmp = out / f".render-{backend}.tmp"
         if tmp.exists():
-            import shutil
             shutil.rmtree(tmp)
-        link_tree(render_dir, tmp, skip=lambda rel: rel.parts[0] in ("inpaint.json", "camera.json") or
+        link_tree(render_dir, tmp, skip=lambda rel: rel.parts[0] == "inpaint.json" or
                   any(p.startswith("rgb_inpaint") for p in rel.parts))
-        link_or_copy(render_dir / "camera.json", tmp / "camera.json")
+        write_json_atomic(tmp / stamp.name, made_from)
+        if view.exists():
+            shutil.rmtree(view)
         tmp.rename(view)
     build_variants(view, out / f"variants-{backend}", inpaint_backend=backend, variants=("III",), progress=progress)
     return out / f"variants-{backend}" / "III"
@@ -301,13 +308,14 @@ def _removal_variant(render_dir: Path, out: Path, backend: str, progress: bool) 
 
 def _real_test(root: Path, split: str, out: Path, datasets: dict, order: list, rdir: Path, cdir: Path,
                device: str) -> dict:
-    """Every model of I-V predicts the real split (through a view in our ids) and is evaluated on it."""
+    """Every model of I-V (and III-<backend>) predicts the real split (through a view in our ids) and is
+    evaluated on it."""
     tag = "".join(ch for ch in f"{root.name}{split}" if ch.isalnum()) or "real"
     view = out / "real" / tag
     info = build_view(datasets["I"], root, split, view)
     results: dict[str, list] = {}
     for s, name in order:
-        if name not in VARIANTS:
+        if name not in VARIANTS and not name.startswith("III-"):  # the noise grid is not tested on real images
             continue
         run, csv = rdir / name / f"seed{s}", cdir / _csv_name(f"{name}real{tag}", s, split)
         if not csv.is_file() or csv.stat().st_mtime < max((run / "model.pt").stat().st_mtime,

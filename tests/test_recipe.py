@@ -35,6 +35,10 @@ BASE = "objects:\n  targets: [{object: teabox}]\n"
     ("lights: {colour: 3}\n", ["lights.colour", "unknown field"]),
     ("cameras: {distance_mm: [100, 9000]}\n", ["cameras.distance_mm", "room.size_mm"]),
     ("output: {rgb_format: tiff}\n", ["output.rgb_format", "tiff"]),
+    ("render: {denoiser: optix, twins: full}\nsensor: {rgb: {model: realistic}}\n",
+     ["sensor.rgb.model: realistic needs the linear light", "render.denoiser: oidn"]),
+    ("sensor: {rgb: {jpeg_quality: [80, 90], defocus_fstop: [2, 4]}}\n",
+     ["sensor.rgb", "defocus_fstop, jpeg_quality act only with model: realistic"]),
 ])
 def test_bad_recipes_name_file_field_and_value(tmp_path, extra, needles):
     p = _write(tmp_path, BASE + extra)
@@ -49,6 +53,7 @@ def test_bad_recipes_name_file_field_and_value(tmp_path, extra, needles):
 def test_overrides_are_validated(tmp_path):
     p = _write(tmp_path, BASE)
     assert load_recipe(p, {"render.samples": 3}).render.samples == 3
+    assert load_recipe(p, {"sensor.rgb.model": "realistic"}).sensor.rgb.model == "realistic"  # nested sections
     with pytest.raises(DatagenError, match="render.samples"):
         load_recipe(p, {"render.samples": 0})
 

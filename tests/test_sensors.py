@@ -86,18 +86,19 @@ def _draw(**kw) -> CameraDraw:
 
 def test_sensor_noise_is_poisson_gaussian_in_linear_light():
     """On flat linear images the recorded variance is x / e + (r / e)^2 (shot noise of e electrons at
-    1.0, read noise r): within 3 % at four levels over 40,000 samples per channel (the standard error of
-    a sample variance here is 0.7 %); the mean is the exposed light, 2^ev times the white-balance gain,
-    within 4 standard errors."""
-    d = _draw(exposure_ev=0.5, wb_gains=(1.05, 1.0, 0.9))
+    1.0, read noise r): within 5 % at four levels over 40,000 samples per channel (the standard error of
+    a sample variance here is 0.7 %; measured over 20 fields: -2.4 to +1.9 %, the clip at 0 taking 1-2 %
+    at the lowest level); the mean is the exposed light, 2^ev times the white-balance gain, within 4
+    standard errors (measured: at most 2.6). Seeded, so the figures are the same on any machine."""
     gain = 2 ** 0.5 * np.array([1.05, 1.0, 0.9])
-    for x in (0.002, 0.05, 0.3, 0.8):
+    for seed, x in enumerate((0.002, 0.05, 0.3, 0.8)):  # a noise field of its own per level
+        d = _draw(exposure_ev=0.5, wb_gains=(1.05, 1.0, 0.9), noise_seed=seed)
         out = expose(np.full((200, 200, 3), x, np.float32), d).astype(np.float64)
         for c in range(3):
             mu = x * gain[c]
             want = mu / 5000.0 + (4.0 / 5000.0) ** 2
             got = out[..., c].var()
-            assert abs(got / want - 1) < 0.03, (x, c, got, want)
+            assert abs(got / want - 1) < 0.05, (x, c, got, want)
             assert abs(out[..., c].mean() - mu) < 4 * np.sqrt(want / 40000), (x, c)
 
 
@@ -358,3 +359,17 @@ def test_stereo_render_sees_the_targets_and_twins_differ_only_within_matching_re
             reach = cv2.dilate(reach.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
             differ = _read(sd, f"depth_sensor_{v}", p.name) != st
             assert differ.any() and (differ & ~reach).mean() < 0.01, (p.name, v, (differ & ~reach).mean())
+
+
+def test_a_stereo_range_the_matcher_cannot_reach_is_refused_before_rendering(tmp_path):
+    """At 160x120 (fx 150) a 100 mm baseline puts a surface at 100 mm at a disparity of 150 px, beyond the
+    80 px half-width search (it would match falsely, not leave a hole): the render exits 2 naming the
+    fields and the near range that works (150 x 100 / 80 = 188 mm), and writes nothing."""
+    data = yaml.safe_load(TINY.read_text())
+    data["sensor"] = {"depth": "stereo", "range_mm": [100, 5000], "stereo_baseline_mm": 100}
+    rec = tmp_path / "r.yaml"
+    rec.write_text(yaml.safe_dump(data))
+    p = datagen("render", rec, "--out", tmp_path / "ds", "--resolution", "160x120", "--no-progress", check=False)
+    assert p.returncode == 2 and "sensor.range_mm" in p.stderr and "sensor.stereo_baseline_mm" in p.stderr, p.stderr
+    assert "188 mm or more" in p.stderr, p.stderr
+    assert not (tmp_path / "ds").exists()

@@ -293,7 +293,8 @@ class SceneRenderer:
                 scene_sensor[str(im_id)] = {**cdraw.record(), "focus_mm": focus_mm if cdraw.fstop else None}
                 if cdraw.fstop is not None:  # defocus carries a marker's change up to a blur radius away
                     self.bs.set_focus(focus_mm, cdraw.fstop)
-                    pad += int(np.ceil(coc_px(depth, focus_mm, cdraw.fstop, self.bs.lens_mm, K[0, 0]) / 2)) + 1
+                    f = max(K[0, 0], K[1, 1])  # the blur's reach along the finer pixel axis
+                    pad += int(np.ceil(coc_px(depth, focus_mm, cdraw.fstop, self.bs.lens_mm, f) / 2)) + 1
 
             # ---- random markers for this view
             t0 = time.perf_counter()
@@ -381,17 +382,21 @@ class SceneRenderer:
                 variant_passes[variant] = (d_v, i_v, spec, centers)
             right = {}
             if R.sensor.depth == "stereo":  # the pair's right camera sees every twin too, with its own noise
-                t0 = time.perf_counter()
                 self.bs.set_camera(Twc @ make_pose(np.eye(3), [R.sensor.stereo_baseline_mm, 0.0, 0.0]))
                 rdraw = replace(cdraw, noise_seed=(cdraw.noise_seed + 1) % 2**63) if cdraw is not None else None
-                for sub, variant in (("", None), ("_marker", "marker"), ("_markeraug", "markeraug")):
-                    self.bs.show_markers(variant)
-                    with quiet_stdout():
-                        right[sub] = finish(beauty(None)[0], rdraw)
-                    write_image_atomic(folder / f"rgb_right{sub}" / name, right[sub], R.output.jpg_quality)
-                self.bs.show_markers(None)
-                self.bs.set_camera(Twc)
-                t["render_rgb_right"] += time.perf_counter() - t0
+                try:
+                    for sub, variant in (("", None), ("_marker", "marker"), ("_markeraug", "markeraug")):
+                        self.bs.show_markers(variant)
+                        with quiet_stdout():
+                            img, dt = beauty(None)
+                            t["render_rgb_right"] += dt
+                            right[sub] = finish(img, rdraw)
+                        t0 = time.perf_counter()
+                        write_image_atomic(folder / f"rgb_right{sub}" / name, right[sub], R.output.jpg_quality)
+                        t["write"] += time.perf_counter() - t0
+                finally:
+                    self.bs.show_markers(None)
+                    self.bs.set_camera(Twc)
             self.bs.set_focus(None)
             self.bs.show_markers(None)
 
@@ -699,6 +704,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
         library.get(oid).mesh  # fail early on a missing or broken model file
     _check_appearance(recipe)
+    _check_stereo(recipe, intr)
     from .devices import choose  # bpy: the device is checked before anything is written
     dev = choose(recipe.render.device, gpus)
     if recipe.render.denoiser == "optix" and dev.type != "OPTIX":
@@ -708,6 +714,23 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
         return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
                               workers, max_scenes_per_worker, executor, address, dev, gpus)
+
+
+def _check_stereo(recipe: Recipe, intr: Intrinsics) -> None:
+    """A stereo sensor whose disparity search cannot reach the near end of its range would give wrong
+    depths (false matches), not holes, for nearer surfaces: refuse it before rendering."""
+    from ..sensors import stereo_disparities
+    S = recipe.sensor
+    if S.depth != "stereo":
+        return
+    need = intr.fx * S.stereo_baseline_mm / S.range_mm[0]
+    n = stereo_disparities(intr.fx, S.stereo_baseline_mm, S.range_mm[0], intr.width)
+    if need > n:
+        raise DatagenError(
+            f"sensor.depth stereo: a surface at sensor.range_mm's near end ({S.range_mm[0]:g} mm) has a disparity "
+            f"of {need:.0f} px, beyond the {n} px the matcher can search at {intr.width} px wide (at most half the "
+            f"width); raise sensor.range_mm's near end to {intr.fx * S.stereo_baseline_mm / n:.0f} mm or more, "
+            f"shorten sensor.stereo_baseline_mm, or render wider")
 
 
 def _check_appearance(recipe: Recipe) -> None:
