@@ -385,7 +385,10 @@ class RgbSensorCfg(Strict):
     """
     model: Literal["ideal", "realistic"] = Field("ideal", description="ideal: the render as Cycles makes it")
     exposure_ev: Range = Field((-0.5, 0.5), description="exposure error, stops (x 2^ev in linear light)")
-    white_balance: Range = Field((0.92, 1.08), description="red and blue gains against green, drawn apart")
+    auto_white_balance: bool = Field(True, description=(
+        "grey-world white balance of each view's markerless image, applied to its three twins (a real "
+        "camera's auto white balance: a 3500 K lamp no longer tints the image orange)"))
+    white_balance: Range = Field((0.92, 1.08), description="red and blue gain errors against green, drawn apart")
     full_well_e: Range = Field((4000.0, 20000.0), description="electrons at linear 1.0: shot noise sigma = sqrt(x / e)")
     read_noise_e: Range = Field((2.0, 8.0), description="read noise, electrons (Gaussian)")
     motion_blur_px: Range = Field((0.0, 1.5), description="blur streak length (px) from camera shake, random direction")

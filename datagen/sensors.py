@@ -13,7 +13,7 @@ depths differ only where their exact depth or image differ, i.e. near the marker
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import cv2
 import numpy as np
@@ -133,6 +133,20 @@ def draw_camera(rng: np.random.Generator, cfg) -> CameraDraw:
     seed = int(rng.integers(0, 2**63 - 1))
     return CameraDraw(ev, (r, 1.0, b), fw, rn, blur, deg, fstop if cfg.defocus_fstop else None,
                       q if cfg.jpeg_quality else None, seed)
+
+
+def grey_world(linear: np.ndarray) -> tuple[float, float, float]:
+    """A camera's auto white balance: the R, G, B gains that make the image's mean grey (the grey-world
+    assumption; like a real camera's, it shifts a scene of one strong colour)."""
+    m = np.asarray(linear, np.float64).reshape(-1, 3).mean(0)
+    if not (m > 1e-9).all():
+        return (1.0, 1.0, 1.0)  # a channel without light: nothing to balance by
+    return (float(m[1] / m[0]), 1.0, float(m[1] / m[2]))
+
+
+def balanced(d: CameraDraw, awb: tuple[float, float, float]) -> CameraDraw:
+    """The draw with its white-balance error applied on top of the auto white balance's gains."""
+    return replace(d, wb_gains=tuple(float(a * g) for a, g in zip(awb, d.wb_gains)))
 
 
 def blur_kernel(length_px: float, angle_deg: float) -> np.ndarray | None:

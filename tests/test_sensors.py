@@ -235,11 +235,11 @@ def test_masks_against_the_sensor_depth(sensor_dataset):
 @pytest.fixture(scope="module")
 def camera_renders(tmp_path_factory):
     """The scene of `sensor_dataset` with the ideal camera, with a realistic camera whose every effect is
-    off (exposure 0, gains 1, 10^7 electrons, no read noise, no streak), and with the full camera in
+    off (no auto white balance, exposure 0, gains 1, 10^7 electrons, no read noise, no streak), and with the full camera in
     full twins (the defocus reach of influence twins is checked against them)."""
     root = tmp_path_factory.mktemp("camera")
     null = {"model": "realistic", "exposure_ev": [0, 0], "white_balance": [1, 1], "full_well_e": [1e7, 1e7],
-            "read_noise_e": [0, 0], "motion_blur_px": [0, 0]}
+            "read_noise_e": [0, 0], "motion_blur_px": [0, 0], "auto_white_balance": False}
     return {"ideal": _render(root, "ideal", {"depth": "kinect_azure"}),
             "null": _render(root, "null", {"depth": "kinect_azure", "rgb": null}),
             "full": _render(root, "full", {"depth": "kinect_azure", "rgb": CAMERA}, "--twins", "full")}
@@ -261,6 +261,9 @@ def test_camera_model_keeps_labels_and_its_null_is_cycles_own_image(sensor_datas
     assert not (ideal / "scene_sensor.json").exists()
     rec = json.loads((real / "scene_sensor.json").read_text())
     assert sorted(rec) == ["0", "1"] and all(r["fstop"] and r["jpeg_quality"] and r["focus_mm"] > 0 for r in rec.values())
+    for r in rec.values():  # the grey-world gains of the markerless twin, times the drawn white-balance error
+        assert r["awb_gains"][1] == 1.0 and 0.25 < r["awb_gains"][0] < 4 and r["awb_gains"] != [1.0, 1.0, 1.0]
+        assert r["wb_gains"][0] != r["awb_gains"][0]
     for d in ("rgb", "rgb_marker", "rgb_markeraug"):
         for p in sorted((ideal / d).iterdir()):
             a, b = _read(ideal, d, p.name), _read(null, d, p.name)
@@ -373,3 +376,18 @@ def test_a_stereo_range_the_matcher_cannot_reach_is_refused_before_rendering(tmp
     assert p.returncode == 2 and "sensor.range_mm" in p.stderr and "sensor.stereo_baseline_mm" in p.stderr, p.stderr
     assert "188 mm or more" in p.stderr, p.stderr
     assert not (tmp_path / "ds").exists()
+
+
+def test_grey_world_white_balance_undoes_a_colour_cast():
+    """A scene lit by a warm light (linear R x1.4, B x0.6 against a neutral one) gets gains 1/1.4, 1,
+    1/0.6 back, and the balanced draw multiplies them into its own white-balance error."""
+    from datagen.sensors import balanced, grey_world
+    rng = np.random.default_rng(0)
+    neutral = rng.uniform(0.05, 0.5, (40, 60, 1)).repeat(3, -1).astype(np.float32)
+    warm = neutral * np.array([1.4, 1.0, 0.6], np.float32)
+    g = grey_world(warm)
+    assert np.allclose(g, (1 / 1.4, 1.0, 1 / 0.6), rtol=1e-5), g
+    assert np.allclose(np.asarray(warm).reshape(-1, 3).mean(0) * g, warm[..., 1].mean(), rtol=1e-5)
+    d = balanced(_draw(wb_gains=(1.05, 1.0, 0.9)), g)
+    assert np.allclose(d.wb_gains, (1.05 / 1.4, 1.0, 0.9 / 0.6))
+    assert grey_world(np.zeros((4, 4, 3), np.float32)) == (1.0, 1.0, 1.0)

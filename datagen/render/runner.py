@@ -36,7 +36,7 @@ from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, cycles_view_seed, sample_camera, sample_scene, scene_rngs, uniform
-from ..sensors import coc_px, compress, draw_camera, expose, sensor_depth
+from ..sensors import balanced, coc_px, compress, draw_camera, expose, grey_world, sensor_depth
 
 log = logging.getLogger("datagen.render")
 VARIANTS = ("marker", "markeraug")
@@ -323,7 +323,7 @@ class SceneRenderer:
                     return self.bs.render_passes(rc, view_seed, border, guides=passes)
                 return self.bs.render_beauty(rc, view_seed, border)
 
-            def finish(img, draw=cdraw):
+            def finish(img, draw):
                 """The written 8-bit image of a composited twin: denoised, then the camera model."""
                 if passes:
                     img, dt_d = self.bs.denoise(img, linear=realistic)
@@ -341,7 +341,11 @@ class SceneRenderer:
             with quiet_stdout():
                 plain_p, dt = beauty(None)
                 t["render_rgb"] += dt
-                plain = finish(plain_p)
+                if cdraw is not None and R.sensor.rgb.auto_white_balance:  # from the markerless twin, for all three
+                    awb = grey_world(plain_p["rgb"])
+                    cdraw = balanced(cdraw, awb)
+                    scene_sensor[str(im_id)].update(awb_gains=list(awb), wb_gains=list(cdraw.wb_gains))
+                plain = finish(plain_p, cdraw)
             write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
             variant_passes, variant_rgb = {}, {}
             lights = camera_lights(desc.lights(), Tcw) if rc.twins == "influence" else []
@@ -375,7 +379,7 @@ class SceneRenderer:
                     dt += dt_box
                 t[f"render_rgb_{variant}"] += dt
                 with quiet_stdout():
-                    img = finish(img)
+                    img = finish(img, cdraw)
                 write_image_atomic(folder / f"rgb_{variant}" / name, img, R.output.jpg_quality)
                 variant_rgb[variant] = img
                 twin_boxes.setdefault(str(im_id), {})[variant] = [list(b) for b in borders]
