@@ -33,9 +33,10 @@ cameras:
 render:
   resolution: [640, 480]
   intrinsics: {fx: 610.0, fy: 610.0, cx: 322.5, cy: 237.0}
-  # 24 samples and 2 bounces keep `make render` near 10 minutes on 2 CPU cores (influence twins cost
-  # 1.2x one render); blender_scenes/gpu.yaml is the clean recipe for a GPU.
-  samples: 24
+  # 16 samples and 2 bounces keep `make render` near 10 minutes on 2 CPU cores with the realistic room
+  # (measured from a fresh clone: 24 samples took 14.1 min to render, 42.3 s per view; influence twins
+  # cost 1.44x one render); blender_scenes/gpu.yaml is the clean recipe for a GPU.
+  samples: 16
   adaptive_threshold: 0
   denoiser: none
   max_bounces: 2
