@@ -35,6 +35,14 @@ def _check_range(v, lo=None, hi=None):
     return v
 
 
+def ranges(**bounds):
+    """The validator of a model's [low, high] fields: field name -> the (lo, hi) it must lie within
+    (None: unbounded on that side); an optional field left unset (None) passes."""
+    def check(cls, v, info):
+        return v if v is None else _check_range(v, *bounds[info.field_name])
+    return field_validator(*bounds)(classmethod(check))
+
+
 MAX_VIEWS = 1000  # one scene's views share one Blender process and one label file per scene
 MAX_MM = 100_000.0  # 100 m: larger than any room the renderer is meant for
 RECIPE_MAX_BYTES = 1 << 20  # a recipe is a page of YAML; a larger file is not one
@@ -73,15 +81,10 @@ class DistractorSpec(Strict):
     def _f(cls, v):
         return _check_families(v)
 
-    @field_validator("count")
-    @classmethod
-    def _c(cls, v):
-        return _check_range(v, 0, 50)
-
-    @field_validator("size_mm")
-    @classmethod
-    def _s(cls, v):
-        return _check_range(v, 1.0, 2000.0)
+    _ranges = ranges(
+        count=(0, 50),
+        size_mm=(1.0, 2000.0),
+    )
 
     @field_validator("primitives")
     @classmethod
@@ -135,10 +138,7 @@ class RoomCfg(Strict):
             raise ValueError(f"each room dimension must exceed 500 mm and be at most {MAX_MM:.0f} mm")
         return v
 
-    @field_validator("roughness")
-    @classmethod
-    def _r(cls, v):
-        return _check_range(v, 0, 1)
+    _ranges = ranges(roughness=(0, 1))
 
     @field_validator("pattern_scale")
     @classmethod
@@ -176,35 +176,15 @@ class LightsCfg(Strict):
         "radiance 1 (the ceiling panel's strength unit), whatever the map's exposure"))
     hdri_rotation_deg: Range = Field((0.0, 360.0), description="HDRI turn about the vertical axis (deg)")
 
-    @field_validator("ceiling_strength")
-    @classmethod
-    def _cs(cls, v):
-        return _check_range(v, 0, 1000)  # emission strength; 1-4 lights a room
-
-    @field_validator("point_strength_w")
-    @classmethod
-    def _ps(cls, v):
-        return _check_range(v, 0, 100_000)
-
-    @field_validator("hdri_strength")
-    @classmethod
-    def _hs(cls, v):
-        return _check_range(v, 0, 1000)  # relative to the map's own sky radiance
-
-    @field_validator("temperature_k")
-    @classmethod
-    def _tk(cls, v):
-        return _check_range(v, 1000.0, 20000.0)  # black-body colour temperature (K)
-
-    @field_validator("hdri_rotation_deg")
-    @classmethod
-    def _hr(cls, v):
-        return _check_range(v, -720.0, 720.0)  # a turn or two either way
-
-    @field_validator("point_height_mm", "point_radius_mm")
-    @classmethod
-    def _pp(cls, v):
-        return _check_range(v, 0, MAX_MM)
+    _ranges = ranges(
+        ceiling_strength=(0, 1000),  # emission strength; 1-4 lights a room
+        point_strength_w=(0, 100_000),
+        hdri_strength=(0, 1000),  # relative to the map's own sky radiance
+        temperature_k=(1000.0, 20000.0),  # black-body colour temperature (K)
+        hdri_rotation_deg=(-720.0, 720.0),  # a turn or two either way
+        point_height_mm=(0, MAX_MM),
+        point_radius_mm=(0, MAX_MM),
+    )
 
     @field_validator("ceiling_color", "point_color")
     @classmethod
@@ -239,20 +219,12 @@ class PhysicsCfg(Strict):
             raise ValueError("both sides must be positive")
         return v
 
-    @field_validator("drop_height_mm")
-    @classmethod
-    def _dh(cls, v):
-        return _check_range(v, 0, MAX_MM)
-
-    @field_validator("friction")
-    @classmethod
-    def _f(cls, v):
-        return _check_range(v, 0, 10)  # Bullet's friction coefficient; real materials are below 2
-
-    @field_validator("linear_damping", "angular_damping")
-    @classmethod
-    def _d(cls, v):
-        return _check_range(v, 0, 1)
+    _ranges = ranges(
+        drop_height_mm=(0, MAX_MM),
+        friction=(0, 10),  # Bullet's friction coefficient; real materials are below 2
+        linear_damping=(0, 1),
+        angular_damping=(0, 1),
+    )
 
     @model_validator(mode="after")
     def _times(self):
@@ -270,20 +242,11 @@ class CamerasCfg(Strict):
     min_visib_fract: float = Field(0.3, ge=0, le=1, description="the looked-at target must be at least this visible")
     max_tries: int = Field(50, ge=1, le=10_000)
 
-    @field_validator("distance_mm")
-    @classmethod
-    def _d(cls, v):
-        return _check_range(v, 1.0)
-
-    @field_validator("elevation_deg")
-    @classmethod
-    def _e(cls, v):
-        return _check_range(v, -89.0, 89.9)
-
-    @field_validator("inplane_deg")
-    @classmethod
-    def _i(cls, v):
-        return _check_range(v, -180.0, 180.0)
+    _ranges = ranges(
+        distance_mm=(1.0, None),
+        elevation_deg=(-89.0, 89.9),
+        inplane_deg=(-180.0, 180.0),
+    )
 
 
 class IntrinsicsCfg(Strict):
@@ -343,10 +306,7 @@ class MarkerMaterialCfg(Strict):
     roughness: Range = (0.15, 0.5)
     specular: Range = (0.3, 0.8)
 
-    @field_validator("grey", "roughness", "specular")
-    @classmethod
-    def _unit(cls, v):
-        return _check_range(v, 0, 1)  # Principled BSDF factors
+    _ranges = ranges(grey=(0, 1), roughness=(0, 1), specular=(0, 1))  # Principled BSDF factors
 
 
 class MarkersCfg(Strict):
@@ -368,10 +328,7 @@ class MarkersCfg(Strict):
             raise ValueError("marker radius must be positive")
         return v
 
-    @field_validator("random_count")
-    @classmethod
-    def _n(cls, v):
-        return _check_range(v, 0, 50)
+    _ranges = ranges(random_count=(0, 50))
 
 
 class RgbSensorCfg(Strict):
@@ -397,11 +354,9 @@ class RgbSensorCfg(Strict):
         "intrinsics); null: everything sharp"))
     jpeg_quality: Optional[IntRange] = Field(None, description="JPEG quality each view is compressed at; null: none")
 
-    @field_validator("exposure_ev", "white_balance", "full_well_e", "read_noise_e", "motion_blur_px", "defocus_fstop",
-                     "jpeg_quality")
-    @classmethod
-    def _bounded(cls, v, info):
-        return v if v is None else _check_range(v, *_CAMERA_BOUNDS[info.field_name])
+    # what each range may span: stops, gains, electrons, pixels, f-numbers, JPEG's scale
+    _ranges = ranges(exposure_ev=(-10, 10), white_balance=(0.25, 4), full_well_e=(10, 1e7), read_noise_e=(0, 1e4),
+                     motion_blur_px=(0, 64), defocus_fstop=(0.5, 128), jpeg_quality=(1, 100))
 
     @model_validator(mode="after")
     def _used(self):
@@ -411,12 +366,6 @@ class RgbSensorCfg(Strict):
             raise ValueError(f"{', '.join(unused)} act only with model: realistic (the ideal camera writes Cycles' "
                              f"image as it is); set model: realistic or remove them")
         return self
-
-
-# what each colour-camera range may span: stops, gains, electrons, pixels, f-numbers, JPEG's scale
-_CAMERA_BOUNDS = {"exposure_ev": (-10, 10), "white_balance": (0.25, 4), "full_well_e": (10, 1e7),
-                  "read_noise_e": (0, 1e4), "motion_blur_px": (0, 64), "defocus_fstop": (0.5, 128),
-                  "jpeg_quality": (1, 100)}
 
 
 class SensorCfg(Strict):
