@@ -41,25 +41,27 @@ def _range(nt, fac, lo, hi):
     return m.outputs["Result"]
 
 
+def _sock(nt, target, v):
+    """A node input set to a number, a colour (RGB tuple) or linked to another node's output."""
+    if isinstance(v, (int, float)):
+        target.default_value = v
+    elif isinstance(v, tuple):
+        target.default_value = (*v, 1)
+    else:
+        nt.links.new(v, target)
+
+
 def _math(nt, op, a, b):
     m = _node(nt, "ShaderNodeMath", operation=op)
     for sock, v in zip(m.inputs, (a, b)):
-        if isinstance(v, (int, float)):
-            sock.default_value = v
-        else:
-            nt.links.new(v, sock)
+        _sock(nt, sock, v)
     return m.outputs["Value"]
 
 
 def _mix_colour(nt, fac, a, b, blend="MIX"):
     m = _node(nt, "ShaderNodeMix", data_type="RGBA", blend_type=blend)
     for sock, v in ((m.inputs[0], fac), (m.inputs[6], a), (m.inputs[7], b)):
-        if isinstance(v, (int, float)):
-            sock.default_value = v
-        elif isinstance(v, tuple):
-            sock.default_value = (*v, 1)
-        else:
-            nt.links.new(v, sock)
+        _sock(nt, sock, v)
     return m.outputs[2]
 
 
@@ -180,15 +182,6 @@ def _paper(nt, p, obj, uv):
 
 FAMILY_BUILDERS = {"wood": _wood, "concrete": _concrete, "plaster": _plaster, "tiles": _tiles, "fabric": _fabric,
                    "metal": _metal, "plastic": _plastic, "paper": _paper}
-
-
-def _sock(nt, target, v):
-    if isinstance(v, (int, float)):
-        target.default_value = v
-    elif isinstance(v, tuple):
-        target.default_value = (*v, 1)
-    else:
-        nt.links.new(v, target)
 
 
 def build_family(mat: bpy.types.Material, m: Material) -> None:
