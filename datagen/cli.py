@@ -234,7 +234,7 @@ def cmd_perturb(a) -> int:
 def cmd_train(a) -> int:
     from .pose.train import train
     rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress,
-                estimator=a.estimator, coords_cache=a.coords_cache)
+                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema)
     print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
           f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
     return 0
@@ -466,9 +466,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=EPOCHS, default=30, help="training epochs")
     tr.add_argument("--seed", type=SEED, default=0, help="training seed")
     tr.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
-    tr.add_argument("--batch", type=int_in(1, 4096, " crops"), default=32, help="batch size")
+    tr.add_argument("--batch", type=int_in(2, 4096, " crops (batch norm needs two)"), default=32, help="batch size")
     tr.add_argument("--lr", type=float_in(0, 1, " (AdamW learning rate)", low_open=True), default=1e-3,
                     help="learning rate")
+    tr.add_argument("--ema", type=float_in(0, 1, " (a fraction of the run's steps)"), default=0.0,
+                    help="model.pt is the moving average of the weights over this last fraction of the optimiser "
+                         "steps; 0: the last weights (the README has what the average measured)")
     tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
     tr.add_argument("--estimator", default="gdr", choices=["gdr", "regress"],
                     help="gdr: dense coordinates + mask, then PnP (GDR-Net family); regress: direct pose regression")

@@ -141,3 +141,37 @@ def test_results_of_another_dataset_are_refused(tiny_dataset, tmp_path):
                    f"77,3,{g['obj_id']},1,{' '.join(map(str, g['cam_R_m2c']))},{' '.join(map(str, g['cam_t_m2c']))},1\n")
     p = datagen("evaluate", "--dataset", tiny_dataset, "--split", "train_pbr", "--results", csv, check=False)
     assert p.returncode == 2 and "other.csv: row 2 (scene_id 77, im_id 3)" in p.stderr and "another dataset" in p.stderr
+
+
+def test_weight_average_is_a_running_mean_then_an_ema_of_weights_and_batchnorm_statistics():
+    """model.pt's weights (`--ema`): the first updates are the plain mean of the weights seen, so the
+    random initialisation carries no weight; after 1 / (1 - decay) updates each step decays by `decay`;
+    batch-norm statistics are averaged too and its step count is the model's own."""
+    import torch
+    from datagen.pose.gdr import GDRNet
+    from datagen.pose.train import WeightAverage, ema_decay
+    torch.manual_seed(0)
+    net = GDRNet(1)
+    avg = WeightAverage(net, 0.75)
+    seen = []
+    for _ in range(12):
+        with torch.no_grad():
+            for p in list(net.parameters()) + [b for b in net.buffers() if b.is_floating_point()]:
+                p.add_(torch.randn_like(p))
+            for b in net.buffers():
+                if not b.is_floating_point():
+                    b.add_(1)
+        seen.append({k: v.clone() for k, v in net.state_dict().items()})
+        avg.update(net)
+    got = avg.weights()
+    for name in ("e1.0.0.weight", "e1.0.1.running_mean"):
+        ref = seen[0][name]
+        for n in range(1, 12):
+            d = min(0.75, n / (n + 1))
+            ref = d * ref + (1 - d) * seen[n][name]
+        assert torch.allclose(got[name], ref, atol=1e-5), name
+        assert not torch.allclose(got[name], seen[-1][name], atol=1e-3)  # an average, not the last weights
+    assert torch.allclose(WeightAverage(net, 0.5).weights()["e1.0.0.weight"], net.state_dict()["e1.0.0.weight"])
+    assert int(got["e1.0.1.num_batches_tracked"]) == int(seen[-1]["e1.0.1.num_batches_tracked"])
+    # the span is a fraction of the run: 10 % of 2880 steps is a decay of 1 - 1/288; under 2 steps, none
+    assert ema_decay(0.1, 2880) == pytest.approx(1 - 1 / 288) and ema_decay(0.1, 19) == 0.0 and ema_decay(0.0, 10**6) == 0.0

@@ -149,6 +149,9 @@ FLAGS = [
     (["train", "d", "--out", "o", "--epochs", "0"], "--epochs"),
     (["train", "d", "--out", "o", "--epochs", "1000000000"], "--epochs"),
     (["train", "d", "--out", "o", "--batch", "10000000"], "--batch"),
+    (["train", "d", "--out", "o", "--batch", "1"], "--batch"),  # batch norm: every step would be skipped
+    (["train", "d", "--out", "o", "--ema", "1.5"], "--ema"),
+    (["train", "d", "--out", "o", "--ema", "nan"], "--ema"),
     (["train", "d", "--out", "o", "--lr", "inf"], "--lr"),
     (["train", "d", "--out", "o", "--lr", "0"], "--lr"),
     (["train", "d", "--out", "o", "--seed", "100000000000"], "--seed"),

@@ -6,6 +6,9 @@
 Training is seeded and deterministic on the CPU (fixed seeds, deterministic algorithms, no data
 loader workers); a checkpoint is written after every epoch and a rerun resumes from it; `--init RUN`
 starts from another run's weights (fine-tuning, as the paper did on 200 real images).
+`--ema F` writes an exponential moving average of the weights over the last fraction F of the
+optimiser steps as model.pt. Off by default: with the cosine schedule annealing to zero, measured
+over 3 seeds it neither lowered the spread between seeds nor raised the mean (README).
 Pose loss (the regression net and the gdr Patch-PnP head): a point-matching loss on the allocentric
 rotation (mean distance of 256 model points, in diameters, minimised over the object's symmetries:
 symmetry-aware) plus L1 on the centre offset and relative depth. gdr adds L1 on the coordinates
@@ -44,6 +47,7 @@ CROP = 64
 ESTIMATORS = ("gdr", "regress")
 MAX_EPOCHS = 10_000  # the paper trains for hundreds; 10k epochs of even 100 images is days of CPU
 MAX_BATCH = 4096  # 64x64 crops: 4096 of them fill a large GPU
+DEFAULT_EMA = 0.0  # the average's span as a fraction of the run's steps; 0: the last weights (README: measured)
 
 
 def dataset_fingerprint(dataset: Path) -> dict:
@@ -96,6 +100,37 @@ CHECKPOINT_KEYS = {"model": dict, "opt": dict, "sched": dict, "epoch": int, "his
                    "torch_rng": torch.Tensor}
 
 
+def ema_decay(fraction: float, steps: int) -> float:
+    """The per-step decay whose average spans `fraction` of `steps` optimiser steps (1 / (1 - decay)
+    steps); 0 (no averaging: the last weights) when that span is under two steps."""
+    span = fraction * steps
+    return 1.0 - 1.0 / span if span >= 2 else 0.0
+
+
+class WeightAverage:
+    """An exponential moving average of a network's weights and batch-norm statistics. The first
+    updates are a plain running mean (decay n / (n + 1) until that passes `decay`), so the average
+    carries no weight of the random initialisation whatever the run's length."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        from torch.optim.swa_utils import AveragedModel
+
+        def avg(mine: list, theirs: list, n: torch.Tensor) -> None:  # one call per dtype group
+            if not mine[0].is_floating_point():  # num_batches_tracked: the model's own count
+                torch._foreach_copy_(mine, theirs)
+                return
+            d = min(decay, float(n) / (float(n) + 1.0))
+            torch._foreach_lerp_(mine, theirs, 1.0 - d)
+
+        self.avg = AveragedModel(model, multi_avg_fn=avg, use_buffers=True)
+
+    def update(self, model: nn.Module) -> None:
+        self.avg.update_parameters(model)
+
+    def weights(self) -> dict:
+        return self.avg.module.state_dict()
+
+
 def load_weights(path: Path, dev, keys: dict = MODEL_KEYS, fix: str = "retrain with `datagen train`") -> dict:
     """A checkpoint or model file: tensors and plain data only, with the keys and types `train` writes.
     torch's weights-only unpickler refuses any other object, so opening someone else's run folder never
@@ -143,7 +178,8 @@ def save_torch_atomic(obj, path: Path) -> None:
 
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
           batch: int = 32, lr: float = 1e-3, init: str | Path | None = None, progress: bool = True,
-          split: str = "train_pbr", estimator: str = "gdr", coords_cache: str | Path | None = None) -> dict:
+          split: str = "train_pbr", estimator: str = "gdr", coords_cache: str | Path | None = None,
+          ema: float = DEFAULT_EMA) -> dict:
     """Train (or resume, or find finished) a run. A run folder holding a run or checkpoint made with other
     settings or from a dataset that changed since is never overwritten: the command stops and says so.
     `coords_cache`: where gdr's ray-cast coordinate targets are kept (default RUN/coords); variants that
@@ -154,24 +190,31 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
                            f"needs the models)")
     if estimator not in ESTIMATORS:
         raise DatagenError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got '{estimator}'")
-    if not (1 <= epochs <= MAX_EPOCHS and 1 <= batch <= MAX_BATCH and np.isfinite(lr) and lr > 0):
-        raise DatagenError(f"--epochs must be in 1..{MAX_EPOCHS}, --batch in 1..{MAX_BATCH} and --lr > 0 "
+    if not (1 <= epochs <= MAX_EPOCHS and 2 <= batch <= MAX_BATCH and np.isfinite(lr) and lr > 0):
+        # batch 1 would skip every step (batch norm needs two crops) and write an untrained model
+        raise DatagenError(f"--epochs must be in 1..{MAX_EPOCHS}, --batch in 2..{MAX_BATCH} and --lr > 0 "
                            f"(got {epochs}, {batch}, {lr})")
+    if not (np.isfinite(ema) and 0 <= ema <= 1):
+        raise DatagenError(f"--ema must be in 0..1 (the fraction of the run's steps the weight average spans; 0: "
+                           f"the last weights), got {ema}")
     run = check_out(run, "--out", inputs=(dataset,))
     if coords_cache is not None:
         coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))
     with output_lock(run):
         return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator,
-                             Path(coords_cache) if coords_cache else run / "coords")
+                             Path(coords_cache) if coords_cache else run / "coords", float(ema))
 
 
-def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator, coords_dir) -> dict:
+def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator, coords_dir,
+                  ema) -> dict:
     fp = dataset_fingerprint(dataset)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
            "crop": CROP, "fingerprint": fp, "init": str(init) if init else None,
            "data": fingerprint(dataset / split, dataset / "models")}
     if estimator != "regress":  # runs made before gdr existed have no such key and stay valid
         cfg["estimator"] = estimator
+    if ema > 0:  # likewise runs made before the weight average (they are ema 0)
+        cfg["ema"] = ema
     done = run / "run.json"
     ckpt = run / "checkpoint.pt"
     if done.is_file():
@@ -220,9 +263,11 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         load_state(model, state, Path(init) / "model.pt", init_fix)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
+    steps = epochs * max(1, len(items) // batch + (len(items) % batch >= 2))  # the loop's optimiser steps
+    average = WeightAverage(model, ema_decay(ema, steps)) if ema > 0 else None
     start, history = 0, []
     if c is not None:
-        start, history = _resume(c, ckpt, ckpt_fix, model, opt, sched, epochs)
+        start, history = _resume(c, ckpt, ckpt_fix, model, opt, sched, epochs, average)
     cache = ImageCache()
     from tqdm import tqdm
     t0 = time.perf_counter()
@@ -265,21 +310,25 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if average is not None:
+                average.update(model)
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
         sched.step()
         history.append(float(np.mean(losses)) if losses else float("nan"))
         save_torch_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                            "epoch": epoch + 1, "history": history, "config": cfg,
-                           "torch_rng": torch.get_rng_state()}, ckpt)
-    save_torch_atomic({"model": model.state_dict(), "obj_ids": obj_ids, "config": cfg}, run / "model.pt")
+                           "torch_rng": torch.get_rng_state()}
+                          | ({"ema": average.avg.state_dict()} if average is not None else {}), ckpt)
+    final = average.weights() if average is not None else model.state_dict()
+    save_torch_atomic({"model": final, "obj_ids": obj_ids, "config": cfg}, run / "model.pt")
     rec = {"config": cfg, "loss_history": history, "instances": len(items),
            "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
     write_json_atomic(done, rec)
     return rec
 
 
-def _resume(c: dict, ckpt: Path, fix: str, model, opt, sched, epochs: int) -> tuple[int, list]:
+def _resume(c: dict, ckpt: Path, fix: str, model, opt, sched, epochs: int, average=None) -> tuple[int, list]:
     """Network, optimiser, schedule and RNG from a checkpoint whose every part is checked first."""
     start, history = c["epoch"], c["history"]
     if not (0 <= start <= epochs and len(history) == start
@@ -291,6 +340,10 @@ def _resume(c: dict, ckpt: Path, fix: str, model, opt, sched, epochs: int) -> tu
         opt.load_state_dict(c["opt"])
         sched.load_state_dict(c["sched"])
         torch.set_rng_state(c["torch_rng"])
+        if average is not None:
+            if not isinstance(c.get("ema"), dict):
+                raise KeyError("no weight average ('ema')")
+            average.avg.load_state_dict(c["ema"])
     except (ValueError, KeyError, RuntimeError, TypeError, IndexError) as e:
         raise DatagenError(f"{ckpt}: optimiser, schedule or random state of another run ({str(e)[:120]}); "
                            f"{fix}") from None
