@@ -10,6 +10,8 @@ def main() -> int:
     interrupt.install()
     try:
         from .cli import main as cli_main
-    except KeyboardInterrupt:
-        interrupt.exit_now()
+    except BaseException as e:  # numpy's extension turns a KeyboardInterrupt in its init into an ImportError
+        if isinstance(e, KeyboardInterrupt) or interrupt.interrupted():
+            interrupt.exit_now()
+        raise
     return cli_main()

@@ -165,6 +165,11 @@ def worker_init(parent: int) -> None:
             os._exit(1)
 
 
+def interrupted() -> bool:
+    """True once a Ctrl-C came in (libraries that catch the KeyboardInterrupt raise something else)."""
+    return _state["seen"]
+
+
 def said() -> bool:
     """True once the interrupt line was printed (so the CLI does not print it again)."""
     return _state["printed"]
