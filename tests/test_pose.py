@@ -33,7 +33,7 @@ def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path, estim
     where 12 runs reached +33.3 to +43.4 (seeds 0-5 at 1 thread and 0-2 at 2; seeds 0-2 at 1 thread
     again after the room style changed, also with `--ema 0.1`): bound +20. gdr at 400 epochs spreads
     wider on these 8 instances: seeds 0-2 at 1 thread reached +40.8, +15.8 and +24.2 (+40.7, +16.9
-    and +30.6 with `--ema 0.1`) and seed 0 at 2 threads +31.1 (ema), so its bound is +8, 7.8 points
+    and +30.6 with `--ema 0.1`) and seed 0 at 2 threads +33.0 (+31.1), so its bound is +8, 7.8 points
     under the lowest. The teabox's rotation error stayed at 4-58 degrees
     against the mean pose's 91 in every run."""
     run = tmp_path / "run"

@@ -263,8 +263,8 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         load_state(model, state, Path(init) / "model.pt", init_fix)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
-    steps = epochs * max(1, len(items) // batch + (len(items) % batch >= 2))  # the loop's optimiser steps
-    average = WeightAverage(model, ema_decay(ema, steps)) if ema > 0 else None
+    starts = _batch_starts(len(items), batch)
+    average = WeightAverage(model, ema_decay(ema, epochs * len(starts))) if ema > 0 else None
     start, history = 0, []
     if c is not None:
         start, history = _resume(c, ckpt, ckpt_fix, model, opt, sched, epochs, average)
@@ -276,12 +276,9 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(epoch,)))
         order = rng.permutation(len(items))
         losses = []
-        bar = tqdm(range(0, len(order), batch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress,
-                   file=sys.stderr, leave=False)
+        bar = tqdm(starts, desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, file=sys.stderr, leave=False)
         for b0 in bar:
             idx = order[b0:b0 + batch]
-            if len(idx) < 2 and len(order) > 1:  # batch norm needs two samples; the last one rejoins next epoch
-                continue
             o = torch.tensor([tables.index[items[i].obj_id] for i in idx], device=dev)
             if gdr:
                 xs, tgs = [], []
@@ -326,6 +323,15 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
            "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
     write_json_atomic(done, rec)
     return rec
+
+
+def _batch_starts(n: int, batch: int) -> list[int]:
+    """Where each batch an epoch trains starts: a last batch of one crop is left out (batch norm needs
+    two; the shuffle brings it back next epoch) unless it is the whole training set."""
+    starts = list(range(0, n, batch))
+    if len(starts) > 1 and n - starts[-1] < 2:
+        starts.pop()
+    return starts
 
 
 def _resume(c: dict, ckpt: Path, fix: str, model, opt, sched, epochs: int, average=None) -> tuple[int, list]:
