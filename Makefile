@@ -28,16 +28,18 @@ bench-pose: $(STAMP)
 	$(BIN)/datagen study $(RECIPE) --out output/study_small --scale small --prepare-only
 	$(BIN)/datagen bench-pose output/study_small/variants/I --out output/bench_pose --epochs 180 --regress-epochs 300
 
-# The learned remover's default model (datagen/inpaint/weights/remover.pt, shipped): the default recipe
-# with its own seed (100; `make render` uses 0) at 8 samples (the twins share their noise, so more samples
-# teach nothing more), 4 scenes x 5 views = 20 images, 40 twin pairs; then seeded training on the CPU.
-REMOVER_RENDER ?= output/remover_render
-REMOVER_STEPS  ?= 2000
+# The learned remover's default model (datagen/inpaint/weights/remover.pt, shipped): two renders of the
+# tea box among distractors with seeds of their own (`make render` uses 0): default.yaml at 8 samples
+# without a denoiser (seed 100, 8 scenes) and remover.yaml with OIDN and 3-8 random markers (seed 200,
+# 4 scenes): 60 views, 120 twin pairs; then seeded training on one CPU thread (README, "The learned remover").
+REMOVER_RENDER      ?= output/remover_render
+REMOVER_RENDER_OIDN ?= output/remover_render_oidn
+REMOVER_STEPS       ?= 6000
 remover: $(STAMP)
-	test -d $(REMOVER_RENDER)/train_pbr || $(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) \
-		--scenes 4 --samples 8 --seed 100
-	$(BIN)/datagen train-remover $(REMOVER_RENDER) --out datagen/inpaint/weights/remover.pt --seed 0 \
-		--steps $(REMOVER_STEPS) --batch 16 --crop 64 --lr 1e-3 --threads 1
+	$(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) --scenes 8 --samples 8 --seed 100
+	$(BIN)/datagen render blender_scenes/remover.yaml --out $(REMOVER_RENDER_OIDN) --scenes 4
+	$(BIN)/datagen train-remover $(REMOVER_RENDER) $(REMOVER_RENDER_OIDN) --out datagen/inpaint/weights/remover.pt \
+		--seed 0 --steps $(REMOVER_STEPS) --batch 16 --crop 64 --lr 1e-3 --threads 1
 
 objects: $(STAMP)
 	$(BIN)/datagen objects --out objects

@@ -13,7 +13,7 @@ import numpy as np
 from .bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from .fileio import read_image, read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out
-from .inpaint.backends import get_backend
+from .inpaint.backends import get_backend, is_remover, read_regions
 from .inpaint.passes import run_passes
 from .markers.masks import dilate, project_markers
 from .markers.stage import depth_folder, image_folder
@@ -48,6 +48,7 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
     for sd in list_scenes(dataset / split):
         cams = read_json(sd / "scene_camera.json")
         smark = read_json(sd / "scene_markers.json")
+        gt = read_json(sd / "scene_gt.json") if (sd / "scene_gt.json").is_file() else {}
         for im_key in sorted(cams, key=int):
             if n >= max_images:
                 break
@@ -56,12 +57,13 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
             K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
             depth = read_depth_mm(find_image(sd, depth_folder(sd, variant), im), ds)
             lst = smark[im_key][variant]
+            regions = read_regions(sd, im, len(gt.get(im_key, []))) if is_remover(fn) else None  # read, as the image
             t0 = time.perf_counter()
             m0, _ = project_markers(K, np.array([m["center_cam"] for m in lst]).reshape(-1, 3),
                                     [m["radius"] for m in lst], depth, ds)
             m4, m8 = dilate(m0, 4), dilate(m0, 8)
             t1 = time.perf_counter()
-            run_passes(img, m4, m8, fn, "paper", m0)
+            run_passes(img, m4, m8, fn, "paper", m0, regions)
             t2 = time.perf_counter()
             t_mask += t1 - t0
             t_inp += t2 - t1

@@ -149,8 +149,8 @@ def cmd_fidelity(a) -> int:
 def cmd_train_remover(a) -> int:
     from .inpaint.remover_train import train_remover
     n = train_remover(a.dataset, a.out, a.steps, a.batch, a.crop, a.lr, a.seed, a.device, a.split, a.variants,
-                      a.reach, a.threads, progress=not a.no_progress)
-    print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {a.dataset}, {n['steps']} steps "
+                      a.reach, a.threads, progress=not a.no_progress, widths=a.widths)
+    print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {', '.join(a.dataset)}, {n['steps']} steps "
           f"on {n['device']} in {n['seconds']:.0f} s; PSNR on 64 check crops (support): raw "
           f"{n['check_crops_psnr_raw']:.2f} dB -> {n['check_crops_psnr_model']:.2f} dB -> {a.out}")
     return 0
@@ -388,7 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tm = _command(sub, "train-remover", "train the learned marker remover on a render's twin pairs",
                   "datagen train-remover output/default --out remover.pt", cmd_train_remover)
-    tm.add_argument("dataset", help="a datagen render (rgb/ and its marker twins)")
+    tm.add_argument("dataset", nargs="+", help="datagen renders (rgb/ and its marker twins); several recipes or "
+                    "room styles teach the remover more than one")
     tm.add_argument("--out", required=True, help="model file to write (weights-only torch file)")
     tm.add_argument("--steps", type=int_in(1, 10_000_000, " training steps"), default=3000, help="training steps")
     tm.add_argument("--batch", type=int_in(1, 4096, " crops per step"), default=16, help="crops per step")
@@ -403,6 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     tm.add_argument("--reach", type=int_in(1, 256, " px"), help="pixels beyond M8 the remover may change (default 16; shadows)")
     tm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0,
                     help="CPU threads for torch (0: all cores)")
+    tm.add_argument("--widths", type=_int_list(1, 1024, "U-Net widths"),
+                    help="the U-Net's four level widths, e.g. 32,48,64,96 (default: 24,32,48,64)")
     _progress(tm)
 
     bp = _command(sub, "bench-pose", "accuracy of the built-in estimators (gdr, regress, mean pose) on one variant",

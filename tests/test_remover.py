@@ -61,6 +61,30 @@ def test_training_is_deterministic_given_the_seed(tiny_dataset_320, tmp_path):
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
 
 
+def test_training_on_several_renders_with_other_widths(tiny_dataset_320, tmp_path):
+    """Two renders give the pairs of both; `--widths` sizes the U-Net and travels in the model file,
+    which then loads and runs; widths that are not four positive numbers exit 2 naming the flag."""
+    one = train_remover(tiny_dataset_320, tmp_path / "one.pt", steps=1, batch=2, crop=32, device="cpu",
+                        threads=1, progress=False)
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset_320, other)
+    out = tmp_path / "two.pt"
+    p = datagen("train-remover", tiny_dataset_320, other, "--out", out, "--steps", "2", "--batch", "2", "--crop", "32",
+                "--widths", "8,8,16,16", "--threads", "1", "--no-progress")
+    notes = load_remover(out, "cpu")[2]
+    assert notes["pairs"] == 2 * one["pairs"] and str(other) in notes["dataset"], (notes, p.stdout)
+    net, cfg, _ = load_remover(out, "cpu")
+    assert cfg["widths"] == [8, 8, 16, 16] and net.head.in_channels == 8
+    assert sum(t.numel() for t in net.state_dict().values()) < sum(
+        t.numel() for t in load_remover(tmp_path / "one.pt", "cpu")[0].state_dict().values())
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset_320, ds)
+    datagen("inpaint", ds, "--backend", "learned", "--remover", out, "--device", "cpu", "--no-progress")
+    assert list(ds.rglob("rgb_inpaint/*.png"))
+    _assert_exit_2(datagen("train-remover", ds, "--out", tmp_path / "w.pt", "--widths", "8,8,16", check=False),
+                   "--widths", "four")
+
+
 def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tiny_remover, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(tiny_dataset_320, ds)
@@ -68,6 +92,7 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
             "--device", "cpu", "--no-progress")
     rec = json.loads((ds / "inpaint.json").read_text())["train_pbr/rgb_learned"]
     assert rec["mode"] == "joint" and rec["masks"] == ["mask_marker_proj", "mask_marker_d4", "mask_marker_d8"]
+    assert rec["options"]["regions"] == "mask_visib"  # a version 2 model reads the object masks
     changed_near = 0
     for sd in scenes(ds):
         for p in sorted((sd / "rgb_learned").iterdir()):
@@ -149,3 +174,71 @@ def test_variant_iii_with_the_shipped_default_remover(tiny_dataset_320, tmp_path
             out = cv2.imread(str(tmp_path / "v" / "III" / "train_pbr" / sd.name / "rgb" / p.name))
             far = _far(read_mask(sd / "mask_marker_d8" / p.name), reach)
             assert np.array_equal(out[far], cv2.imread(str(p))[far])
+
+
+def test_a_killed_training_resumes_to_the_same_weights(tiny_dataset_320, tmp_path, monkeypatch):
+    """A training killed after a checkpoint resumes from it and ends with the weights of an unbroken one;
+    the checkpoint is gone once the model is written; a rerun with other settings is refused, naming them."""
+    import datagen.inpaint.remover_train as rt
+    from datagen.errors import DatagenError
+    monkeypatch.setattr(rt, "CHECKPOINT_EVERY", 2)
+    kw = dict(steps=6, batch=2, crop=32, seed=5, device="cpu", threads=1, progress=False)
+    rt.train_remover(tiny_dataset_320, tmp_path / "whole.pt", **kw)
+    batch, calls = rt._batch, []
+
+    def dies_at_step_4(*a, **k):  # call 1 draws the check crops, call 2 + s the crops of step s
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        return batch(*a, **k)
+    monkeypatch.setattr(rt, "_batch", dies_at_step_4)
+    out = tmp_path / "resumed.pt"
+    with pytest.raises(KeyboardInterrupt):
+        rt.train_remover(tiny_dataset_320, out, **kw)
+    ckpt = tmp_path / ".resumed.pt.ckpt"
+    assert not out.exists() and torch.load(ckpt, weights_only=True)["step"] == 4
+    monkeypatch.setattr(rt, "_batch", batch)
+    with pytest.raises(DatagenError, match=r"other settings \(lr\)"):
+        rt.train_remover(tiny_dataset_320, out, **dict(kw, lr=5e-4))
+    notes = rt.train_remover(tiny_dataset_320, out, **kw)
+    a, b = (torch.load(p, weights_only=True)["state_dict"] for p in (tmp_path / "whole.pt", out))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not ckpt.exists() and len(notes["loss_every_50_steps"]) == 1
+
+
+def test_the_first_guess_keeps_a_silhouette_through_the_hole():
+    """A hole across an object's edge: given the regions, each side is filled from its own pixels (the
+    edge runs on, straight); plain Telea, what the guess is without regions, smears both colours across."""
+    from datagen.inpaint.learned import object_edges, region_guess
+    img = np.zeros((48, 48, 3), np.uint8)
+    img[:, :24] = (200, 40, 40)
+    img[:, 24:] = (30, 60, 180)
+    regions = np.zeros((48, 48), np.uint16)
+    regions[:, :24] = 1
+    hole = np.zeros((48, 48), bool)
+    hole[16:32, 14:34] = True
+    marked = img.copy()
+    marked[hole] = 255
+    guess = region_guess(marked, hole, regions)
+    assert np.abs(guess[hole].astype(int) - img[hole]).max() <= 4  # Telea jitters by a few levels
+    plain = region_guess(marked, hole, None)
+    assert np.abs(plain[hole].astype(int) - img[hole]).max() > 40
+    e = object_edges(regions, regions.shape)
+    assert e[:, 23:25].all() and e.sum() == 2 * 48
+    assert not object_edges(None, (48, 48)).any()
+
+
+def test_version_1_models_still_load_and_run(tmp_path):
+    """Models made before the object regions (version 1: 9 input channels) keep working, without them."""
+    from datagen.inpaint.backends import MarkerMasks
+    from datagen.inpaint.learned import DEFAULT_CONFIG, INPUTS_V1, LearnedRemover, RemoverNet, save_remover
+    path = tmp_path / "v1.pt"
+    save_remover(path, RemoverNet(in_ch=9), dict(DEFAULT_CONFIG, version=1, inputs=INPUTS_V1), {})
+    rem = LearnedRemover(path, device="cpu")
+    img = np.full((64, 80, 3), 90, np.uint8)
+    m0 = np.zeros((64, 80), bool)
+    m0[30:34, 40:44] = True
+    img[m0] = 250
+    from datagen.markers.masks import dilate
+    out = rem.remove(img, MarkerMasks(m0, dilate(m0, 4), dilate(m0, 8), np.ones((64, 80), np.uint16)))
+    assert np.abs(out[m0].astype(int) - 90).max() <= 2 and np.array_equal(out[~dilate(m0, 30)], img[~dilate(m0, 30)])

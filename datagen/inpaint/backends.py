@@ -27,10 +27,31 @@ Backend = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 @dataclass(frozen=True)
 class MarkerMasks:
-    """What a remover gets besides the image: the projected markers M0 and the dilations M4, M8 (bool)."""
+    """What a remover gets besides the image: the projected markers M0 and the dilations M4, M8 (bool),
+    and where known the markerless scene's visible objects as a label map (`regions`, 0: none)."""
     m0: np.ndarray
     m4: np.ndarray
     m8: np.ndarray
+    regions: np.ndarray | None = None
+
+
+def read_regions(scene_dir: Path, im: int, instances: int) -> np.ndarray | None:
+    """The visible objects of image `im` as a label map (instance k -> k + 1) from the BOP masks
+    `mask_visib/IM_K.png`, which come from the labels, not the image (markers do not change them);
+    None where the scene has none of them (e.g. a capture without masks)."""
+    paths = [Path(scene_dir) / "mask_visib" / f"{im:06d}_{k:06d}.png" for k in range(instances)]
+    if not paths or not all(p.is_file() for p in paths):
+        return None
+    from ..fileio import read_image
+    out = None
+    for k, p in enumerate(paths):
+        m = read_image(p, unchanged=True) > 0
+        if out is None:
+            out = np.zeros(m.shape, np.uint16)
+        if m.shape != out.shape:
+            raise DatagenError(f"{p}: {m.shape[1]}x{m.shape[0]}, but {paths[0]} is {out.shape[1]}x{out.shape[0]}")
+        out[m] = k + 1
+    return out
 
 
 def is_remover(backend) -> bool:

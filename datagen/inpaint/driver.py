@@ -18,7 +18,7 @@ from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from ..guard import BOP_NAMES, check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
 from ..markers.stage import image_folder, load_masks_record, mask_folders, scene_masks_current
-from .backends import get_backend, is_remover
+from .backends import get_backend, is_remover, read_regions
 from .passes import MODES, REMOVER_MODE, run_passes
 
 # Chosen by the fidelity report on the default dataset (README, "Marker removal"): FSR continues
@@ -34,6 +34,12 @@ def mask_pair(record: dict) -> tuple[str, str]:
         raise DatagenError(f"masks.json: {record['split']}/{record['variant']} has dilations {record['dilations']}; "
                            f"two-pass inpainting needs two (e.g. --dilations 4,8)")
     return f"mask_{record['variant']}_d{d[0]}", f"mask_{record['variant']}_d{d[1]}"
+
+
+def remover_reads_regions(path: Path) -> bool:
+    """Whether the remover model file reads the object regions (`mask_visib/`): version 2 models do."""
+    from .learned import load_remover, uses_regions
+    return uses_regions(load_remover(path, "cpu")[1])
 
 
 STAGE = "inpaint"
@@ -68,8 +74,10 @@ def plan_inpaint(dataset: Path, split: str, variant: str, with_m0: bool = False)
 
 
 def _inputs(sd: Path, options: dict) -> str:
-    """The identity of the scene's input images and of the two mask folders (rewritten masks change it)."""
-    return fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]))
+    """The identity of the scene's input images and of the mask folders (rewritten masks change it), and
+    of the object masks a remover reads (`mask_visib/`, where the scene has them)."""
+    regions = [sd / "mask_visib"] if options.get("regions") and (sd / "mask_visib").is_dir() else []
+    return fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]), *regions)
 
 
 def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode: str,
@@ -89,6 +97,8 @@ def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode:
     if remover is not None:
         opts.update(mode=REMOVER_MODE, masks=[mask_folders(variant, rec["dilations"])[0], *opts["masks"]],
                     remover=str(Path(remover).resolve()), remover_file=fingerprint(Path(remover)))
+        if remover_reads_regions(Path(remover)):
+            opts["regions"] = "mask_visib"
     return opts
 
 
@@ -163,12 +173,17 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
         try:
+            gt = read_json(sd / "scene_gt.json") if options.get("regions") else {}
             for _, im, img_p, m4_p, m8_p, m0_p in sj:
                 img = read_image(img_p)
                 m4 = read_image(m4_p, unchanged=True) > 0
                 m8 = read_image(m8_p, unchanged=True) > 0
                 m0 = read_image(m0_p, unchanged=True) > 0 if m0_p else None
-                _, out = run_passes(img, m4, m8, fn, mode, m0)
+                regions = read_regions(sd, im, len(gt.get(str(im), []))) if options.get("regions") else None
+                if regions is not None and regions.shape != m8.shape:
+                    raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
+                                       f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
+                _, out = run_passes(img, m4, m8, fn, mode, m0, regions)
                 write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
             publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
             made += 1

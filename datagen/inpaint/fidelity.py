@@ -24,7 +24,7 @@ from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atom
 from ..guard import check_out
 from ..markers.stage import depth_folder, load_masks_record
 from ..markers.masks import project_markers
-from .backends import MarkerMasks, get_backend, is_remover
+from .backends import MarkerMasks, get_backend, is_remover, read_regions
 from .driver import DEFAULT_BACKEND, DEFAULT_MODE, mask_pair
 from .passes import REMOVER_MODE, feather
 
@@ -127,8 +127,9 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                 if is_remover(fn):
                     if m0 is None:
                         raise DatagenError(f"{m0_p}: M0 missing (the {b} backend reads it); rerun `datagen masks`")
+                    objects = read_regions(sd, im, len(gt[im_key]))
                     t0 = time.perf_counter()
-                    out = fn.remove(marked, MarkerMasks(m0, m4, m8))
+                    out = fn.remove(marked, MarkerMasks(m0, m4, m8, objects))
                     seconds[b][REMOVER_MODE] += time.perf_counter() - t0
                     row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, _ssim_map(out, plain))
                                                              for reg, rg in regions.items()}

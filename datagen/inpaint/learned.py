@@ -27,14 +27,18 @@ from ..markers.masks import dilate
 from .backends import MarkerMasks, mask_crops
 
 FORMAT = "datagen-remover"
-VERSION = 1
-INPUTS = ["telea_m0d1", "rgb", "m0", "m4", "m8"]
-IN_CHANNELS = 9  # first guess RGB + RGB + three masks
+VERSION = 2
+VERSIONS = (1, 2)  # version 1 models (no object regions) still load and run
+INPUTS_V1 = ["telea_m0d1", "rgb", "m0", "m4", "m8"]
+INPUTS = ["telea_m0d1_regions", "rgb", "m0", "m4", "m8", "object_edges"]
+CHANNELS = {tuple(INPUTS_V1): 9, tuple(INPUTS): 10}  # guess RGB + RGB + three masks (+ object edges)
+IN_CHANNELS = CHANNELS[tuple(INPUTS)]
 DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "remover.pt"
 # widths of the four levels (1/2, 1/4, 1/8 of the crop); reach, feather and context in pixels
 DEFAULT_CONFIG = {"format": FORMAT, "version": VERSION, "inputs": INPUTS, "widths": [24, 32, 48, 64],
                   "reach": 16, "feather": 6, "context": 12, "dilations": [4, 8], "element": "cross"}
 ALIGN = 16  # pixel unshuffle (2) x three poolings (8)
+REGION_PAD = 8  # px of context around a part of the hole that the region-wise fill reads
 # Crops are small: one intra-op thread runs them faster than two (no hand-off per layer) and is far
 # less hurt by a busy CPU (measured on 2 cores: 2 threads 10x slower under load); parallelism comes
 # from processes (study jobs, workers), as elsewhere in datagen.
@@ -82,13 +86,67 @@ def support_weight(m8: np.ndarray, reach: int, feather: int) -> np.ndarray:
     return np.clip((reach - d) / max(feather, 1), 0.0, 1.0).astype(np.float32)
 
 
-def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray) -> np.ndarray:
-    """[9, H, W] float32: the first guess (Telea over M0 grown by a pixel, for its anti-aliased rim) and the
-    RGB in [0, 1], then the masks as 0/1. Channels 0-2, the guess, are what the residual is added to."""
+def uses_regions(config: dict) -> bool:
+    """Whether a model reads the object regions (version 2 inputs)."""
+    return "object_edges" in config.get("inputs", ())
+
+
+def region_guess(rgb: np.ndarray, hole: np.ndarray, regions: np.ndarray | None) -> np.ndarray:
+    """Telea over the hole; where a part of the hole straddles object regions (a marker at an object's
+    silhouette: three quarters of the error left inside M8 on held-out renders), each region's share of
+    it is filled from that region's pixels alone, so the silhouette runs on through the hole instead of
+    being smeared (+1.6 dB inside the hole on held-out ycbv5 renders, before any learning). Each part
+    is refilled in a small window around it: a marker's fill only reads pixels a few px away."""
+    guess = cv2.inpaint(np.ascontiguousarray(rgb), hole.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    if regions is None:
+        return guess
+    n, lab, st, _ = cv2.connectedComponentsWithStats(hole.astype(np.uint8), connectivity=8)
+    H, W = hole.shape
+    for i in range(1, n):
+        x, y, w, h = st[i, :4]
+        y0, y1, x0, x1 = max(0, y - REGION_PAD), min(H, y + h + REGION_PAD), max(0, x - REGION_PAD), min(W, x + w + REGION_PAD)
+        part, reg, sub = lab[y0:y1, x0:x1] == i, regions[y0:y1, x0:x1], hole[y0:y1, x0:x1]
+        if len(np.unique(reg[dilate(part, 3, "square")])) < 2:  # one region around it: the plain fill stands
+            continue
+        img = np.ascontiguousarray(rgb[y0:y1, x0:x1])
+        for label in np.unique(reg[part]):
+            own = reg == label
+            if (own & ~sub).sum() < 3:  # nothing of it to fill from: the plain fill stays
+                continue
+            fill = cv2.inpaint(img, (sub | ~own).astype(np.uint8), 3, cv2.INPAINT_TELEA)
+            share = part & own
+            guess[y0:y1, x0:x1][share] = fill[share]
+    return guess
+
+
+def object_edges(regions: np.ndarray | None, shape) -> np.ndarray:
+    """1 on the borders between object regions (two pixels wide), 0 elsewhere and where none are known."""
+    if regions is None:
+        return np.zeros(shape, np.float32)
+    r = regions.astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    return (cv2.dilate(r, k) != cv2.erode(r, k)).astype(np.float32)
+
+
+def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray, regions: np.ndarray | None = None,
+              inputs=INPUTS) -> np.ndarray:
+    """[C, H, W] float32: the first guess (Telea over M0 grown by a pixel, for its anti-aliased rim; by
+    object region for version 2 models) and the RGB in [0, 1], then the masks as 0/1 and, for version 2,
+    the object edges. `regions`: the markerless scene's visible objects as a label map (0: none; from
+    the labels, `mask_visib/`), or None where they are not known (e.g. a capture without masks).
+    Channels 0-2, the guess, are what the residual is added to."""
     hole = dilate(m0, 1, "square")
-    guess = cv2.inpaint(np.ascontiguousarray(rgb), hole.astype(np.uint8), 3, cv2.INPAINT_TELEA) if hole.any() else rgb
-    x = np.concatenate([guess.astype(np.float32) / 255.0, rgb.astype(np.float32) / 255.0,
-                        np.stack([m0, m4, m8], -1).astype(np.float32)], -1)
+    v2 = "object_edges" in inputs
+    if not hole.any():
+        guess = rgb
+    elif v2:
+        guess = region_guess(rgb, hole, regions)
+    else:
+        guess = cv2.inpaint(np.ascontiguousarray(rgb), hole.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    chans = [guess.astype(np.float32) / 255.0, rgb.astype(np.float32) / 255.0, np.stack([m0, m4, m8], -1).astype(np.float32)]
+    if v2:
+        chans.append(object_edges(regions, m0.shape)[..., None])
+    x = np.concatenate(chans, -1)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
@@ -155,7 +213,8 @@ class LearnedRemover:
                     box[2] + c["context"] * (box[2] > 0):box[3] - c["context"] * (box[3] < W)] = True
                 y0, y1, x0, x1 = _aligned_box(*box, H, W)
                 sl = (slice(y0, y1), slice(x0, x1))
-                x = net_input(img[sl], masks.m0[sl], masks.m4[sl], masks.m8[sl])
+                reg = masks.regions[sl] if masks.regions is not None else None
+                x = net_input(img[sl], masks.m0[sl], masks.m4[sl], masks.m8[sl], reg, c["inputs"])
                 ph, pw = (-x.shape[1]) % ALIGN, (-x.shape[2]) % ALIGN
                 if ph or pw:
                     x = np.pad(x, ((0, 0), (0, ph), (0, pw)), mode="reflect" if min(x.shape[1:]) > 1 else "edge")
@@ -191,15 +250,16 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
     if not isinstance(blob, dict) or blob.get("format") != FORMAT or not isinstance(blob.get("config"), dict):
         raise _bad(path, f"not a {FORMAT} file (no 'format': '{FORMAT}' and config)")
     cfg = blob["config"]
-    if cfg.get("version") != VERSION:
-        raise _bad(path, f"remover format version {cfg.get('version')}, this datagen reads {VERSION}")
-    if cfg.get("inputs") != INPUTS:
-        raise _bad(path, f"a model for inputs {cfg.get('inputs')}, the learned backend gives {INPUTS}")
+    if cfg.get("version") not in VERSIONS:
+        raise _bad(path, f"remover format version {cfg.get('version')}, this datagen reads {list(VERSIONS)}")
+    if tuple(cfg.get("inputs") or ()) not in CHANNELS:
+        raise _bad(path, f"a model for inputs {cfg.get('inputs')}, the learned backend gives {INPUTS} "
+                         f"(or version 1's {INPUTS_V1})")
     missing = [k for k in ("widths", "reach", "feather", "context", "dilations", "element") if k not in cfg]
     if missing:
         raise _bad(path, f"config lacks {missing}")
     try:
-        net = RemoverNet(tuple(int(w) for w in cfg["widths"]), in_ch=IN_CHANNELS)
+        net = RemoverNet(tuple(int(w) for w in cfg["widths"]), in_ch=CHANNELS[tuple(cfg["inputs"])])
         net.load_state_dict(blob["state_dict"])
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__

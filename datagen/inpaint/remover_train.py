@@ -27,9 +27,14 @@ from ..errors import DatagenError
 from ..fileio import read_image, read_json
 from ..markers.masks import dilate, project_markers
 from ..markers.stage import depth_folder
-from .learned import DEFAULT_CONFIG, RemoverNet, load_remover, net_input, save_remover, support_weight
+from .backends import read_regions
+from .learned import (CHANNELS, DEFAULT_CONFIG, RemoverNet, load_remover, net_input, save_remover, support_weight,
+                      uses_regions)
 
 DEPTH_TOL_REL = 0.5  # `datagen masks`' default
+# the share of training crops shown without object regions, as a capture without masks gives them
+REGIONS_DROPPED = 0.25
+CHECKPOINT_EVERY = 500  # steps; a killed training resumes from the last one (`.MODEL.ckpt` beside --out)
 
 
 @dataclass
@@ -38,6 +43,7 @@ class Pair:
     plain: np.ndarray    # uint8 HxWx3, the markerless twin
     m0: np.ndarray       # bool HxW
     centres: np.ndarray  # (n, 2) x, y of the visible markers' pixels, to draw crops around
+    regions: np.ndarray | None = None  # uint16 HxW, the visible objects (mask_visib/) as labels
 
 
 def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: float = DEPTH_TOL_REL) -> list[Pair]:
@@ -56,12 +62,17 @@ def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: fl
             if not (sd / f"rgb_{v}").is_dir():
                 raise DatagenError(f"{sd / f'rgb_{v}'}: not found; --variants names the marker twins to learn "
                                    f"from (a datagen render has rgb_marker/ and rgb_markeraug/)")
-        for im_key in sorted(read_json(sd / "scene_gt.json"), key=int):
+        gt = read_json(sd / "scene_gt.json")
+        for im_key in sorted(gt, key=int):
             im = int(im_key)
             plain_p = find_image(sd, "rgb", im)
             if plain_p is None:
                 raise DatagenError(f"{sd / 'rgb'}: image {im:06d} missing (the markerless twin is the target)")
             plain = read_image(plain_p)
+            regions = read_regions(sd, im, len(gt[im_key]))
+            if regions is None:
+                raise DatagenError(f"{sd / 'mask_visib'}: the object masks of image {im:06d} are missing (the "
+                                   f"remover learns object silhouettes from them); train-remover needs a datagen render")
             K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
             for v in variants:
                 img_p, d_p = find_image(sd, f"rgb_{v}", im), find_image(sd, depth_folder(sd, v), im)
@@ -79,7 +90,7 @@ def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: fl
                                         [m["radius"] for m in lst], depth, ds, depth_tol_rel)
                 ys, xs = np.nonzero(m0)
                 if len(xs):
-                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1)))
+                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1), regions))
     if not pairs:
         raise DatagenError(f"{dataset / split}: no image shows a marker; nothing to learn from")
     return pairs
@@ -117,7 +128,8 @@ def _augment_colour(a: np.ndarray, b: np.ndarray, rng) -> tuple[np.ndarray, np.n
 
 
 def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
-    """One training crop: net input [6, S, S], target RGB [3, S, S] in [0, 1], support weight [S, S]."""
+    """One training crop: net input [C, S, S], target RGB [3, S, S] in [0, 1], support weight [S, S]. A
+    quarter of the augmented crops come without object regions, so the model also runs where none are known."""
     c = p.centres[rng.integers(len(p.centres))] + rng.uniform(-size / 3, size / 3, 2)
     if augment:
         M = _affine(c, float(np.exp(rng.uniform(np.log(0.6), np.log(1.6)))), rng.uniform(0, 360),
@@ -127,11 +139,14 @@ def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
     warp = lambda im, interp: cv2.warpAffine(im, M, (size, size), flags=interp, borderMode=cv2.BORDER_REFLECT)
     a, b = warp(p.marked, cv2.INTER_LINEAR), warp(p.plain, cv2.INTER_LINEAR)
     m0 = warp(p.m0.astype(np.float32), cv2.INTER_LINEAR) > 0.5
+    regions = warp(p.regions, cv2.INTER_NEAREST) if p.regions is not None and uses_regions(cfg) else None
     if augment:
         a, b = _augment_colour(a, b, rng)
+        if rng.random() < REGIONS_DROPPED:
+            regions = None
     d4, d8 = cfg["dilations"]
     m4, m8 = dilate(m0, d4, cfg["element"]), dilate(m0, d8, cfg["element"])
-    return (net_input(a, m0, m4, m8), np.ascontiguousarray(b.transpose(2, 0, 1), np.float32) / 255.0,
+    return (net_input(a, m0, m4, m8, regions, cfg["inputs"]), np.ascontiguousarray(b.transpose(2, 0, 1), np.float32) / 255.0,
             support_weight(m8, cfg["reach"], cfg["feather"]))
 
 
@@ -155,15 +170,21 @@ def _psnr(mse: float) -> float:
     return float(10 * np.log10(1.0 / mse)) if mse > 0 else float("inf")
 
 
-def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch: int = 16, crop: int = 64,
+def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, crop: int = 64,
                   lr: float = 1e-3, seed: int = 0, device: str = "auto", split: str = "train_pbr",
                   variants: tuple[str, ...] = ("marker", "markeraug"), reach: int | None = None,
-                  threads: int = 0, progress: bool = True) -> dict:
+                  threads: int = 0, progress: bool = True, widths: tuple[int, ...] | None = None) -> dict:
     """Train and write the model file (atomically); returns the training notes saved in it.
-    `threads`: torch intra-op threads on the CPU (0: torch's default, all cores)."""
-    dataset, out = Path(dataset), Path(out)
-    if not dataset.is_dir():
-        raise DatagenError(f"{dataset}: dataset folder not found")
+    `dataset`: one render or a list of them (several recipes or room styles teach more than one);
+    `threads`: torch intra-op threads on the CPU (0: torch's default, all cores);
+    `widths`: the U-Net's four level widths (default DEFAULT_CONFIG's)."""
+    datasets = [Path(d) for d in ([dataset] if isinstance(dataset, (str, Path)) else dataset)]
+    out = Path(out)
+    for d in datasets:
+        if not d.is_dir():
+            raise DatagenError(f"{d}: dataset folder not found")
+    if widths is not None and (len(widths) != 4 or min(widths) < 1):
+        raise DatagenError(f"--widths needs four positive widths (the U-Net's levels), got {list(widths)}")
     if steps < 1 or batch < 1 or crop < 16 or crop % 16:
         raise DatagenError(f"--steps and --batch must be >= 1 and --crop a multiple of 16 (>= 16); got steps {steps}, "
                            f"batch {batch}, crop {crop}")
@@ -171,28 +192,35 @@ def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch
         raise DatagenError(f"{out}: is a folder; --out names the model file to write (e.g. remover.pt)")
     if out.exists():
         load_remover(out, "cpu")  # only a remover file is ever replaced (exit 2 names it otherwise)
-    cfg = dict(DEFAULT_CONFIG, reach=int(reach) if reach else DEFAULT_CONFIG["reach"])
+    cfg = dict(DEFAULT_CONFIG, reach=int(reach) if reach else DEFAULT_CONFIG["reach"],
+               widths=[int(w) for w in widths] if widths else DEFAULT_CONFIG["widths"])
     from ..pose.train import pick_device
     dev = pick_device(device)
-    pairs = load_pairs(dataset, split, list(variants))
+    pairs = [p for d in datasets for p in load_pairs(d, split, list(variants))]
     if threads > 0:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    net = RemoverNet(tuple(cfg["widths"])).to(dev)
+    net = RemoverNet(tuple(cfg["widths"]), in_ch=CHANNELS[tuple(cfg["inputs"])]).to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
     held = _batch(pairs, cfg, crop, 64, np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2**31,))),
                   augment=False)
+    # what makes a checkpoint this run's: a rerun with these settings on these pairs resumes from it
+    settings = {"config": cfg, "datasets": [str(d.resolve()) for d in datasets], "pairs": len(pairs), "split": split,
+                "variants": list(variants), "steps": steps, "batch": batch, "crop": crop, "lr": lr, "seed": seed}
+    ckpt = out.with_name(f".{out.name}.ckpt")
+    start, history, run, spent = _resume(ckpt, settings, net, opt, sched, dev)
     from tqdm import tqdm
-    t0, history, run = time.perf_counter(), [], []
-    for step in tqdm(range(steps), desc="train-remover", disable=not progress, file=sys.stderr):
+    t0 = time.perf_counter()
+    for step in tqdm(range(start, steps), desc="train-remover", disable=not progress, file=sys.stderr,
+                     initial=start, total=steps):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(step,)))
         x, y, w = (t.to(dev) for t in _batch(pairs, cfg, crop, batch, rng))
         loss = _loss(net, x, y, w)
         if not torch.isfinite(loss):
-            raise DatagenError(f"train-remover on {dataset}: the loss is {float(loss)} at step {step + 1}; no model "
-                               f"is written (lower --lr)")
+            raise DatagenError(f"train-remover on {', '.join(map(str, datasets))}: the loss is {float(loss)} at step "
+                               f"{step + 1}; no model is written (lower --lr)")
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -201,17 +229,56 @@ def train_remover(dataset: str | Path, out: str | Path, steps: int = 3000, batch
         if (step + 1) % 50 == 0 or step + 1 == steps:
             history.append(float(np.mean(run)))
             run = []
+        if (step + 1) % CHECKPOINT_EVERY == 0 and step + 1 < steps:
+            _save_checkpoint(ckpt, settings, step + 1, history, run, spent + time.perf_counter() - t0, net, opt, sched)
     net.eval()
     with torch.no_grad():
         hx, hy, hw = (t.to(dev) for t in held)
         raw_mse = float(_mse(hx[:, 3:6], hy, hw))
         guess_mse = float(_mse(hx[:, 0:3], hy, hw))  # the untrained net's output: the residual's base
         model_mse = float(_loss(net, hx, hy, hw))
-    notes = {"dataset": str(dataset.resolve()), "split": split, "variants": list(variants), "pairs": len(pairs),
+    notes = {"dataset": ", ".join(str(d.resolve()) for d in datasets), "split": split, "variants": list(variants), "pairs": len(pairs),
              "resolution": list(pairs[0].marked.shape[1::-1]), "steps": steps, "batch": batch, "crop": crop,
-             "lr": lr, "seed": seed, "device": str(dev), "seconds": round(time.perf_counter() - t0, 1),
+             "lr": lr, "seed": seed, "device": str(dev), "seconds": round(spent + time.perf_counter() - t0, 1),
              "loss_every_50_steps": history, "check_crops_psnr_raw": _psnr(raw_mse), "check_crops_psnr_model": _psnr(model_mse),
              "check_crops_psnr_guess": _psnr(guess_mse),
              "torch": str(torch.__version__)}
     save_remover(out, net.cpu(), cfg, notes)
+    ckpt.unlink(missing_ok=True)
     return notes
+
+
+def _save_checkpoint(ckpt: Path, settings: dict, step: int, history: list, run: list, seconds: float, net, opt,
+                     sched) -> None:
+    """Atomic, plain data only (opened weights-only like the model file)."""
+    tmp = ckpt.with_name(ckpt.name + ".tmp")
+    torch.save({"format": "datagen-remover-checkpoint", "settings": settings, "step": step, "history": history,
+                "run": run, "seconds": seconds, "net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict()}, tmp)
+    tmp.replace(ckpt)
+
+
+def _resume(ckpt: Path, settings: dict, net, opt, sched, dev) -> tuple[int, list, list, float]:
+    """(first step, loss history, losses since its last entry, seconds spent) from this run's checkpoint;
+    (0, [], [], 0) without one. Steps
+    draw their crops from (seed, step), so a resumed run trains on the same batches as an unbroken one."""
+    if not ckpt.is_file():
+        return 0, [], [], 0.0
+    fix = f"delete {ckpt} to train from the start"
+    try:
+        c = torch.load(ckpt, map_location=dev, weights_only=True)
+    except Exception as e:  # a weights-only refusal, a truncated file: nothing of it is trusted
+        raise DatagenError(f"{ckpt}: unreadable remover checkpoint ({str(e).strip()[:160]}); {fix}") from None
+    if not isinstance(c, dict) or c.get("format") != "datagen-remover-checkpoint":
+        raise DatagenError(f"{ckpt}: not a remover checkpoint; {fix}")
+    if c.get("settings") != settings:
+        other = sorted(k for k in settings if (c.get("settings") or {}).get(k) != settings[k])
+        raise DatagenError(f"{ckpt}: an unfinished training with other settings ({', '.join(other)}); rerun with "
+                           f"those settings to resume it, or {fix}")
+    try:
+        net.load_state_dict(c["net"])
+        opt.load_state_dict(c["opt"])
+        sched.load_state_dict(c["sched"])
+        c["step"], c["history"], c["run"], c["seconds"]
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise DatagenError(f"{ckpt}: a corrupt remover checkpoint ({str(e).strip()[:160]}); {fix}") from None
+    return int(c["step"]), list(c["history"]), list(c["run"]), float(c["seconds"])
