@@ -1,8 +1,9 @@
 """The learned marker remover: a compact U-Net on crops around marker groups, trained on the twins.
 
 Input per crop: a first guess (the crop with M0 grown by one pixel filled by OpenCV's Telea, about a
-millisecond), the crop's RGB as it is, and the three marker masks M0 / M4 / M8 (9 channels); output: a residual RGB added to the first
-guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
+millisecond; region by region where the hole straddles an object's silhouette), the crop's RGB as it is,
+the three marker masks M0 / M4 / M8 and the edges between the visible objects (10 channels; version 1
+models have no regions and 9); output: a residual RGB added to the first guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
 keep their values (a guess filling all of M4 started the ring M4 - M0 2 dB below the raw image there);
 the untouched RGB shows the net the marker's shading and its shadow. The residual is blended back with a support weight that is 1 inside M8 and up
 to `reach - feather` px from it, falls linearly to 0 at `reach` px, and is 0 beyond: the remover may
