@@ -94,9 +94,10 @@ def uses_regions(config: dict) -> bool:
 
 def region_guess(rgb: np.ndarray, hole: np.ndarray, regions: np.ndarray | None) -> np.ndarray:
     """Telea over the hole; where a part of the hole straddles object regions (a marker at an object's
-    silhouette: three quarters of the error left inside M8 on held-out renders), each region's share of
-    it is filled from that region's pixels alone, so the silhouette runs on through the hole instead of
-    being smeared (+1.6 dB inside the hole on held-out ycbv5 renders, before any learning). Each part
+    silhouette: three quarters of the error the first model left inside M8 on a held-out scene), each
+    region's share of it is filled from that region's pixels alone, so the silhouette runs on through the
+    hole instead of being smeared (+0.7 dB inside the hole on 25 held-out ycbv5 images, +1.6 on that
+    scene's five, before any learning). Each part
     is refilled in a small window around it: a marker's fill only reads pixels a few px away."""
     guess = cv2.inpaint(np.ascontiguousarray(rgb), hole.astype(np.uint8), 3, cv2.INPAINT_TELEA)
     if regions is None:
@@ -253,7 +254,7 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
     cfg = blob["config"]
     if cfg.get("version") not in VERSIONS:
         raise _bad(path, f"remover format version {cfg.get('version')}, this datagen reads {list(VERSIONS)}")
-    if tuple(cfg.get("inputs") or ()) not in CHANNELS:
+    if not isinstance(cfg.get("inputs"), list) or tuple(cfg["inputs"]) not in CHANNELS:
         raise _bad(path, f"a model for inputs {cfg.get('inputs')}, the learned backend gives {INPUTS} "
                          f"(or version 1's {INPUTS_V1})")
     missing = [k for k in ("widths", "reach", "feather", "context", "dilations", "element") if k not in cfg]
