@@ -29,10 +29,13 @@ from .variants import VARIANTS, build_variants
 SCALES = {
     "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4, seeds=1,
                  grid="full"),
-    # one CPU afternoon on 2 cores: 500 training images from 100 scenes, 200 markerless test instances
-    # (one instance = 0.5 %); 180 gdr epochs (~22 min per model, two at a time: ~11 min each): I-IV with
-    # 3 seeds, V and the noise grid (thinned to the paper's thresholds) with one, 15 models in ~2.8 h
-    "small": dict(scenes=100, views=5, test_scenes=100, test_views=2, resolution=(256, 192), samples=4, epochs=180,
+    # one CPU afternoon on 2 cores: 500 training images from 100 scenes, 1000 markerless test instances
+    # from 500 other scenes (one instance = 0.1 %; a test view costs ~1.3 s and a scene ~1.2 s more at
+    # 256x192 and 4 samples, so the 800 views over the first 200 add ~25 min and shrink the seeds x
+    # instances part of the CI's variance 5-fold); 180 gdr epochs (~22 min per model, two at a time: ~11
+    # min each): I-IV with 3 seeds, V and the noise grid (thinned to the paper's thresholds) with one,
+    # 15 models in ~2.8 h
+    "small": dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
                   seeds=3, grid="thresholds", one_seed=("V",)),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40,
                   seeds=3, grid="full"),

@@ -21,23 +21,22 @@ from conftest import ROOT, TINY, datagen
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("estimator,epochs,gain", [("gdr", 400, 8), ("regress", 400, 20)])
-def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path, estimator, epochs, gain):
+def test_regress_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path):
     """Fitting its training images well above the mean-pose floor shows the whole chain is right
     (crops, targets, loss, decoding). Generalisation figures come from `datagen bench-pose`.
 
-    The bounds (AUC points of ADD-S over the mean pose's 48.7) were chosen from the figure measured
+    The bound (AUC points of ADD-S over the mean pose's 48.7) was chosen from the figure measured
     with train/predict/evaluate as below for several seeds and 1 and 2 torch threads (seeds and thread
     counts change the last digits of every float sum, as another machine does). regress at 150 epochs
     reached +12.8 to +27.5 over 12 runs (a fresh machine failed it at +19.7), so it trains 400 epochs,
     where 12 runs reached +33.3 to +43.4 (seeds 0-5 at 1 thread and 0-2 at 2; seeds 0-2 at 1 thread
-    again after the room style changed, also with `--ema 0.1`): bound +20. gdr at 400 epochs spreads
-    wider on these 8 instances: seeds 0-2 at 1 thread reached +40.8, +15.8 and +24.2 (+40.7, +16.9
-    and +30.6 with `--ema 0.1`) and seed 0 at 2 threads +33.0 (+31.1), so its bound is +8, 7.8 points
-    under the lowest. The teabox's rotation error stayed at 4-58 degrees
-    against the mean pose's 91 in every run."""
+    again after the room style changed, also with `--ema 0.1`): bound +20. The teabox's rotation error
+    stayed at 4-58 degrees against the mean pose's 91 in every run. (gdr's pose on these 8 instances
+    spread from +15.8 to +40.8 by seed after 400 epochs, 3-9 minutes: its test below checks what it
+    learns, its maps, in 150.)"""
     run = tmp_path / "run"
-    train(tiny_dataset_320, run, epochs=epochs, seed=0, device="cpu", progress=False, estimator=estimator)
+    gain = 20
+    train(tiny_dataset_320, run, epochs=400, seed=0, device="cpu", progress=False, estimator="regress")
     predict(run, tiny_dataset_320, tmp_path / "fit.csv", split="train_pbr", device="cpu")
     predict(run, tiny_dataset_320, tmp_path / "mean.csv", split="train_pbr", device="cpu", baseline="mean")
     fit = evaluate_files(tiny_dataset_320, "train_pbr", tmp_path / "fit.csv")
@@ -47,10 +46,62 @@ def test_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_path, estim
     assert fit["per_object"]["1"]["rot_err_deg"] < mean["per_object"]["1"]["rot_err_deg"]
 
 
+def _gdr_maps_on_training_crops(dataset, state, cache_dir):
+    """(mean coordinate error inside the true visible mask, the same error of a constant guess (each
+    crop's own mean true coordinate), mean IoU of the predicted visible mask), on the training crops
+    without augmentation; `state` None: the untrained net (as seeded)."""
+    import numpy as np
+
+    from datagen.pose.coords import CoordCache, load_models
+    from datagen.pose.data import ImageCache, load_items
+    from datagen.pose.gdr import GDRNet, gdr_sample
+    from datagen.pose.train import ObjectTables
+    items = load_items(dataset, "train_pbr")
+    ids = sorted({it.obj_id for it in items})
+    tables = ObjectTables(dataset, ids, torch.device("cpu"))
+    models = load_models(dataset, ids)
+    coords, cache = CoordCache(models, cache_dir), ImageCache()
+    smp = [gdr_sample(it, cache, coords, models[it.obj_id], tables.diameter[it.obj_id], None) for it in items]
+    net = GDRNet(len(ids))
+    if state is not None:
+        net.load_state_dict(state)
+    net.eval()
+    with torch.inference_mode():
+        xyz, logit, _, _ = (v.numpy() for v in net(torch.from_numpy(np.stack([s[0] for s in smp])),
+                                                   torch.tensor([tables.index[it.obj_id] for it in items])))
+    err, const, iou = [], [], []
+    for b, s in enumerate(smp):
+        target, vis = s[1][0], s[1][1] > 0
+        err.append(np.abs(xyz[b] - target).mean(0)[vis].mean())
+        const.append(np.abs(target - target[:, vis].mean(1)[:, None, None]).mean(0)[vis].mean())
+        iou.append((vis & (logit[b] > 0)).sum() / max(1, (vis | (logit[b] > 0)).sum()))
+    return float(np.mean(err)), float(np.mean(const)), float(np.mean(iou))
+
+
+def test_gdr_learns_its_coordinate_maps_and_masks(tiny_dataset_320, tmp_path):
+    """gdr's chain from crops to targets to loss: after 150 epochs (batch 4, lr 3e-3) on the 8 training
+    instances its coordinate maps on the unaugmented training crops beat a constant guess and
+    its visible masks overlap the true ones. PnP from exact maps is tested in test_gdr.py, the pose end
+    to end by the tiny study. Measured as here (coordinates in [0, 1] of the model's box): seeds 0-2 at 1
+    thread and seed 0 at 2 reached an error of 0.57, 0.70, 0.63 and 0.58 times the constant guess's
+    0.234 (the untrained net: 1.34 times) and a mask IoU of 0.87, 0.83, 0.83, 0.87 (untrained 0.24, 0.11,
+    0.0): bounds 0.85 times and 0.65, in about 70 s."""
+    run = tmp_path / "run"
+    train(tiny_dataset_320, run, epochs=150, seed=0, device="cpu", progress=False, estimator="gdr", batch=4, lr=3e-3)
+    state = torch.load(run / "model.pt", weights_only=True)["model"]
+    err, const, iou = _gdr_maps_on_training_crops(tiny_dataset_320, state, run / "coords")
+    torch.manual_seed(0)
+    err0, _, iou0 = _gdr_maps_on_training_crops(tiny_dataset_320, None, run / "coords")
+    assert err < 0.85 * const < err0, (err, const, err0)
+    assert iou > 0.65 > iou0, (iou, iou0)
+
+
 def test_training_is_deterministic_and_resumes_after_sigkill(tiny_dataset_320, tmp_path):
-    ref = train(tiny_dataset_320, tmp_path / "ref", epochs=120, seed=3, device="cpu", progress=False, ema=0.1)
+    """A checkpoint is written after every epoch, so the run is killed after its first and resumes for
+    39 more (40 epochs: the weight average spans the last 4 steps)."""
+    ref = train(tiny_dataset_320, tmp_path / "ref", epochs=40, seed=3, device="cpu", progress=False, ema=0.1)
     run = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "datagen.cli", "train", str(tiny_dataset_320), "--out", str(run), "--epochs", "120",
+    cmd = [sys.executable, "-m", "datagen.cli", "train", str(tiny_dataset_320), "--out", str(run), "--epochs", "40",
            "--seed", "3", "--device", "cpu", "--no-progress", "--ema", "0.1"]
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
@@ -60,7 +111,7 @@ def test_training_is_deterministic_and_resumes_after_sigkill(tiny_dataset_320, t
         os.killpg(p.pid, signal.SIGKILL)
     p.wait()
     assert (run / "checkpoint.pt").exists() and not (run / "run.json").exists(), "killed before it finished"
-    again = train(tiny_dataset_320, run, epochs=120, seed=3, device="cpu", progress=False, ema=0.1)
+    again = train(tiny_dataset_320, run, epochs=40, seed=3, device="cpu", progress=False, ema=0.1)
     assert again["loss_history"] == ref["loss_history"]
     # model.pt is the weight average (--ema), resumed with the checkpoint: the same tensors
     a, b = (torch.load(r / "model.pt", weights_only=True)["model"] for r in (tmp_path / "ref", run))
@@ -168,12 +219,16 @@ def test_tiny_study_end_to_end(tmp_path):
             pw = c[m]["power"]
             assert pw["instances"] == c["instances"] and pw["se"] >= 0 and pw["var_instances"] >= 0, pw
             assert any(ln.startswith(f"| {key[0]} {key[1]} {key[2]} | {label} | ") for ln in row[1:]), (key, m)
-    # every number is reproduced by `datagen evaluate` from the saved CSV
+    # every number is reproduced from the saved CSV: by the `datagen evaluate` command for a markerless
+    # and a marker-split result, by the function it calls for the other ~25 (a process each took ~60 s)
     for label, rows in summary["results"].items():
         for r in rows:
-            datagen("evaluate", "--dataset", r["dataset"], "--split", r["split"], "--results", r["csv"], "--out",
-                    tmp_path / label)
-            res = json.loads((tmp_path / f"{label}.json").read_text())["overall"]
+            if label in ("I", "VI"):
+                datagen("evaluate", "--dataset", r["dataset"], "--split", r["split"], "--results", r["csv"], "--out",
+                        tmp_path / label)
+                res = json.loads((tmp_path / f"{label}.json").read_text())["overall"]
+            else:
+                res = evaluate_files(r["dataset"], r["split"], r["csv"])["overall"]
             for k in ("auc_adds", "auc_add_s", "add_s"):
                 assert res[k] == pytest.approx(r[k]), (label, k)
     # an external trainer's CSV (GDR-Net style: unpadded ids, per-image time) goes in the report beside ours;
