@@ -19,7 +19,7 @@ from .pose.evaluate import evaluate_files
 from .fileio import read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out, record_path
 from .perturb import PAPER_GRID, noise_name, perturb_grid
-from .pose.power import power, seed_components
+from .pose.power import Components, cheapest_scale, power, seed_components
 from .pose.realtest import build_view, match_objects, parse_spec
 from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
 from .pose.train import predict, train
@@ -260,11 +260,13 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         comparisons = compare_orderings(results, grid, removers)
         for r in real:
             r["comparisons"] = compare_orderings(r["results"], [], removers)
+        cost = _cost_model(steps.times, comparisons, order, n_seeds)
+        add_cheapest_scales(comparisons, cost)
     from .pose.gdr import DEFAULT_SOLVER
     summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds,
                "estimator": estimator + (f", solver {DEFAULT_SOLVER}" if estimator == "gdr" else ""), "settings": sc,
                "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext,
-               "comparisons": comparisons, "real_tests": real, "removers": removers, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
+               "comparisons": comparisons, "cost_model": cost, "real_tests": real, "removers": removers, "grid_seeds": 1 if sc["grid"] == "thresholds" else seeds,
                "train_seconds": train_s, "step_seconds": {k: round(v, 1) for k, v in steps.times.items()}}
     write_json_atomic(out / "study.json", summary)
     write_report(out, summary)
@@ -390,6 +392,36 @@ def compare_orderings(results: dict, grid, removers=()) -> list[dict]:
                 if metric == "add_s":
                     r["chain_verdict"] = v
     return out
+
+
+def _cost_model(times: dict, comparisons: list[dict], order: list, n_seeds: dict) -> dict | None:
+    """Seconds per markerless test instance (the test render, with its marker twins, and every model's
+    prediction and scoring), per seed (training one model of each variant that takes the study's
+    seeds) and for the rest (the training render, variants, one-seed models), from this study's own
+    step times: what a study of another scale would take on this machine."""
+    if not comparisons or not order or not times.get("train"):
+        return None
+    n = comparisons[0]["instances"]
+    multi = [v for v, s in n_seeds.items() if s > 1] or list(n_seeds)
+    seeds = max(n_seeds[v] for v in multi)
+    per_model = times["train"] / len(order)
+    instance_s = sum(times.get(k, 0.0) for k in ("render test", "predict", "evaluate")) / max(1, n)
+    seed_s = per_model * len(multi)
+    return {"instance_s": instance_s, "seed_s": seed_s, "model_s": per_model, "models_per_seed": len(multi),
+            "fixed_s": max(0.0, sum(times.values()) - n * instance_s - seeds * seed_s)}
+
+
+def add_cheapest_scales(comparisons: list[dict], cost: dict | None) -> None:
+    """Each ordering's cheapest deciding scale (`datagen.pose.power.cheapest_scale`) under `cost`."""
+    for c in comparisons:
+        for m in ("add_s", "auc_add_s"):
+            p = c[m].get("power") or {}
+            found = None
+            if cost and p.get("components") and p.get("target", 0) > 0:
+                found = cheapest_scale(Components(**p["components"]), p["target"], cost["instance_s"], cost["seed_s"],
+                                       fixed_s=cost["fixed_s"])
+            if cost:
+                c[m]["cheapest"] = found.as_dict() if found else None
 
 
 def _seed_variance(results: dict, metric: str) -> tuple[float, float] | None:
@@ -518,7 +550,8 @@ def _power(comparisons: list[dict]) -> list[str]:
         return []
     lines = ["", "### What scale would decide each ordering", "",
              "| ordering | metric | Δ | SE | Var from test instances | Var from seeds | test instances to decide "
-             "(at these seeds) | seeds per variant to decide (at these instances) |", "|---|---|---|---|---|---|---|---|"]
+             "(at these seeds) | seeds per variant to decide (at these instances) | cheapest scale that decides it "
+             "(this machine) |", "|---|---|---|---|---|---|---|---|---|"]
     sources = set()
     for c, m in rows:
         p = c[m]["power"]
@@ -531,8 +564,13 @@ def _power(comparisons: list[dict]) -> list[str]:
         share = p["var_instances"] + p["var_seeds"]
         lines.append(f"| {c['a']} {c['relation']} {c['b']} | {'ADD-(S)' if m == 'add_s' else 'AUC of ADD-(S)'} | "
                      f"{p['diff']:+.1f} | {p['se']:.2f} | {p['var_instances']:.2f} ({100 * p['var_instances'] / share if share else 0:.0f} %) | "
-                     f"{p['var_seeds']:.2f} ({100 * p['var_seeds'] / share if share else 0:.0f} %) | {need_n} | {need_s} |")
-    lines += ["", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
+                     f"{p['var_seeds']:.2f} ({100 * p['var_seeds'] / share if share else 0:.0f} %) | {need_n} | {need_s} | "
+                     f"{_scale_cell(c[m])} |")
+    lines += ["", "Cheapest scale: the test instances and seeds (every variant with several seeds takes them) "
+              "of the least costly study that decides it, costed with this study's own step times (seconds "
+              "per test instance for rendering, predicting and scoring it, per seed for training one model of "
+              "each such variant, and the rest as it took here); up to 100 seeds are searched.",
+              "", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
               "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
               "part falls only with more trained models, the instance part with more test views."
               + (" A variant with one seed is given the mean seed variance of the variants with several."
@@ -540,6 +578,16 @@ def _power(comparisons: list[dict]) -> list[str]:
               + (" No variant has several seeds, so the seed part is unknown and taken as 0 where a variant has "
                  "one: those scales are lower bounds (run --seeds 2 or more)." if "unknown" in sources else "")]
     return lines
+
+
+def _scale_cell(row: dict) -> str:
+    """'-' where no cost model applies (real test images are not rendered; studies from before it)."""
+    if "cheapest" not in row:
+        return "-"
+    found = row["cheapest"]
+    if found:
+        return f"{found['instances']:,} instances x {found['seeds']} seeds (~{found['seconds'] / 3600:.1f} h)"
+    return "never" if not row["power"].get("decidable", True) else "none up to 100 seeds"
 
 
 def write_report(out: Path, summary: dict) -> None:

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from datagen.pose.evaluate import evaluate_files
+from datagen.pose.power import Components
 from datagen.pose.stats import per_instance_errors
 from datagen.pose.train import predict, train
 
@@ -219,6 +220,14 @@ def test_tiny_study_end_to_end(tmp_path):
             pw = c[m]["power"]
             assert pw["instances"] == c["instances"] and pw["se"] >= 0 and pw["var_instances"] >= 0, pw
             assert any(ln.startswith(f"| {key[0]} {key[1]} {key[2]} | {label} | ") for ln in row[1:]), (key, m)
+            # the cheapest deciding scale, costed with the study's own step times, decides it if one exists
+            found = c[m]["cheapest"]
+            assert found is None or (found["seconds"] > 0 and found["instances"] >= 2 and found["seeds"] >= 1 and sum(
+                Components(**pw["components"]).parts(found["instances"], found["seeds"], found["seeds"]))
+                <= pw["target"] + 1e-9), (key, m, found)
+    cost = summary["cost_model"]
+    assert cost["instance_s"] > 0 and cost["seed_s"] > 0 and cost["models_per_seed"] >= 1, cost
+    assert "cheapest scale that decides it (this machine)" in report
     # every number is reproduced from the saved CSV: by the `datagen evaluate` command for a markerless
     # and a marker-split result, by the function it calls for the other ~25 (a process each took ~60 s)
     for label, rows in summary["results"].items():

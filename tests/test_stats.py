@@ -157,3 +157,31 @@ def test_power_of_an_equivalence_and_of_no_difference():
     one = power(a[:1], a[:1] + 1.0, seed_var=((4.0, 100.0), (4.0, 100.0)))
     assert one.seed_part == "borrowed" and one.var_seeds == pytest.approx(8.0)
     assert power(a[:1], a[:1] + 1.0).seed_part == "unknown"
+
+
+def test_cheapest_deciding_scale_is_the_analytic_optimum():
+    """Known components (those above: Var = (900 + 800 / S) / n + 13 / S at S seeds and n instances) and a
+    2-point effect: the cheapest (n, S) under a cost of 2 s per instance and 1 h per seed is the one a
+    scan of the closed form gives, and it decides (its Var is at most the target); under 13 seeds
+    nothing decides, and cheaper seeds buy more seeds and fewer instances."""
+    import math
+
+    from datagen.pose.power import Z95, Components, cheapest_scale, decision_variance
+    c = Components(900.0, 9.0, 400.0, 4.0, 400.0)
+    target = decision_variance(2.0)
+    assert target == pytest.approx((2.0 / Z95) ** 2)
+    got = cheapest_scale(c, target, instance_s=2.0, seed_s=3600.0)
+    best = None
+    for S in range(1, 101):
+        if target > 13 / S:
+            n = max(2, math.ceil((900 + 800 / S) / (target - 13 / S)))
+            cost = 2.0 * n + 3600.0 * S
+            best = min(best or (cost, n, S), (cost, n, S))
+    assert (got.seconds, got.instances, got.seeds) == pytest.approx(best), (got, best)
+    assert sum(c.parts(got.instances, got.seeds, got.seeds)) <= target
+    # 13 / S < 1.04 needs 13 seeds, where ~120,000 instances would be needed: the optimum has more seeds
+    assert got.seeds == 15 and got.instances == 5460, got
+    cheap_seeds = cheapest_scale(c, target, instance_s=2.0, seed_s=60.0)
+    assert cheap_seeds.seeds > got.seeds and cheap_seeds.instances < got.instances, (cheap_seeds, got)
+    assert cheapest_scale(c, 0.0, 2.0, 3600.0) is None  # nothing decides a zero difference
+    assert cheapest_scale(c, target, 2.0, 3600.0, max_seeds=12) is None  # 12 seeds cannot

@@ -63,6 +63,36 @@ class Components:
         return max(1, s) if s <= MAX_SEEDS else None
 
 
+@dataclass
+class Scale:
+    """A study scale that decides an ordering, and what it costs."""
+    instances: int
+    seeds: int        # per variant, the same for every variant trained with several
+    seconds: float    # estimated: fixed_s + instances x instance_s + seeds x seed_s
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def cheapest_scale(c: Components, target: float, instance_s: float, seed_s: float,
+                   max_seeds: int = 100, fixed_s: float = 0.0) -> Scale | None:
+    """The cheapest (test instances, seeds) at which Var(diff) falls to `target`, both variants with the
+    same seeds: each seed costs `seed_s` (the study's models of one seed), each test instance `instance_s`
+    (its render and every model's prediction), and the rest of the study `fixed_s`. Seeds beyond
+    max_seeds are not searched (None: no scale up to it decides). A plain scan is exact and cheap."""
+    if target <= 0:
+        return None
+    best = None
+    for S in range(1, max_seeds + 1):
+        n = c.need_instances(target, S, S)
+        if n is None:
+            continue
+        cost = fixed_s + n * instance_s + S * seed_s
+        if best is None or cost < best.seconds:
+            best = Scale(n, S, float(cost))
+    return best
+
+
 def components(a: np.ndarray, b: np.ndarray,
                seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None)
                ) -> tuple[Components, str]:
@@ -110,6 +140,8 @@ class Power:
     need_seeds: int | None      # at these instances: seeds per variant that decide it (None: no number does)
     seed_part: str              # estimated | borrowed | unknown (see components)
     decidable: bool             # False: no scale decides it (no difference for '>', one beyond the margin for '~')
+    components: dict | None = None  # Components' fields: what cheapest_scale needs
+    target: float = 0.0         # the Var(diff) that decides it (decision_variance)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__, seeds=list(self.seeds))
@@ -126,4 +158,5 @@ def power(a: np.ndarray, b: np.ndarray, relation: str = ">", margin: float = 5.0
     target = decision_variance(diff, relation, margin)
     need_n = c.need_instances(target, Sa, Sb) if target > 0 else None
     need_s = c.need_seeds(target, n) if target > 0 else None
-    return Power(diff, math.sqrt(vi + vs), vi, vs, n, (Sa, Sb), need_n, need_s, source, target > 0)
+    return Power(diff, math.sqrt(vi + vs), vi, vs, n, (Sa, Sb), need_n, need_s, source, target > 0,
+                 dict(c.__dict__), target)
