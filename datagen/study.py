@@ -566,11 +566,12 @@ def _power(comparisons: list[dict]) -> list[str]:
                      f"{p['diff']:+.1f} | {p['se']:.2f} | {p['var_instances']:.2f} ({100 * p['var_instances'] / share if share else 0:.0f} %) | "
                      f"{p['var_seeds']:.2f} ({100 * p['var_seeds'] / share if share else 0:.0f} %) | {need_n} | {need_s} | "
                      f"{_scale_cell(c[m])} |")
-    lines += ["", "Cheapest scale: the test instances and seeds (every variant with several seeds takes them) "
-              "of the least costly study that decides it, costed with this study's own step times (seconds "
-              "per test instance for rendering, predicting and scoring it, per seed for training one model of "
-              "each such variant, and the rest as it took here); up to 100 seeds are searched.",
-              "", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
+    if any("cheapest" in c[m] for c, m in rows):
+        lines += ["", "Cheapest scale: the test instances and seeds (every variant with several seeds takes them) "
+                  "of the least costly study that decides it, costed with this study's own step times (seconds "
+                  "per test instance for rendering, predicting and scoring it, per seed for training one model "
+                  "of each such variant, and the rest as it took here); up to 100 seeds are searched."]
+    lines += ["", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
               "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
               "part falls only with more trained models, the instance part with more test views."
               + (" A variant with one seed is given the mean seed variance of the variants with several."
@@ -586,7 +587,8 @@ def _scale_cell(row: dict) -> str:
         return "-"
     found = row["cheapest"]
     if found:
-        return f"{found['instances']:,} instances x {found['seeds']} seeds (~{found['seconds'] / 3600:.1f} h)"
+        seeds = f"{found['seeds']} seed{'s' if found['seeds'] > 1 else ''}"
+        return f"{found['instances']:,} instances x {seeds} (~{found['seconds'] / 3600:.1f} h)"
     return "never" if not row["power"].get("decidable", True) else "none up to 100 seeds"
 
 

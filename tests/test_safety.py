@@ -517,6 +517,10 @@ def test_oversized_inputs_are_refused_before_parsing(ds, tmp_path):
 # ----------------------------------------------------------------------------- weight files that are not ours
 
 def test_weight_files_torch_loads_but_we_did_not_write_are_named(ds, tmp_path):
+    """Each planted file in a copy of the run of its own, so the cases (about 6 s each: a process that
+    imports torch) run two at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from datagen.pose.gdr import GDRNet
     from datagen.pose.model import PoseNet
     run = tmp_path / "run"
@@ -524,34 +528,47 @@ def test_weight_files_torch_loads_but_we_did_not_write_are_named(ds, tmp_path):
     real_model, real_ckpt = torch.load(run / "model.pt", weights_only=True), torch.load(run / "checkpoint.pt",
                                                                                          weights_only=True)
     other_net = PoseNet(7).state_dict()
-    predict = ("predict", run, "--dataset", ds, "--split", "train_pbr", "--out", tmp_path / "r.csv")
-    for planted, needle in (([1, 2], "holds a list, not a datagen model"),
-                            ({}, "'model', 'obj_ids', 'config' missing"),
-                            (real_model["model"], "'model', 'obj_ids', 'config' missing"),  # a bare state dict
-                            ({**real_model, "model": other_net}, "weights of another network"),
-                            ({**real_model, "model": GDRNet(5).state_dict()}, "has shape [")):  # 5 objects, not 2
-        torch.save(planted, run / "model.pt")
-        _fails(datagen(*predict, check=False), f"{run / 'model.pt'}: ", needle, "retrain")
-        _fails(datagen("train", ds, "--out", tmp_path / "ft", "--epochs", "1", "--init", run, "--no-progress",
-                       check=False), f"{run / 'model.pt'}: ", needle, "--init")
-    torch.save({**real_model, "model": other_net}, run / "model.pt")
-    _fails(datagen("train", ds, "--out", tmp_path / "ft", "--epochs", "1", "--init", run, "--no-progress",
-                   check=False), "weights of another network", "--init")
-    assert not (tmp_path / "ft" / "model.pt").exists()
-    # resume: an unfinished run (checkpoint only) whose checkpoint is not ours
-    (run / "run.json").unlink()
-    (run / "model.pt").unlink()
-    train = ("train", ds, "--out", run, "--epochs", "1", "--no-progress")
-    for planted, needle in (([1, 2], "holds a list"), ({}, "not a datagen checkpoint"),
-                            ({**real_ckpt, "model": other_net}, "weights of another network"),
-                            ({**real_ckpt, "opt": {"state": {}, "param_groups": []}}, "optimiser, schedule"),
-                            ({**real_ckpt, "epoch": 7}, "epoch 7 with 1 losses")):
-        torch.save(planted, run / "checkpoint.pt")
-        _fails(datagen(*train, check=False), f"{run / 'checkpoint.pt'}: ", needle, "delete it")
-        assert not (run / "model.pt").exists()
-    torch.save(real_ckpt, run / "checkpoint.pt")
-    datagen(*train)  # the real checkpoint resumes: the checks refuse only what is not ours
-    assert (run / "model.pt").is_file()
+
+    def planted_run(i, name, obj, finished=True):
+        r = tmp_path / f"run{i}"
+        shutil.copytree(run, r)
+        if not finished:  # an unfinished run: checkpoint only
+            (r / "run.json").unlink()
+            (r / "model.pt").unlink()
+        torch.save(obj, r / name)
+        return r
+
+    def model_case(i, planted, needle):
+        r = planted_run(i, "model.pt", planted)
+        _fails(datagen("predict", r, "--dataset", ds, "--split", "train_pbr", "--out", tmp_path / f"r{i}.csv",
+                       check=False), f"{r / 'model.pt'}: ", needle, "retrain")
+        _fails(datagen("train", ds, "--out", tmp_path / f"ft{i}", "--epochs", "1", "--init", r, "--no-progress",
+                       check=False), f"{r / 'model.pt'}: ", needle, "--init")
+        assert not (tmp_path / f"ft{i}" / "model.pt").exists()
+
+    def checkpoint_case(i, planted, needle):  # resume: an unfinished run whose checkpoint is not ours
+        r = planted_run(i, "checkpoint.pt", planted, finished=False)
+        _fails(datagen("train", ds, "--out", r, "--epochs", "1", "--no-progress", check=False),
+               f"{r / 'checkpoint.pt'}: ", needle, "delete it")
+        assert not (r / "model.pt").exists()
+
+    models = [([1, 2], "holds a list, not a datagen model"),
+              ({}, "'model', 'obj_ids', 'config' missing"),
+              (real_model["model"], "'model', 'obj_ids', 'config' missing"),  # a bare state dict
+              ({**real_model, "model": other_net}, "weights of another network"),
+              ({**real_model, "model": GDRNet(5).state_dict()}, "has shape [")]  # 5 objects, not 2
+    ckpts = [([1, 2], "holds a list"), ({}, "not a datagen checkpoint"),
+             ({**real_ckpt, "model": other_net}, "weights of another network"),
+             ({**real_ckpt, "opt": {"state": {}, "param_groups": []}}, "optimiser, schedule"),
+             ({**real_ckpt, "epoch": 7}, "epoch 7 with 1 losses")]
+    with ThreadPoolExecutor(2) as pool:
+        jobs = [pool.submit(model_case, i, *c) for i, c in enumerate(models)]
+        jobs += [pool.submit(checkpoint_case, len(models) + i, *c) for i, c in enumerate(ckpts)]
+        for j in jobs:
+            j.result()
+    r = planted_run(99, "checkpoint.pt", real_ckpt, finished=False)
+    datagen("train", ds, "--out", r, "--epochs", "1", "--no-progress")  # the real checkpoint resumes: the
+    assert (r / "model.pt").is_file()                                   # checks refuse only what is not ours
 
 
 def test_full_disk_during_training_is_a_message_and_leaves_no_temporary(ds, tmp_path):
