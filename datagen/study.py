@@ -567,10 +567,11 @@ def _power(comparisons: list[dict]) -> list[str]:
                      f"{p['var_seeds']:.2f} ({100 * p['var_seeds'] / share if share else 0:.0f} %) | {need_n} | {need_s} | "
                      f"{_scale_cell(c[m])} |")
     if any("cheapest" in c[m] for c, m in rows):
-        lines += ["", "Cheapest scale: the test instances and seeds (every variant with several seeds takes them) "
-                  "of the least costly study that decides it, costed with this study's own step times (seconds "
-                  "per test instance for rendering, predicting and scoring it, per seed for training one model "
-                  "of each such variant, and the rest as it took here); up to 100 seeds are searched."]
+        lines += ["", "Cheapest scale: the test instances and seeds per variant (both variants of the ordering "
+                  "take them, a one-seed variant too) of the least costly study that decides it, costed with this "
+                  "study's own step times (seconds per test instance for rendering, predicting and scoring it, per "
+                  "seed for training one model of each variant trained with several, and the rest as it took "
+                  "here); up to 100 seeds are searched."]
     lines += ["", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
               "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
               "part falls only with more trained models, the instance part with more test views."
