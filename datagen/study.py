@@ -19,7 +19,7 @@ from .pose.evaluate import evaluate_files
 from .fileio import read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out, record_path
 from .perturb import PAPER_GRID, noise_name, perturb_grid
-from .pose.power import Components, cheapest_scale, power, seed_components
+from .pose.power import SCALE_SEARCH_SEEDS, Components, cheapest_scale, power, seed_components
 from .pose.realtest import build_view, match_objects, parse_spec
 from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
 from .pose.train import predict, train
@@ -412,16 +412,18 @@ def _cost_model(times: dict, comparisons: list[dict], order: list, n_seeds: dict
 
 
 def add_cheapest_scales(comparisons: list[dict], cost: dict | None) -> None:
-    """Each ordering's cheapest deciding scale (`datagen.pose.power.cheapest_scale`) under `cost`."""
+    """Each ordering's cheapest deciding scale (`datagen.pose.power.cheapest_scale`) under `cost`; none
+    without a cost model (the report then shows '-')."""
+    if not cost:
+        return
     for c in comparisons:
         for m in ("add_s", "auc_add_s"):
             p = c[m].get("power") or {}
             found = None
-            if cost and p.get("components") and p.get("target", 0) > 0:
+            if p.get("components") and p.get("target", 0) > 0:
                 found = cheapest_scale(Components(**p["components"]), p["target"], cost["instance_s"], cost["seed_s"],
                                        fixed_s=cost["fixed_s"])
-            if cost:
-                c[m]["cheapest"] = found.as_dict() if found else None
+            c[m]["cheapest"] = found.as_dict() if found else None
 
 
 def _seed_variance(results: dict, metric: str) -> tuple[float, float] | None:
@@ -571,7 +573,7 @@ def _power(comparisons: list[dict]) -> list[str]:
                   "take them, a one-seed variant too) of the least costly study that decides it, costed with this "
                   "study's own step times (seconds per test instance for rendering, predicting and scoring it, per "
                   "seed for training one model of each variant trained with several, and the rest as it took "
-                  "here); up to 100 seeds are searched."]
+                  f"here); up to {SCALE_SEARCH_SEEDS} seeds are searched."]
     lines += ["", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
               "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
               "part falls only with more trained models, the instance part with more test views."
@@ -590,7 +592,7 @@ def _scale_cell(row: dict) -> str:
     if found:
         seeds = f"{found['seeds']} seed{'s' if found['seeds'] > 1 else ''}"
         return f"{found['instances']:,} instances x {seeds} (~{found['seconds'] / 3600:.1f} h)"
-    return "never" if not row["power"].get("decidable", True) else "none up to 100 seeds"
+    return "never" if not row["power"].get("decidable", True) else f"none up to {SCALE_SEARCH_SEEDS} seeds"
 
 
 def write_report(out: Path, summary: dict) -> None:

@@ -36,13 +36,12 @@ def test_regress_estimator_learns_beyond_the_mean_pose(tiny_dataset_320, tmp_pat
     spread from +15.8 to +40.8 by seed after 400 epochs, 3-9 minutes: its test below checks what it
     learns, its maps, in 150.)"""
     run = tmp_path / "run"
-    gain = 20
     train(tiny_dataset_320, run, epochs=400, seed=0, device="cpu", progress=False, estimator="regress")
     predict(run, tiny_dataset_320, tmp_path / "fit.csv", split="train_pbr", device="cpu")
     predict(run, tiny_dataset_320, tmp_path / "mean.csv", split="train_pbr", device="cpu", baseline="mean")
     fit = evaluate_files(tiny_dataset_320, "train_pbr", tmp_path / "fit.csv")
     mean = evaluate_files(tiny_dataset_320, "train_pbr", tmp_path / "mean.csv")
-    assert fit["overall"]["auc_add_s"] > mean["overall"]["auc_add_s"] + gain
+    assert fit["overall"]["auc_add_s"] > mean["overall"]["auc_add_s"] + 20
     # rotation error is meaningful for the asymmetric tea box (obj 1), not for the can
     assert fit["per_object"]["1"]["rot_err_deg"] < mean["per_object"]["1"]["rot_err_deg"]
 
@@ -229,7 +228,7 @@ def test_tiny_study_end_to_end(tmp_path):
     assert cost["instance_s"] > 0 and cost["seed_s"] > 0 and cost["models_per_seed"] >= 1, cost
     assert "cheapest scale that decides it (this machine)" in report
     # every number is reproduced from the saved CSV: by the `datagen evaluate` command for a markerless
-    # and a marker-split result, by the function it calls for the other ~25 (a process each took ~60 s)
+    # and a marker-split result, by the function it calls for the others (one process less each)
     for label, rows in summary["results"].items():
         for r in rows:
             if label in ("I", "VI"):

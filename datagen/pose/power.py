@@ -21,6 +21,7 @@ import numpy as np
 
 Z95 = 1.959963984540054
 MAX_SEEDS = 1000            # beyond this a "seeds needed" figure says nothing a user can act on
+SCALE_SEARCH_SEEDS = 100    # cheapest_scale looks at 1..this many seeds per variant
 
 
 def seed_components(x: np.ndarray) -> tuple[float | None, float | None]:
@@ -75,7 +76,7 @@ class Scale:
 
 
 def cheapest_scale(c: Components, target: float, instance_s: float, seed_s: float,
-                   max_seeds: int = 100, fixed_s: float = 0.0) -> Scale | None:
+                   max_seeds: int = SCALE_SEARCH_SEEDS, fixed_s: float = 0.0) -> Scale | None:
     """The cheapest (test instances, seeds) at which Var(diff) falls to `target`, both variants with the
     same seeds: each seed costs `seed_s` (the study's models of one seed), each test instance `instance_s`
     (its render and every model's prediction), and the rest of the study `fixed_s`. Seeds beyond
