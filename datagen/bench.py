@@ -13,6 +13,7 @@ import numpy as np
 from .bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from .fileio import read_image, read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out
+from .inpaint.albedo import AlbedoModels, read_albedo, uses_albedo
 from .inpaint.backends import get_backend, is_remover, read_regions
 from .inpaint.passes import run_passes
 from .markers.masks import dilate, project_markers
@@ -43,6 +44,7 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
 def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = "marker",
                         backend: str = "telea", max_images: int = 40) -> dict:
     fn = get_backend(backend)
+    models = AlbedoModels(dataset / "models")
     t_mask = t_inp = 0.0
     n = markers = max_markers = 0
     for sd in list_scenes(dataset / split):
@@ -58,12 +60,16 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
             depth = read_depth_mm(find_image(sd, depth_folder(sd, variant), im), ds)
             lst = smark[im_key][variant]
             regions = read_regions(sd, im, len(gt.get(im_key, []))) if is_remover(fn) else None  # read, as the image
+            for inst in gt.get(im_key, []) if regions is not None else []:  # models are read once per run, not per image
+                models.get(int(inst["obj_id"]))
             t0 = time.perf_counter()
             m0, _ = project_markers(K, np.array([m["center_cam"] for m in lst]).reshape(-1, 3),
                                     [m["radius"] for m in lst], depth, ds)
             m4, m8 = dilate(m0, 4), dilate(m0, 8)
             t1 = time.perf_counter()
-            run_passes(img, m4, m8, fn, "paper", m0, regions)
+            albedo = (read_albedo(models, gt.get(im_key, []), K, regions, m0)
+                      if regions is not None and uses_albedo(getattr(fn, "config", {})) else None)
+            run_passes(img, m4, m8, fn, "paper", m0, regions, albedo)
             t2 = time.perf_counter()
             t_mask += t1 - t0
             t_inp += t2 - t1

@@ -92,7 +92,8 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
             "--device", "cpu", "--no-progress")
     rec = json.loads((ds / "inpaint.json").read_text())["train_pbr/rgb_learned"]
     assert rec["mode"] == "joint" and rec["masks"] == ["mask_marker_proj", "mask_marker_d4", "mask_marker_d8"]
-    assert rec["options"]["regions"] == "mask_visib"  # a version 2 model reads the object masks
+    assert rec["options"]["regions"] == "mask_visib"  # version 2 and 3 models read the object masks
+    assert rec["options"]["albedo"] == "models"  # and version 3 the models (the albedo prior)
     changed_near = 0
     for sd in scenes(ds):
         for p in sorted((sd / "rgb_learned").iterdir()):
@@ -228,17 +229,93 @@ def test_the_first_guess_keeps_a_silhouette_through_the_hole():
     assert not object_edges(None, (48, 48)).any()
 
 
-def test_version_1_models_still_load_and_run(tmp_path):
-    """Models made before the object regions (version 1: 9 input channels) keep working, without them."""
+def _albedo_images(ds):
+    """(image, instances, K, regions) of every view of a render, for the albedo prior's tests."""
+    from datagen.inpaint.backends import read_regions
+    for sd in scenes(ds):
+        gt = json.loads((sd / "scene_gt.json").read_text())
+        cams = json.loads((sd / "scene_camera.json").read_text())
+        for k in sorted(gt, key=int):
+            img = cv2.cvtColor(cv2.imread(str(sd / "rgb" / f"{int(k):06d}.png")), cv2.COLOR_BGR2RGB)
+            yield img, gt[k], np.reshape(cams[k]["cam_K"], (3, 3)), read_regions(sd, int(k), len(gt[k]))
+
+
+def test_the_albedo_prior_lies_on_the_rendered_objects(tiny_dataset_320):
+    """The textured teabox and the vertex-coloured can, cast at their label poses: the albedo is known on
+    every visible pixel of theirs and nowhere else, and it follows the render's colours (the best channel's
+    correlation over the object's pixels, measured 0.59-0.88 for both; the teabox's texture read upside
+    down, the v axis flipped, 0.03-0.17)."""
+    from datagen.inpaint.albedo import AlbedoModels, albedo_map, srgb_to_linear
+    models = AlbedoModels(tiny_dataset_320 / "models")
+    checked = 0
+    for img, inst, K, regions in _albedo_images(tiny_dataset_320):
+        everywhere = np.ones(img.shape[:2], bool)
+        alb, valid = albedo_map(models, inst, K, regions, everywhere, margin=0)
+        targets = np.zeros_like(valid)
+        for j, g in enumerate(inst):
+            own = regions == j + 1
+            if models.get(g["obj_id"]) is None or own.sum() < 100:
+                continue
+            targets |= own
+            x, y = srgb_to_linear(alb[own & valid]), srgb_to_linear(img[own & valid])
+            assert (own & valid).sum() >= 0.99 * own.sum(), g["obj_id"]
+            r = max(np.corrcoef(x[:, c], y[:, c])[0, 1] for c in range(3) if x[:, c].std() > 1e-3)
+            assert r > 0.4, (g["obj_id"], r)
+            checked += 1
+        assert not (valid & (regions == 0)).any()
+    assert checked >= 4
+
+
+def test_the_albedo_guess_knows_the_texture_under_the_hole(tiny_dataset_320):
+    """An image that is exactly gain x albedo + offset per channel (linear RGB) around holes on the teabox:
+    the guess fitted on the ring gives the hidden pixels back within a few levels, where Telea, knowing only
+    the neighbourhood, is off by far more on the printed texture."""
+    from datagen.inpaint.albedo import albedo_guess, AlbedoModels, albedo_map, linear_to_srgb, srgb_to_linear
+    from datagen.markers.masks import dilate
+    models = AlbedoModels(tiny_dataset_320 / "models")
+    worst_guess, telea = 0.0, []
+    for img, inst, K, regions in _albedo_images(tiny_dataset_320):
+        j = next((j for j, g in enumerate(inst) if g["obj_id"] == 1 and (regions == j + 1).sum() > 400), None)
+        if j is None:
+            continue
+        own = regions == j + 1
+        ys, xs = np.nonzero(cv2.erode(own.astype(np.uint8), np.ones((15, 15), np.uint8)))
+        if not len(ys):
+            continue
+        m0 = np.zeros_like(own)
+        for i in np.linspace(0, len(ys) - 1, 3).astype(int):
+            cv2.circle(m0.view(np.uint8), (int(xs[i]), int(ys[i])), 3, 1, -1)
+        alb, valid = albedo_map(models, inst, K, regions, m0)
+        gain, off = np.array([0.6, 0.8, 0.5], np.float32), np.array([0.05, 0.02, 0.08], np.float32)
+        synth = img.copy()
+        synth[valid] = np.rint(linear_to_srgb(gain * srgb_to_linear(alb[valid]) + off)).astype(np.uint8)
+        hole = dilate(m0, 1, "square")
+        marked = synth.copy()
+        marked[hole] = 255
+        guess, known = albedo_guess(marked, hole, alb, valid, regions)
+        u = known & hole
+        assert u.sum() >= 0.9 * (hole & own).sum()
+        worst_guess = max(worst_guess, float(np.abs(guess[u] - synth[u]).mean()))
+        tl = cv2.inpaint(marked, hole.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+        telea.append(float(np.abs(tl[u].astype(float) - synth[u]).mean()))
+    assert telea, "no view shows the teabox large enough"
+    assert worst_guess < 2.0 and worst_guess < 0.5 * np.mean(telea), (worst_guess, telea)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_older_models_still_load_and_run(tmp_path, version):
+    """Models made before the object regions (version 1: 9 input channels) and before the albedo prior
+    (version 2: 10) keep working, without them."""
     from datagen.inpaint.backends import MarkerMasks
-    from datagen.inpaint.learned import DEFAULT_CONFIG, INPUTS_V1, LearnedRemover, RemoverNet, save_remover
-    path = tmp_path / "v1.pt"
-    save_remover(path, RemoverNet(in_ch=9), dict(DEFAULT_CONFIG, version=1, inputs=INPUTS_V1), {})
+    from datagen.inpaint.learned import CHANNELS, DEFAULT_CONFIG, INPUTS_V1, INPUTS_V2, LearnedRemover, RemoverNet, save_remover
+    from datagen.markers.masks import dilate
+    inputs = INPUTS_V1 if version == 1 else INPUTS_V2
+    path = tmp_path / f"v{version}.pt"
+    save_remover(path, RemoverNet(in_ch=CHANNELS[tuple(inputs)]), dict(DEFAULT_CONFIG, version=version, inputs=inputs), {})
     rem = LearnedRemover(path, device="cpu")
     img = np.full((64, 80, 3), 90, np.uint8)
     m0 = np.zeros((64, 80), bool)
     m0[30:34, 40:44] = True
     img[m0] = 250
-    from datagen.markers.masks import dilate
     out = rem.remove(img, MarkerMasks(m0, dilate(m0, 4), dilate(m0, 8), np.ones((64, 80), np.uint16)))
     assert np.abs(out[m0].astype(int) - 90).max() <= 2 and np.array_equal(out[~dilate(m0, 30)], img[~dilate(m0, 30)])

@@ -28,11 +28,13 @@ Backend = Callable[[np.ndarray, np.ndarray], np.ndarray]
 @dataclass(frozen=True)
 class MarkerMasks:
     """What a remover gets besides the image: the projected markers M0 and the dilations M4, M8 (bool),
-    and where known the markerless scene's visible objects as a label map (`regions`, 0: none)."""
+    and where known the markerless scene's visible objects as a label map (`regions`, 0: none) and the
+    targets' model albedo near the markers (`albedo`: sRGB map and where it is known, `albedo.albedo_map`)."""
     m0: np.ndarray
     m4: np.ndarray
     m8: np.ndarray
     regions: np.ndarray | None = None
+    albedo: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def read_regions(scene_dir: Path, im: int, instances: int) -> np.ndarray | None:

@@ -13,11 +13,12 @@ import sys
 import time
 from pathlib import Path
 
-from ..bop.reader import find_image, list_scenes
+from ..bop.reader import camera_K, find_image, list_scenes
 from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from ..guard import BOP_NAMES, check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
 from ..markers.stage import image_folder, load_masks_record, mask_folders, scene_masks_current
+from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import get_backend, is_remover, read_regions
 from .passes import MODES, REMOVER_MODE, run_passes
 
@@ -36,10 +37,12 @@ def mask_pair(record: dict) -> tuple[str, str]:
     return f"mask_{record['variant']}_d{d[0]}", f"mask_{record['variant']}_d{d[1]}"
 
 
-def remover_reads_regions(path: Path) -> bool:
-    """Whether the remover model file reads the object regions (`mask_visib/`): version 2 models do."""
+def remover_reads(path: Path) -> tuple[bool, bool]:
+    """Whether the remover model file reads the object regions (`mask_visib/`: version 2 and 3 models do)
+    and the model-albedo prior (`models/`, scene_gt and scene_camera: version 3)."""
     from .learned import load_remover, uses_regions
-    return uses_regions(load_remover(path, "cpu")[1])
+    cfg = load_remover(path, "cpu")[1]
+    return uses_regions(cfg), uses_albedo(cfg)
 
 
 STAGE = "inpaint"
@@ -75,8 +78,11 @@ def plan_inpaint(dataset: Path, split: str, variant: str, with_m0: bool = False)
 
 def _inputs(sd: Path, options: dict) -> str:
     """The identity of the scene's input images and of the mask folders (rewritten masks change it), and
-    of the object masks a remover reads (`mask_visib/`, where the scene has them)."""
+    of the object masks a remover reads (`mask_visib/`, where the scene has them) and, for the albedo
+    prior, of the models and the labels it casts them with."""
     regions = [sd / "mask_visib"] if options.get("regions") and (sd / "mask_visib").is_dir() else []
+    if options.get("albedo"):
+        regions += [sd.parent.parent / "models", sd / "scene_gt.json", sd / "scene_camera.json"]
     return fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]), *regions)
 
 
@@ -97,8 +103,11 @@ def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode:
     if remover is not None:
         opts.update(mode=REMOVER_MODE, masks=[mask_folders(variant, rec["dilations"])[0], *opts["masks"]],
                     remover=str(Path(remover).resolve()), remover_file=fingerprint(Path(remover)))
-        if remover_reads_regions(Path(remover)):
+        regions, albedo = remover_reads(Path(remover))
+        if regions:
             opts["regions"] = "mask_visib"
+        if albedo:
+            opts["albedo"] = "models"
     return opts
 
 
@@ -164,6 +173,7 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     from tqdm import tqdm
     t0 = time.perf_counter()
     made = 0
+    models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
     for sd, sj in tqdm(by_scene.items(), desc=f"inpaint {backend}", unit="scene", disable=not progress,
                        file=sys.stderr):
         inputs = _inputs(sd, options)
@@ -174,6 +184,7 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
         tmp.mkdir()
         try:
             gt = read_json(sd / "scene_gt.json") if options.get("regions") else {}
+            cams = read_json(sd / "scene_camera.json") if options.get("albedo") else {}
             for _, im, img_p, m4_p, m8_p, m0_p in sj:
                 img = read_image(img_p)
                 m4 = read_image(m4_p, unchanged=True) > 0
@@ -183,7 +194,11 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
                 if regions is not None and regions.shape != m8.shape:
                     raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
                                        f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
-                _, out = run_passes(img, m4, m8, fn, mode, m0, regions)
+                albedo = None
+                if options.get("albedo") and regions is not None and m0 is not None:
+                    K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
+                    albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0)
+                _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
                 write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
             publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
             made += 1

@@ -24,6 +24,7 @@ from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atom
 from ..guard import check_out
 from ..markers.stage import depth_folder, load_masks_record
 from ..markers.masks import project_markers
+from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import MarkerMasks, get_backend, is_remover, read_regions
 from .driver import DEFAULT_BACKEND, DEFAULT_MODE, mask_pair
 from .passes import REMOVER_MODE, feather
@@ -84,6 +85,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
     per_image, ious, recall_hit, recall_all, sheet_rows = [], [], 0, 0, []
     equal_paper_8x = {b: [] for b, fn in fns.items() if not is_remover(fn)}
     seconds = {b: {m: 0.0 for m in ((REMOVER_MODE,) if is_remover(fn) else METHODS[1:])} for b, fn in fns.items()}
+    models = AlbedoModels(dataset / "models")
     for sd in list_scenes(dataset / split):
         if not (sd / "rgb").is_dir() or not (sd / f"rgb_{variant}").is_dir():
             raise DatagenError(f"{sd}: fidelity needs the markerless twin rgb/ and rgb_{variant}/ (a datagen render)")
@@ -128,8 +130,10 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                     if m0 is None:
                         raise DatagenError(f"{m0_p}: M0 missing (the {b} backend reads it); rerun `datagen masks`")
                     objects = read_regions(sd, im, len(gt[im_key]))
-                    t0 = time.perf_counter()
-                    out = fn.remove(marked, MarkerMasks(m0, m4, m8, objects))
+                    t0 = time.perf_counter()  # the albedo prior's ray casting is part of the remover's time
+                    albedo = (read_albedo(models, gt[im_key], K, objects, m0)
+                              if uses_albedo(fn.config) and objects is not None else None)
+                    out = fn.remove(marked, MarkerMasks(m0, m4, m8, objects, albedo))
                     seconds[b][REMOVER_MODE] += time.perf_counter() - t0
                     row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, _ssim_map(out, plain))
                                                              for reg, rg in regions.items()}

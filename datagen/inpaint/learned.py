@@ -3,7 +3,9 @@
 Input per crop: a first guess (the crop with M0 grown by one pixel filled by OpenCV's Telea, about a
 millisecond; region by region where the hole straddles an object's silhouette), the crop's RGB as it is,
 the three marker masks M0 / M4 / M8 and the edges between the visible objects (10 channels; version 1
-models have no regions and 9); output: a residual RGB added to the first guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
+models have no regions and 9), and for version 3 the model-albedo guess inside the hole (the target's
+texture at its label pose times the shading around the hole, `albedo.py`) with a channel saying where it
+is known (14); output: a residual RGB added to the first guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
 keep their values (a guess filling all of M4 started the ring M4 - M0 2 dB below the raw image there);
 the untouched RGB shows the net the marker's shading and its shadow. The residual is blended back with a support weight that is 1 inside M8 and up
 to `reach - feather` px from it, falls linearly to 0 at `reach` px, and is 0 beyond: the remover may
@@ -25,14 +27,19 @@ from torch import nn
 
 from ..errors import DatagenError
 from ..markers.masks import dilate
+from .albedo import albedo_guess
 from .backends import MarkerMasks, mask_crops
 
 FORMAT = "datagen-remover"
-VERSION = 2
-VERSIONS = (1, 2)  # version 1 models (no object regions) still load and run
+VERSION = 3
+VERSIONS = (1, 2, 3)  # version 1 (no object regions) and 2 (no albedo prior) models still load and run
 INPUTS_V1 = ["telea_m0d1", "rgb", "m0", "m4", "m8"]
-INPUTS = ["telea_m0d1_regions", "rgb", "m0", "m4", "m8", "object_edges"]
-CHANNELS = {tuple(INPUTS_V1): 9, tuple(INPUTS): 10}  # guess RGB + RGB + three masks (+ object edges)
+INPUTS_V2 = ["telea_m0d1_regions", "rgb", "m0", "m4", "m8", "object_edges"]
+# version 3: the first guess takes the albedo prior where it is known, and the region-wise fill moves to
+# two channels of its own beside a channel saying where the prior is known
+INPUTS = ["albedo_or_region_guess", "rgb", "m0", "m4", "m8", "object_edges", "region_guess", "albedo_known"]
+# guess RGB + RGB + three masks (+ object edges) (+ the region-wise fill RGB and where the prior is known)
+CHANNELS = {tuple(INPUTS_V1): 9, tuple(INPUTS_V2): 10, tuple(INPUTS): 14}
 IN_CHANNELS = CHANNELS[tuple(INPUTS)]
 DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "remover.pt"
 # widths of the four levels (1/2, 1/4, 1/8 of the crop); reach, feather and context in pixels
@@ -88,7 +95,7 @@ def support_weight(m8: np.ndarray, reach: int, feather: int) -> np.ndarray:
 
 
 def uses_regions(config: dict) -> bool:
-    """Whether a model reads the object regions (version 2 inputs)."""
+    """Whether a model reads the object regions (version 2 and 3 inputs)."""
     return "object_edges" in config.get("inputs", ())
 
 
@@ -131,11 +138,13 @@ def object_edges(regions: np.ndarray | None, shape) -> np.ndarray:
 
 
 def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray, regions: np.ndarray | None = None,
-              inputs=INPUTS) -> np.ndarray:
+              inputs=INPUTS, albedo: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """[C, H, W] float32: the first guess (Telea over M0 grown by a pixel, for its anti-aliased rim; by
     object region for version 2 models) and the RGB in [0, 1], then the masks as 0/1 and, for version 2,
     the object edges. `regions`: the markerless scene's visible objects as a label map (0: none; from
     the labels, `mask_visib/`), or None where they are not known (e.g. a capture without masks).
+    `albedo`: (sRGB map, known) from `albedo.albedo_map` for version 3 (None: not known; the albedo guess
+    channels then repeat the first guess and the known channel is 0).
     Channels 0-2, the guess, are what the residual is added to."""
     hole = dilate(m0, 1, "square")
     v2 = "object_edges" in inputs
@@ -148,6 +157,13 @@ def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray, r
     chans = [guess.astype(np.float32) / 255.0, rgb.astype(np.float32) / 255.0, np.stack([m0, m4, m8], -1).astype(np.float32)]
     if v2:
         chans.append(object_edges(regions, m0.shape)[..., None])
+    if "albedo_known" in inputs:  # the residual starts from the prior where it is known
+        region, known = chans[0].copy(), np.zeros(m0.shape + (1,), np.float32)
+        if albedo is not None and hole.any():
+            g, k = albedo_guess(rgb, hole, albedo[0], albedo[1], regions)
+            chans[0][k] = g[k] / 255.0
+            known[k] = 1.0
+        chans += [region, known]
     x = np.concatenate(chans, -1)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
@@ -216,7 +232,8 @@ class LearnedRemover:
                 y0, y1, x0, x1 = _aligned_box(*box, H, W)
                 sl = (slice(y0, y1), slice(x0, x1))
                 reg = masks.regions[sl] if masks.regions is not None else None
-                x = net_input(img[sl], masks.m0[sl], masks.m4[sl], masks.m8[sl], reg, c["inputs"])
+                alb = (masks.albedo[0][sl], masks.albedo[1][sl]) if masks.albedo is not None else None
+                x = net_input(img[sl], masks.m0[sl], masks.m4[sl], masks.m8[sl], reg, c["inputs"], alb)
                 ph, pw = (-x.shape[1]) % ALIGN, (-x.shape[2]) % ALIGN
                 if ph or pw:
                     x = np.pad(x, ((0, 0), (0, ph), (0, pw)), mode="reflect" if min(x.shape[1:]) > 1 else "edge")
@@ -256,7 +273,7 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
         raise _bad(path, f"remover format version {cfg.get('version')}, this datagen reads {list(VERSIONS)}")
     if not isinstance(cfg.get("inputs"), list) or tuple(cfg["inputs"]) not in CHANNELS:
         raise _bad(path, f"a model for inputs {cfg.get('inputs')}, the learned backend gives {INPUTS} "
-                         f"(or version 1's {INPUTS_V1})")
+                         f"(or version 2's {INPUTS_V2}, or version 1's {INPUTS_V1})")
     missing = [k for k in ("widths", "reach", "feather", "context", "dilations", "element") if k not in cfg]
     if missing:
         raise _bad(path, f"config lacks {missing}")

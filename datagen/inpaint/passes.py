@@ -22,13 +22,13 @@ REMOVER_MODE = "joint"  # what the records say for a remover: one pass over M0, 
 
 
 def run_passes(img: np.ndarray, m4: np.ndarray, m8: np.ndarray, backend, mode: str = "paper",
-               m0: np.ndarray | None = None, regions: np.ndarray | None = None):
+               m0: np.ndarray | None = None, regions: np.ndarray | None = None, albedo=None):
     """Returns (pass1, final); for single-pass modes and removers pass1 is the final image. `regions`:
-    the visible objects' label map a remover may use (None: not known)."""
+    the visible objects' label map a remover may use, `albedo` the targets' model albedo (None: not known)."""
     if is_remover(backend):
         if m0 is None:
             raise ValueError("a remover needs M0")
-        out = backend.remove(img, MarkerMasks(m0, m4, m8, regions))
+        out = backend.remove(img, MarkerMasks(m0, m4, m8, regions, albedo))
         return out, out
     if mode == "4x":
         out = backend(img, m4)

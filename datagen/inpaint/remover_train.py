@@ -27,6 +27,7 @@ from ..errors import DatagenError
 from ..fileio import read_image, read_json
 from ..markers.masks import dilate, project_markers
 from ..markers.stage import depth_folder
+from .albedo import MARGIN, AlbedoModels, read_albedo, uses_albedo
 from .backends import read_regions
 from .learned import (CHANNELS, DEFAULT_CONFIG, RemoverNet, load_remover, net_input, save_remover, support_weight,
                       uses_regions)
@@ -34,6 +35,8 @@ from .learned import (CHANNELS, DEFAULT_CONFIG, RemoverNet, load_remover, net_in
 DEPTH_TOL_REL = 0.5  # `datagen masks`' default
 # the share of training crops shown without object regions, as a capture without masks gives them
 REGIONS_DROPPED = 0.25
+# and of the others, without the albedo prior, as objects without a textured model give them
+ALBEDO_DROPPED = 0.2
 CHECKPOINT_EVERY = 500  # steps; a killed training resumes from the last one (`.MODEL.ckpt` beside --out)
 
 
@@ -44,10 +47,14 @@ class Pair:
     m0: np.ndarray       # bool HxW
     centres: np.ndarray  # (n, 2) x, y of the visible markers' pixels, to draw crops around
     regions: np.ndarray | None = None  # uint16 HxW, the visible objects (mask_visib/) as labels
+    albedo: tuple[np.ndarray, np.ndarray] | None = None  # the targets' model albedo near the markers (sRGB, known)
 
 
-def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: float = DEPTH_TOL_REL) -> list[Pair]:
-    """Every (marker twin, markerless twin) pair with a visible marker, with its M0."""
+def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: float = DEPTH_TOL_REL,
+               albedo: bool = False) -> list[Pair]:
+    """Every (marker twin, markerless twin) pair with a visible marker, with its M0 (and with `albedo`, the
+    model-albedo prior cast with a margin for the crops' scale augmentation)."""
+    models = AlbedoModels(dataset / "models") if albedo else None
     scenes = list_scenes(dataset / split)
     if not scenes:
         raise DatagenError(f"{dataset / split}: no scene folders; train-remover needs a datagen render")
@@ -90,7 +97,8 @@ def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: fl
                                         [m["radius"] for m in lst], depth, ds, depth_tol_rel)
                 ys, xs = np.nonzero(m0)
                 if len(xs):
-                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1), regions))
+                    alb = read_albedo(models, gt[im_key], K, regions, m0, MARGIN) if models is not None else None
+                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1), regions, alb))
     if not pairs:
         raise DatagenError(f"{dataset / split}: no image shows a marker; nothing to learn from")
     return pairs
@@ -140,13 +148,18 @@ def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
     a, b = warp(p.marked, cv2.INTER_LINEAR), warp(p.plain, cv2.INTER_LINEAR)
     m0 = warp(p.m0.astype(np.float32), cv2.INTER_LINEAR) > 0.5
     regions = warp(p.regions, cv2.INTER_NEAREST) if p.regions is not None and uses_regions(cfg) else None
+    albedo = None
+    if p.albedo is not None and uses_albedo(cfg):  # known where the whole interpolation footprint is
+        albedo = (warp(p.albedo[0], cv2.INTER_LINEAR), warp(p.albedo[1].astype(np.float32), cv2.INTER_LINEAR) > 0.999)
     if augment:
         a, b = _augment_colour(a, b, rng)
         if rng.random() < REGIONS_DROPPED:
-            regions = None
+            regions = albedo = None  # a capture without masks has neither
+        elif rng.random() < ALBEDO_DROPPED:
+            albedo = None
     d4, d8 = cfg["dilations"]
     m4, m8 = dilate(m0, d4, cfg["element"]), dilate(m0, d8, cfg["element"])
-    return (net_input(a, m0, m4, m8, regions, cfg["inputs"]), np.ascontiguousarray(b.transpose(2, 0, 1), np.float32) / 255.0,
+    return (net_input(a, m0, m4, m8, regions, cfg["inputs"], albedo), np.ascontiguousarray(b.transpose(2, 0, 1), np.float32) / 255.0,
             support_weight(m8, cfg["reach"], cfg["feather"]))
 
 
@@ -196,7 +209,7 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
                widths=[int(w) for w in widths] if widths else DEFAULT_CONFIG["widths"])
     from ..pose.train import pick_device
     dev = pick_device(device)
-    pairs = [p for d in datasets for p in load_pairs(d, split, list(variants))]
+    pairs = [p for d in datasets for p in load_pairs(d, split, list(variants), albedo=uses_albedo(cfg))]
     if threads > 0:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
