@@ -84,10 +84,7 @@ class AlbedoModels:
         md = read_ply(path)
         tex = None
         if md.uv is not None and md.texture is not None:
-            img = read_image(md.texture)
-            if img.ndim == 2:
-                img = np.repeat(img[..., None], 3, -1)
-            tex = srgb_to_linear(img[..., :3])
+            tex = srgb_to_linear(read_image(md.texture))  # 8-bit RGB, whatever the file holds
         colors = srgb_to_linear(md.colors) if md.colors is not None and tex is None else None
         if tex is None and colors is None:
             return None

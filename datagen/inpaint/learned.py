@@ -3,9 +3,10 @@
 Input per crop: a first guess (the crop with M0 grown by one pixel filled by OpenCV's Telea, about a
 millisecond; region by region where the hole straddles an object's silhouette), the crop's RGB as it is,
 the three marker masks M0 / M4 / M8 and the edges between the visible objects (10 channels; version 1
-models have no regions and 9), and for version 3 the model-albedo guess inside the hole (the target's
-texture at its label pose times the shading around the hole, `albedo.py`) with a channel saying where it
-is known (14); output: a residual RGB added to the first guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
+models have no regions and 9). Version 3 (14 channels) takes the model-albedo prior as the first guess
+where it is known (the target's texture at its label pose, lit as the ring around the hole says:
+`albedo.py`) and reads the region-wise fill as two more inputs beside a channel saying where the prior is
+known. Output: a residual RGB added to the first guess. The guess gives the net a smooth fill of the marker to start from while the pixels around it
 keep their values (a guess filling all of M4 started the ring M4 - M0 2 dB below the raw image there);
 the untouched RGB shows the net the marker's shading and its shadow. The residual is blended back with a support weight that is 1 inside M8 and up
 to `reach - feather` px from it, falls linearly to 0 at `reach` px, and is 0 beyond: the remover may
@@ -76,7 +77,7 @@ class RemoverNet(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: [B, 9, H, W] with H, W multiples of 16 -> residual [B, 3, H, W]."""
+        """x: [B, C, H, W] (C: 9, 10 or 14 inputs) with H, W multiples of 16 -> residual [B, 3, H, W]."""
         up = nn.functional.interpolate
         a = self.e0(nn.functional.pixel_unshuffle(x, 2))
         b = self.e1(nn.functional.max_pool2d(a, 2))
