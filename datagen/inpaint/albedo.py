@@ -24,6 +24,8 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from ..appearance import srgb_to_linear as _decode
+from ..bop.reader import label_pose
 from ..errors import DatagenError
 from ..fileio import read_image
 from ..markers.masks import dilate
@@ -44,8 +46,8 @@ def uses_albedo(config: dict) -> bool:
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float32) / 255.0
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    """8-bit sRGB values (0-255) to linear float32 (0-1)."""
+    return _decode(np.asarray(x, np.float32) / 255.0).astype(np.float32)
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
@@ -125,11 +127,12 @@ def _cast_albedo(m: _Model, K: np.ndarray, R: np.ndarray, t: np.ndarray, ys: np.
 
 
 def albedo_map(models: AlbedoModels, instances: list[dict], K, regions: np.ndarray | None, m0: np.ndarray,
-               margin: int = RING + 1):
+               margin: int = RING + 1, where: str = "scene_gt.json"):
     """(albedo, valid): the visible targets' albedo as 8-bit sRGB (HxWx3 uint8) near the markers (M0 grown by
     1 + `margin` px: the ring and a pixel more at inference, MARGIN for training crops drawn at other scales),
     and where it is known (HxW bool). None where nothing is known: no regions (masks), no
-    model with texture or colours under a marker. `instances`: scene_gt's entries of the image."""
+    model with texture or colours under a marker. `instances`: scene_gt's entries of the image, whose poses
+    are checked as every pose reader checks them (`where` names the file and image in the message)."""
     if regions is None or not m0.any():
         return None
     near = dilate(dilate(m0, 1, "square"), margin, "square")
@@ -144,8 +147,7 @@ def albedo_map(models: AlbedoModels, instances: list[dict], K, regions: np.ndarr
         m = models.get(int(inst["obj_id"]))
         if m is None:
             continue
-        R = np.asarray(inst["cam_R_m2c"], float).reshape(3, 3)
-        t = np.asarray(inst["cam_t_m2c"], float).reshape(3)
+        R, t = label_pose(inst, f"{where} instance {j}")
         ys, xs = np.nonzero(own)
         a = _cast_albedo(m, K, R, t, ys, xs)
         ok = ~np.isnan(a[:, 0])
@@ -219,10 +221,10 @@ def albedo_guess(rgb: np.ndarray, hole: np.ndarray, albedo: np.ndarray, valid: n
 
 
 def read_albedo(models: AlbedoModels, instances: list[dict], K, regions, m0,
-                margin: int = RING + 1) -> tuple[np.ndarray, np.ndarray] | None:
+                margin: int = RING + 1, where: str = "scene_gt.json") -> tuple[np.ndarray, np.ndarray] | None:
     """albedo_map with the models' errors named (a broken model file is the user's to fix)."""
     try:
-        return albedo_map(models, instances, K, regions, m0, margin)
+        return albedo_map(models, instances, K, regions, m0, margin, where)
     except (ValueError, OSError) as e:
         raise DatagenError(f"{models.dir}: a model could not be read for the albedo prior ({e}); fix the "
                            f"model file or train a remover without the prior (version 2)") from None

@@ -195,9 +195,10 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
                     raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
                                        f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
                 albedo = None
-                if options.get("albedo") and regions is not None and m0 is not None:
+                if options.get("albedo") and m0 is not None:  # None without regions
                     K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
-                    albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0)
+                    albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0,
+                                         where=f"{sd / 'scene_gt.json'}: image {im}")
                 _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
                 write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
             publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})

@@ -141,11 +141,12 @@ def object_edges(regions: np.ndarray | None, shape) -> np.ndarray:
 def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray, regions: np.ndarray | None = None,
               inputs=INPUTS, albedo: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """[C, H, W] float32: the first guess (Telea over M0 grown by a pixel, for its anti-aliased rim; by
-    object region for version 2 models) and the RGB in [0, 1], then the masks as 0/1 and, for version 2,
-    the object edges. `regions`: the markerless scene's visible objects as a label map (0: none; from
-    the labels, `mask_visib/`), or None where they are not known (e.g. a capture without masks).
-    `albedo`: (sRGB map, known) from `albedo.albedo_map` for version 3 (None: not known; the albedo guess
-    channels then repeat the first guess and the known channel is 0).
+    object region for version 2 and 3 models) and the RGB in [0, 1], then the masks as 0/1 and, for
+    version 2 and 3, the object edges. `regions`: the markerless scene's visible objects as a label map
+    (0: none; from the labels, `mask_visib/`), or None where they are not known (e.g. a capture without
+    masks). For version 3, `albedo` is (sRGB map, known) from `albedo.albedo_map`: the first guess takes
+    the prior where it is known, the region-wise fill follows as three more channels and then where the
+    prior is known (None: nothing known; those channels repeat the first guess and are 0).
     Channels 0-2, the guess, are what the residual is added to."""
     hole = dilate(m0, 1, "square")
     v2 = "object_edges" in inputs

@@ -97,7 +97,8 @@ def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: fl
                                         [m["radius"] for m in lst], depth, ds, depth_tol_rel)
                 ys, xs = np.nonzero(m0)
                 if len(xs):
-                    alb = read_albedo(models, gt[im_key], K, regions, m0, MARGIN) if models is not None else None
+                    alb = (read_albedo(models, gt[im_key], K, regions, m0, MARGIN, f"{sd / 'scene_gt.json'}: image {im}")
+                           if models is not None else None)
                     pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1), regions, alb))
     if not pairs:
         raise DatagenError(f"{dataset / split}: no image shows a marker; nothing to learn from")
