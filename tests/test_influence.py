@@ -84,13 +84,31 @@ def test_a_pixels_footprint_reaches_its_farthest_neighbour():
 def test_region_boxes_split_far_parts_and_merge_near_ones():
     m = np.zeros((120, 160), bool)
     m[10:20, 10:20] = m[100:110, 140:150] = True
-    assert region_boxes(m, overhead_px=50) == [(10, 10, 20, 20), (140, 100, 150, 110)]
-    assert region_boxes(m, overhead_px=1e5) == [(10, 10, 150, 110)]  # one render is cheaper than two
+    assert region_boxes(m, overhead_px=50, margin_px=0) == [(10, 10, 20, 20), (140, 100, 150, 110)]
+    assert region_boxes(m, overhead_px=1e5, margin_px=0) == [(10, 10, 150, 110)]  # one render is cheaper
+    assert region_boxes(m, overhead_px=50) == [(6, 6, 24, 24), (136, 96, 154, 114)]  # 4 px kept around
     m[:] = False
     m[10:20, 10:20] = m[10:20, 24:30] = True
-    assert region_boxes(m, overhead_px=50) == [(10, 10, 30, 20)]
+    assert region_boxes(m, overhead_px=50, margin_px=0) == [(10, 10, 30, 20)]
     assert region_boxes(np.zeros((8, 8), bool)) == []
     assert boxes_mask(region_boxes(m, 50), m.shape)[m].all()
+
+
+def test_region_boxes_cut_a_region_where_one_box_would_render_mostly_nothing():
+    """Two discs on a diagonal and an L: the guillotine cover renders far fewer pixels than their
+    bounding boxes, covers every pixel, and the cuts follow the cost (a dearer render: fewer boxes)."""
+    yy, xx = np.mgrid[:240, :320]
+    m = ((yy - 60) ** 2 + (xx - 60) ** 2 < 40 ** 2) | ((yy - 150) ** 2 + (xx - 130) ** 2 < 40 ** 2)
+    m[200:230, 10:300] = m[10:230, 280:300] = True
+    boxes = region_boxes(m, overhead_px=0.01 * m.size, margin_px=0)
+    assert boxes_mask(boxes, m.shape)[m].all()
+    covered = sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in boxes)
+    x, y = np.flatnonzero(m.any(0)), np.flatnonzero(m.any(1))
+    assert covered < 0.5 * (x[-1] + 1 - x[0]) * (y[-1] + 1 - y[0])
+    assert covered < 1.6 * m.sum()
+    fewer = region_boxes(m, overhead_px=0.2 * m.size, margin_px=0)
+    assert len(fewer) < len(boxes) and boxes_mask(fewer, m.shape)[m].all()
+    assert region_boxes(np.ones((30, 40), bool)) == [(0, 0, 40, 30)]
 
 
 # ---- Cycles: influence twins against full twins of the same seed

@@ -128,35 +128,82 @@ def influence_region(depth_mm: np.ndarray, K: np.ndarray, centers: np.ndarray, r
     return mask
 
 
+RENDER_OVERHEAD = 0.01  # one border render's fixed cost, as a share of a full frame's (README: measured)
+COVER_MARGIN_PX = 4  # borders keep this much more around the region: where single light paths land (README)
+
+
 def _area(b) -> int:
     return (b[2] - b[0]) * (b[3] - b[1])
 
 
-def _union(a, b) -> tuple:
-    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+def _tight(mask: np.ndarray, box) -> tuple[int, int, int, int] | None:
+    x0, y0, x1, y1 = box
+    sub = mask[y0:y1, x0:x1]
+    r, c = np.flatnonzero(sub.any(1)), np.flatnonzero(sub.any(0))
+    if not len(r):
+        return None
+    return x0 + int(c[0]), y0 + int(r[0]), x0 + int(c[-1]) + 1, y0 + int(r[-1]) + 1
 
 
-def region_boxes(mask: np.ndarray, overhead_px: float | None = None) -> list[tuple[int, int, int, int]]:
-    """Render borders (x0, y0, x1, y1, end exclusive) covering `mask`: one per connected part, merged
-    while a merged box costs less than two renders (`overhead_px`: one render's fixed cost in pixels,
-    default 5 % of the image). The whole frame when that is cheaper; [] for an empty mask."""
+def _cut_areas(sub: np.ndarray) -> np.ndarray:
+    """For every cut between rows k-1 and k (k = 1 .. h-1), the summed areas of the tight boxes of
+    `sub`'s pixels above and below it (prefix and suffix spans, so all cuts cost O(h) after one pass)."""
+    h, w = sub.shape
+    rows = sub.any(1)
+    lo = np.where(rows, sub.argmax(1), w)
+    hi = np.where(rows, w - sub[:, ::-1].argmax(1), 0)
+
+    def prefix(lo, hi, rows):
+        idx = np.arange(h)
+        first = np.minimum.accumulate(np.where(rows, idx, h))
+        last = np.maximum.accumulate(np.where(rows, idx, -1))
+        width = np.maximum(np.maximum.accumulate(hi) - np.minimum.accumulate(lo), 0)
+        return np.where(last >= 0, (last - first + 1) * width, 0)
+
+    above = prefix(lo, hi, rows)
+    below = prefix(lo[::-1], hi[::-1], rows[::-1])[::-1]
+    return above[:-1] + below[1:]
+
+
+def _split(mask: np.ndarray, box, overhead: float, depth: int = 0) -> tuple[float, list]:
+    """Cover `box`'s part of the mask: its tight box, or, when cheaper, the covers of the two halves
+    of the cut (row or column) whose tight boxes are smallest, recursively."""
+    t = _tight(mask, box)
+    if t is None:
+        return 0.0, []
+    x0, y0, x1, y1 = t
+    whole = _area(t) + overhead
+    if _area(t) <= 2 * overhead or depth >= 16:  # two renders of it could not cost less
+        return whole, [t]
+    sub = mask[y0:y1, x0:x1]
+    rows = _cut_areas(sub) if y1 - y0 > 1 else np.zeros(0)
+    cols = _cut_areas(sub.T) if x1 - x0 > 1 else np.zeros(0)
+    if len(rows) and (not len(cols) or rows.min() <= cols.min()):
+        k = y0 + int(rows.argmin()) + 1
+        halves = (x0, y0, x1, k), (x0, k, x1, y1)
+    elif len(cols):
+        k = x0 + int(cols.argmin()) + 1
+        halves = (x0, y0, k, y1), (k, y0, x1, y1)
+    else:
+        return whole, [t]
+    (ca, ba), (cb, bb) = (_split(mask, h, overhead, depth + 1) for h in halves)
+    return (ca + cb, ba + bb) if ca + cb < whole else (whole, [t])
+
+
+def region_boxes(mask: np.ndarray, overhead_px: float | None = None,
+                 margin_px: int = COVER_MARGIN_PX) -> list[tuple[int, int, int, int]]:
+    """Render borders (x0, y0, x1, y1, end exclusive) covering `mask` grown by `margin_px` at the least
+    rendered pixels plus `overhead_px` per render (one render's fixed cost, default RENDER_OVERHEAD of
+    the frame): the tight box, cut in two along a row or column wherever the halves' covers cost less
+    (a guillotine cover: influence regions are unions of discs and shadows, which one box per part
+    covers with much empty space). The whole frame when that is cheaper; [] for an empty mask."""
     H, W = mask.shape
-    overhead = 0.05 * W * H if overhead_px is None else float(overhead_px)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    boxes = [(int(x), int(y), int(x + w), int(y + h)) for x, y, w, h, _ in stats[1:]]
-    while len(boxes) > 1:
-        best = None
-        for i in range(len(boxes)):
-            for j in range(i + 1, len(boxes)):
-                gain = _area(boxes[i]) + _area(boxes[j]) + overhead - _area(_union(boxes[i], boxes[j]))
-                if gain >= 0 and (best is None or gain > best[0]):
-                    best = (gain, i, j)
-        if best is None:
-            break
-        _, i, j = best
-        merged = _union(boxes[i], boxes[j])
-        boxes = [b for k, b in enumerate(boxes) if k not in (i, j)] + [merged]
-    if boxes and sum(_area(b) + overhead for b in boxes) >= W * H + overhead:
+    overhead = RENDER_OVERHEAD * W * H if overhead_px is None else float(overhead_px)
+    mask = np.asarray(mask, bool)
+    if margin_px > 0 and mask.any():
+        mask = cv2.dilate(mask.astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8)) > 0
+    cost, boxes = _split(mask, (0, 0, W, H), overhead)
+    if boxes and cost >= W * H + overhead:
         return [(0, 0, W, H)]
     return sorted(boxes)
 
