@@ -280,7 +280,7 @@ def bench_persistent(recipe: Path, out: Path, scenes: int = 1, views: int = 4) -
     for sd in list_scenes(dirs[False] / "train_pbr"):
         other = dirs[True] / "train_pbr" / sd.name
         for f in sorted(sd.rglob("*")):
-            if f.is_file() and f.name != "scene_timings.json":
+            if f.is_file() and f.name not in ("scene_timings.json", ".content.datagen.json"):  # the record hashes the timings
                 same &= (other / f.relative_to(sd)).read_bytes() == f.read_bytes()
     off, on = (bench_render(dirs[f]) for f in (False, True))
     t_off, t_on = off["seconds_per_view"]["total"], on["seconds_per_view"]["total"]
