@@ -42,11 +42,16 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
 
 
 def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = "marker",
-                        backend: str = "telea", max_images: int = 40) -> dict:
+                        backend: str = "telea", max_images: int = 40, part: tuple[int, int] = (0, 1),
+                        start=None) -> dict:
+    """Masks + removal per image, timed apart from reading. `part` (i, n): only every n-th image from the
+    i-th (one of n processes); `start`: a barrier waited on once everything is loaded."""
     fn = get_backend(backend)
     models = AlbedoModels(dataset / "models")
     t_mask = t_inp = 0.0
-    n = markers = max_markers = 0
+    n = markers = max_markers = seen = 0
+    if start is not None:
+        start.wait()
     for sd in list_scenes(dataset / split):
         cams = read_json(sd / "scene_camera.json")
         smark = read_json(sd / "scene_markers.json")
@@ -54,6 +59,9 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
         for im_key in sorted(cams, key=int):
             if n >= max_images:
                 break
+            seen += 1
+            if (seen - 1) % part[1] != part[0]:
+                continue
             im = int(im_key)
             img = read_image(find_image(sd, image_folder(sd, variant), im))
             K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
@@ -81,6 +89,48 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
             "masks_ms_per_image": 1000 * t_mask / max(n, 1), "inpaint_ms_per_image": 1000 * t_inp / max(n, 1),
             "images_per_second": n / (t_mask + t_inp) if n else None,
             "resolution": list(img.shape[1::-1]) if n else None}
+
+
+def _bench_part(q, start, dataset, variant, backend, max_images, i, n) -> None:
+    import cv2
+    import torch
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    q.put(bench_masks_inpaint(dataset, variant=variant, backend=backend, max_images=max_images, part=(i, n),
+                              start=start))
+
+
+def bench_remover_cores(dataset: Path, variant: str = "marker", backend: str = "learned", max_images: int = 80,
+                        processes: int = 2) -> dict:
+    """Masks + removal in `processes` concurrent one-thread processes on disjoint images (as
+    `datagen inpaint --workers`): images per second together, each timed from a common start."""
+    import multiprocessing as mp
+    ctx = mp.get_context("spawn")
+    q, start = ctx.Queue(), ctx.Barrier(processes)
+    ps = [ctx.Process(target=_bench_part, args=(q, start, Path(dataset), variant, backend, max_images // processes,
+                                                i, processes)) for i in range(processes)]
+    for p in ps:
+        p.start()
+    parts = [q.get() for _ in ps]
+    for p in ps:
+        p.join()
+    seconds = max((r["masks_ms_per_image"] + r["inpaint_ms_per_image"]) * r["images"] / 1000 for r in parts)
+    n = sum(r["images"] for r in parts)
+    return {"processes": processes, "images": n, "variant": variant, "backend": backend,
+            "markers_per_image": sum(r["markers_per_image"] * r["images"] for r in parts) / max(n, 1),
+            "max_markers_per_image": max(r["max_markers_per_image"] for r in parts),
+            "images_per_second": n / seconds if seconds else None, "resolution": parts[0]["resolution"]}
+
+
+def bench_remover_markers(recipe: Path, out: Path, count: int = 10, scenes: int = 2, views: int = 5) -> dict:
+    """The default remover at `count` random markers per target (markeraug twin of a render of the recipe
+    at 4 samples, which removal does not care about): 1 process and 2 concurrent ones."""
+    from .render.runner import render_dataset
+    d = out / f"remover_{count}_markers"
+    render_dataset(recipe, d, scenes=scenes, views=views, progress=False, sheet=False,
+                   overrides={"markers.random_count": [count, count], "render.samples": 4})
+    one = bench_masks_inpaint(d, variant="markeraug", backend="learned", max_images=scenes * views)
+    return {"markers": count, "one": one, "two": bench_remover_cores(d, "markeraug", max_images=scenes * views)}
 
 
 def twin_bound(influence: Path, full: Path, split: str = "train_pbr") -> dict:
@@ -334,8 +384,11 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
     from .inpaint.learned import DEFAULT_MODEL
     res = {"dataset": str(dataset), "render": bench_render(dataset), "masks_inpaint": bench_masks_inpaint(dataset),
            "remover": bench_masks_inpaint(dataset, backend="learned") if DEFAULT_MODEL.is_file() else None,
+           "remover_two": bench_remover_cores(dataset) if DEFAULT_MODEL.is_file() else None,
            "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
+        if DEFAULT_MODEL.is_file():
+            res["remover_10"] = bench_remover_markers(recipe, out)
         res["styles"] = bench_styles(recipe, out)
         res["twins"] = bench_twins(recipe, out)
         res["twins_denoised"] = bench_twins(recipe, out, views=3, resolution=(320, 240), denoiser="oidn")
@@ -368,6 +421,14 @@ def markdown(res: dict) -> str:
         lines += ["", f"masks + learned remover (the default model) at {m['resolution']}, {m['markers_per_image']:.1f} "
                       f"markers/image (at most {m['max_markers_per_image']}): {m['masks_ms_per_image']:.1f} ms masks + "
                       f"{m['inpaint_ms_per_image']:.1f} ms removal = {m['images_per_second']:.1f} images/s"]
+    if res.get("remover_two"):
+        m = res["remover_two"]
+        lines += [f"- in {m['processes']} processes of one thread at once: {m['images_per_second']:.1f} images/s"]
+    if res.get("remover_10"):
+        r = res["remover_10"]
+        lines += [f"- at {r['markers']} random markers per image (markeraug, {r['one']['images']} images at "
+                  f"{r['one']['resolution']}): {r['one']['images_per_second']:.1f} images/s in one process, "
+                  f"{r['two']['images_per_second']:.1f} in {r['two']['processes']} at once"]
     if "raycast_labels" in res:
         rl = res["raycast_labels"]
         d = rl["pixels_differing"]

@@ -119,7 +119,7 @@ def cmd_masks(a) -> int:
 def cmd_inpaint(a) -> int:
     from .inpaint.driver import inpaint_dataset
     rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
-                          progress=not a.no_progress, remover=a.remover)
+                          progress=not a.no_progress, remover=a.remover, workers=a.workers)
     print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
           f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
           f"{Path(a.dataset) / 'inpaint.json'})")
@@ -371,6 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report "
                    "(default: --backend)")
     i.add_argument("--max-images", type=IMAGES, help="images measured in the report (default: all)")
+    i.add_argument("--workers", type=int, default=1, help="scenes inpainted at once, one process and thread "
+                   "each (0: one per core); the images are the same")
     _progress(i)
 
     f = _command(sub, "fidelity", "inpainting fidelity against the markerless twin",

@@ -107,6 +107,18 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
     again = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned",
                     "--device", "cpu", "--no-progress")
     assert "0 scene(s) made" in again.stdout
+    # two worker processes, one scene each: the same bytes as one process
+    assert len(scenes(ds)) >= 2
+    par = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned2",
+                  "--device", "cpu", "--workers", "2", "--no-progress")
+    assert f"{len(scenes(ds))} scene(s) made" in par.stdout
+    for sd in scenes(ds):
+        names = sorted(p.name for p in (sd / "rgb_learned").iterdir())
+        assert names == sorted(p.name for p in (sd / "rgb_learned2").iterdir())
+        for n in names:
+            assert (sd / "rgb_learned2" / n).read_bytes() == (sd / "rgb_learned" / n).read_bytes(), (sd, n)
+    bad = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--workers", "-1", check=False)
+    _assert_exit_2(bad, "--workers")
 
 
 def _assert_exit_2(p, *needles):

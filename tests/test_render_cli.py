@@ -263,6 +263,10 @@ def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_p
     assert sum(d.values()) <= 1e-3 * res["raycast_labels"]["pixels"], d
     assert "three twins / one render" in md and "labels by ray casting" in md
     assert res["render"]["devices"] and "views per second" in md
+    # the shipped remover in two processes at once: every image once, split between them
+    two = res["remover_two"]
+    assert two["processes"] == 2 and two["images"] == res["remover"]["images"] > 1 and two["images_per_second"] > 0
+    assert "in 2 processes of one thread at once" in md
 
 
 def test_bench_reports_both_room_styles_and_the_sensors(tmp_path):

@@ -126,10 +126,12 @@ def check_inpaint_folders(dataset: Path, split: str, name: str) -> None:
 def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
                     backend: str = DEFAULT_BACKEND, name: str = "rgb_inpaint", mode: str = DEFAULT_MODE,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True,
-                    remover: str | Path | None = None) -> dict:
+                    remover: str | Path | None = None, workers: int = 1) -> dict:
     """Inpaint every image of the variant. Scenes already inpainted with the same options and inputs are
     kept (a rerun resumes); scenes made with other options are redone; `inpaint.json` records the
-    settings when every scene is done. The learned backend uses `remover` (default: the shipped model)."""
+    settings when every scene is done. The learned backend uses `remover` (default: the shipped model).
+    `workers` > 1 inpaints that many scenes at once in spawned processes of one thread each (0: one per
+    core); every image is removed alone, so the output is the same byte for byte."""
     dataset = Path(dataset)
     check_name(split, "--split")
     check_name(variant, "--variant")
@@ -143,12 +145,65 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
         rec = load_masks_record(dataset, split, variant)
         fn.check_masks(rec["dilations"], rec["element"], dataset / "masks.json")
         remover, mode = fn.path, REMOVER_MODE
+    if workers < 0:
+        raise DatagenError(f"--workers must be 0 (one per core) or more, got {workers}")
+    workers = workers or (os.cpu_count() or 1)
     with output_lock(dataset):
         return _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress,
-                               remover if is_remover(fn) else None)
+                               remover if is_remover(fn) else None, (backend, lama_weights, device), workers)
 
 
-def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover) -> dict:
+_WORKER: dict = {}  # in a worker process: the backend it built and the dataset's models
+
+
+def _worker_init(parent: int, spec: tuple, remover, dataset: Path, albedo: bool) -> None:
+    import cv2
+    import torch
+
+    from .. import interrupt
+    interrupt.worker_init(parent)
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    backend, lama_weights, device = spec
+    _WORKER["fn"] = get_backend(backend, lama_weights=lama_weights, remover=remover, device=device)
+    _WORKER["models"] = AlbedoModels(dataset / "models") if albedo else None
+
+
+def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mode: str) -> None:
+    _inpaint_scene(sd, sj, name, options, inputs, _WORKER["fn"], mode, _WORKER["models"])
+
+
+def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models) -> None:
+    """One scene's images into a temporary folder, published whole as `sd/name`."""
+    tmp = sd / f".{name}.tmp_{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        gt = read_json(sd / "scene_gt.json") if options.get("regions") else {}
+        cams = read_json(sd / "scene_camera.json") if options.get("albedo") else {}
+        for _, im, img_p, m4_p, m8_p, m0_p in sj:
+            img = read_image(img_p)
+            m4 = read_image(m4_p, unchanged=True) > 0
+            m8 = read_image(m8_p, unchanged=True) > 0
+            m0 = read_image(m0_p, unchanged=True) > 0 if m0_p else None
+            regions = read_regions(sd, im, len(gt.get(str(im), []))) if options.get("regions") else None
+            if regions is not None and regions.shape != m8.shape:
+                raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
+                                   f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
+            albedo = None
+            if options.get("albedo") and m0 is not None:  # None without regions
+                K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
+                albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0,
+                                     where=f"{sd / 'scene_gt.json'}: image {im}")
+            _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
+            write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
+        publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover, spec,
+                    workers) -> dict:
     clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
     rec, jobs = plan_inpaint(dataset, split, variant, with_m0=remover is not None)
@@ -173,38 +228,34 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     from tqdm import tqdm
     t0 = time.perf_counter()
     made = 0
-    models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
-    for sd, sj in tqdm(by_scene.items(), desc=f"inpaint {backend}", unit="scene", disable=not progress,
-                       file=sys.stderr):
-        inputs = _inputs(sd, options)
-        if is_current(sd / name, STAGE, options, inputs):
-            continue
-        tmp = sd / f".{name}.tmp_{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        try:
-            gt = read_json(sd / "scene_gt.json") if options.get("regions") else {}
-            cams = read_json(sd / "scene_camera.json") if options.get("albedo") else {}
-            for _, im, img_p, m4_p, m8_p, m0_p in sj:
-                img = read_image(img_p)
-                m4 = read_image(m4_p, unchanged=True) > 0
-                m8 = read_image(m8_p, unchanged=True) > 0
-                m0 = read_image(m0_p, unchanged=True) > 0 if m0_p else None
-                regions = read_regions(sd, im, len(gt.get(str(im), []))) if options.get("regions") else None
-                if regions is not None and regions.shape != m8.shape:
-                    raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
-                                       f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
-                albedo = None
-                if options.get("albedo") and m0 is not None:  # None without regions
-                    K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
-                    albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0,
-                                         where=f"{sd / 'scene_gt.json'}: image {im}")
-                _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
-                write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
-            publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
+    todo = [(sd, sj, _inputs(sd, options)) for sd, sj in by_scene.items()]
+    todo = [(sd, sj, inputs) for sd, sj, inputs in todo if not is_current(sd / name, STAGE, options, inputs)]
+    bar = tqdm(total=len(by_scene), initial=len(by_scene) - len(todo), desc=f"inpaint {backend}", unit="scene",
+               disable=not progress, file=sys.stderr)
+    if workers <= 1 or len(todo) <= 1:
+        models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
+        for sd, sj, inputs in todo:
+            _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models)
             made += 1
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+            bar.update()
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from .. import interrupt
+        init = (os.getpid(), spec, remover, Path(dataset), bool(options.get("albedo")))
+        with interrupt.hard(), ProcessPoolExecutor(max_workers=min(workers, len(todo)),
+                                                   mp_context=interrupt.spawn_context(),
+                                                   initializer=_worker_init, initargs=init) as pool:
+            futs = [pool.submit(_worker_scene, sd, sj, name, options, inputs, mode) for sd, sj, inputs in todo]
+            try:
+                for f in as_completed(futs):
+                    f.result()
+                    made += 1
+                    bar.update()
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    bar.close()
     seconds = time.perf_counter() - t0
     record = {"name": name, "split": split, "variant": variant, "backend": backend, "mode": mode,
               "masks": options["masks"], "dilations": rec["dilations"], "element": rec["element"],
