@@ -96,6 +96,7 @@ def _bench_part(q, start, dataset, variant, backend, max_images, i, n) -> None:
     import torch
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
+    bench_masks_inpaint(dataset, variant=variant, backend=backend, max_images=1)  # warm-up, untimed: first calls
     q.put(bench_masks_inpaint(dataset, variant=variant, backend=backend, max_images=max_images, part=(i, n),
                               start=start))
 
@@ -122,13 +123,14 @@ def bench_remover_cores(dataset: Path, variant: str = "marker", backend: str = "
             "images_per_second": n / seconds if seconds else None, "resolution": parts[0]["resolution"]}
 
 
-def bench_remover_markers(recipe: Path, out: Path, count: int = 10, scenes: int = 2, views: int = 5) -> dict:
+def bench_remover_markers(recipe: Path, out: Path, count: int = 10, scenes: int = 2, views: int = 10) -> dict:
     """The default remover at `count` random markers per target (markeraug twin of a render of the recipe
     at 4 samples, which removal does not care about): 1 process and 2 concurrent ones."""
     from .render.runner import render_dataset
     d = out / f"remover_{count}_markers"
     render_dataset(recipe, d, scenes=scenes, views=views, progress=False, sheet=False,
                    overrides={"markers.random_count": [count, count], "render.samples": 4})
+    bench_masks_inpaint(d, variant="markeraug", backend="learned", max_images=1)  # warm-up, as in each process
     one = bench_masks_inpaint(d, variant="markeraug", backend="learned", max_images=scenes * views)
     return {"markers": count, "one": one, "two": bench_remover_cores(d, "markeraug", max_images=scenes * views)}
 
