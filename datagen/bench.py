@@ -44,8 +44,9 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
 def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = "marker",
                         backend: str = "telea", max_images: int = 40, part: tuple[int, int] = (0, 1),
                         start=None) -> dict:
-    """Masks + removal per image, timed apart from reading. `part` (i, n): only every n-th image from the
-    i-th (one of n processes); `start`: a barrier waited on once everything is loaded."""
+    """Masks + removal per image, timed apart from reading; the first image is run once untimed before
+    (first calls set up kernels and caches). `part` (i, n): only every n-th image from the i-th (one of n
+    processes); `start`: a barrier waited on before the first image, so the processes run side by side."""
     fn = get_backend(backend)
     models = AlbedoModels(dataset / "models")
     t_mask = t_inp = 0.0
@@ -70,15 +71,17 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
             regions = read_regions(sd, im, len(gt.get(im_key, []))) if is_remover(fn) else None  # read, as the image
             for inst in gt.get(im_key, []) if regions is not None else []:  # models are read once per run, not per image
                 models.get(int(inst["obj_id"]))
-            t0 = time.perf_counter()
-            m0, _ = project_markers(K, np.array([m["center_cam"] for m in lst]).reshape(-1, 3),
-                                    [m["radius"] for m in lst], depth, ds)
-            m4, m8 = dilate(m0, 4), dilate(m0, 8)
-            t1 = time.perf_counter()
-            albedo = (read_albedo(models, gt.get(im_key, []), K, regions, m0, where=f"{sd / 'scene_gt.json'}: image {im}")
-                      if uses_albedo(getattr(fn, "config", {})) else None)  # None without regions
-            run_passes(img, m4, m8, fn, "paper", m0, regions, albedo)
-            t2 = time.perf_counter()
+            for _ in range(2 if n == 0 else 1):  # the last run is timed
+                t0 = time.perf_counter()
+                m0, _ = project_markers(K, np.array([m["center_cam"] for m in lst]).reshape(-1, 3),
+                                        [m["radius"] for m in lst], depth, ds)
+                m4, m8 = dilate(m0, 4), dilate(m0, 8)
+                t1 = time.perf_counter()
+                albedo = (read_albedo(models, gt.get(im_key, []), K, regions, m0,
+                                      where=f"{sd / 'scene_gt.json'}: image {im}")
+                          if uses_albedo(getattr(fn, "config", {})) else None)  # None without regions
+                run_passes(img, m4, m8, fn, "paper", m0, regions, albedo)
+                t2 = time.perf_counter()
             t_mask += t1 - t0
             t_inp += t2 - t1
             n += 1
@@ -96,7 +99,6 @@ def _bench_part(q, start, dataset, variant, backend, max_images, i, n) -> None:
     import torch
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-    bench_masks_inpaint(dataset, variant=variant, backend=backend, max_images=1)  # warm-up, untimed: first calls
     q.put(bench_masks_inpaint(dataset, variant=variant, backend=backend, max_images=max_images, part=(i, n),
                               start=start))
 
@@ -130,7 +132,6 @@ def bench_remover_markers(recipe: Path, out: Path, count: int = 10, scenes: int 
     d = out / f"remover_{count}_markers"
     render_dataset(recipe, d, scenes=scenes, views=views, progress=False, sheet=False,
                    overrides={"markers.random_count": [count, count], "render.samples": 4})
-    bench_masks_inpaint(d, variant="markeraug", backend="learned", max_images=1)  # warm-up, as in each process
     one = bench_masks_inpaint(d, variant="markeraug", backend="learned", max_images=scenes * views)
     return {"markers": count, "one": one, "two": bench_remover_cores(d, "markeraug", max_images=scenes * views)}
 

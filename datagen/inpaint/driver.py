@@ -150,22 +150,21 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
     workers = workers or (os.cpu_count() or 1)
     with output_lock(dataset):
         return _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress,
-                               remover if is_remover(fn) else None, (backend, lama_weights, device), workers)
+                               remover if is_remover(fn) else None, device, workers)
 
 
 _WORKER: dict = {}  # in a worker process: the backend it built and the dataset's models
 
 
-def _worker_init(parent: int, spec: tuple, remover, dataset: Path, albedo: bool) -> None:
+def _worker_init(parent: int, backend: str, lama_weights, remover, device: str, dataset: Path, albedo: bool) -> None:
     import cv2
-    import torch
 
     from .. import interrupt
     interrupt.worker_init(parent)
     cv2.setNumThreads(1)
-    torch.set_num_threads(1)
-    backend, lama_weights, device = spec
     _WORKER["fn"] = get_backend(backend, lama_weights=lama_weights, remover=remover, device=device)
+    if "torch" in sys.modules:  # the torch backends (lama, learned) imported it; the others need not
+        sys.modules["torch"].set_num_threads(1)
     _WORKER["models"] = AlbedoModels(dataset / "models") if albedo else None
 
 
@@ -202,7 +201,7 @@ def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover, spec,
+def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover, device,
                     workers) -> dict:
     clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
@@ -242,7 +241,7 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         from .. import interrupt
-        init = (os.getpid(), spec, remover, Path(dataset), bool(options.get("albedo")))
+        init = (os.getpid(), backend, lama_weights, remover, device, Path(dataset), bool(options.get("albedo")))
         with interrupt.hard(), ProcessPoolExecutor(max_workers=min(workers, len(todo)),
                                                    mp_context=interrupt.spawn_context(),
                                                    initializer=_worker_init, initargs=init) as pool:
