@@ -511,8 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
                   "datagen study blender_scenes/default.yaml --out study --scale small", cmd_study)
     st.add_argument("recipe", help="recipe YAML")
     st.add_argument("--out", required=True, help="study folder (render/, variants/, runs/, report.md)")
-    st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), paper (GPU)")
-    st.add_argument("--seeds", type=int, help="training seeds per dataset (default: tiny 1, small 3, paper 3)")
+    st.add_argument("--scale", default="tiny", help="tiny (tests, minutes), small (a CPU afternoon), medium (small's "
+                                                    "data with 5 seeds: a CPU night; grows a small study in place), "
+                                                    "paper (GPU)")
+    st.add_argument("--seeds", type=int, help="training seeds per dataset (default: tiny 1, small 3, medium 5, paper 3)")
     st.add_argument("--estimator", default="gdr", choices=["gdr", "regress"], help="the built-in estimator to train")
     st.add_argument("--prepare-only", action="store_true",
                     help="render, build the variants and the noise grid, then stop (no training)")

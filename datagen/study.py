@@ -37,6 +37,12 @@ SCALES = {
     # 15 models in ~2.8 h
     "small": dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
                   seeds=3, grid="thresholds", one_seed=("V",)),
+    # one CPU night on 2 cores (~8 h): small's data (so a small study folder grows into it, its render,
+    # variants and models reused) with 5 seeds of every variant I-V. The small study's power figures put
+    # nearly all of an ordering's variance in the seeds (README: 85-95 % on ADD-(S) at 1000 instances x 3
+    # seeds), so seeds, not test views, buy decisions; V gets them too, for II < V < IV.
+    "medium": dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
+                   seeds=5, grid="thresholds", one_seed=()),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40,
                   seeds=3, grid="full"),
 }

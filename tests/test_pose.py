@@ -292,3 +292,14 @@ def test_tiny_study_end_to_end(tmp_path):
     assert p.returncode != 0 and "TRAINER:VARIANT=RESULTS.csv" in p.stderr
     p = datagen("study", TINY, "--out", tmp_path / "j0", "--scale", "tiny", "--jobs", "0", check=False)
     assert p.returncode == 2 and "--jobs must be >= 1" in p.stderr and not (tmp_path / "j0").exists(), p.stderr
+    p = datagen("study", TINY, "--out", tmp_path / "sc", "--scale", "large", check=False)
+    assert p.returncode == 2 and "'medium'" in p.stderr and not (tmp_path / "sc").exists(), p.stderr
+
+
+def test_medium_scale_is_the_small_study_with_more_seeds():
+    """The README's promise: `--scale medium` on a small study's folder reuses its render, variants and
+    models (same data settings) and trains only the seeds it lacks, V's included."""
+    from datagen.study import SCALES
+    small, medium = ({k: v for k, v in SCALES[s].items() if k not in ("seeds", "one_seed")} for s in ("small", "medium"))
+    assert medium == small
+    assert SCALES["medium"]["seeds"] > SCALES["small"]["seeds"] and not SCALES["medium"]["one_seed"]
