@@ -39,7 +39,7 @@ SCALES = {
                   seeds=3, grid="thresholds", one_seed=("V",)),
     # one CPU night on 2 cores (~8 h): small's data (so a small study folder grows into it, its render,
     # variants and models reused) with 5 seeds of every variant I-V. The small study's power figures put
-    # nearly all of an ordering's variance in the seeds (README: 75-94 % on ADD-(S) at 1000 instances x 3
+    # most of an ordering's variance in the seeds (README: 75-94 % on ADD-(S) at 1000 instances x 3
     # seeds), so seeds, not test views, buy decisions; V gets them too, for II < V < IV.
     "medium": dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
                    seeds=5, grid="thresholds", one_seed=()),
