@@ -26,23 +26,23 @@ from .pose.train import predict, train
 from .render.runner import render_dataset
 from .variants import VARIANTS, build_variants
 
+# one CPU afternoon on 2 cores: 500 training images from 100 scenes, 1000 markerless test instances
+# from 500 other scenes (one instance = 0.1 %; a test view costs ~1.3 s and a scene ~1.2 s more at
+# 256x192 and 4 samples, so the 800 views over the first 200 add ~25 min and shrink the seeds x
+# instances part of the CI's variance 5-fold); 180 gdr epochs (~22 min per model, two at a time: ~11
+# min each): I-IV with 3 seeds, V and the noise grid (thinned to the paper's thresholds) with one,
+# 15 models in ~2.8 h (~5 h on a slower machine: README)
+_SMALL = dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
+              seeds=3, grid="thresholds", one_seed=("V",))
 SCALES = {
     "tiny": dict(scenes=3, views=2, test_scenes=2, test_views=2, resolution=(160, 120), samples=2, epochs=4, seeds=1,
                  grid="full"),
-    # one CPU afternoon on 2 cores: 500 training images from 100 scenes, 1000 markerless test instances
-    # from 500 other scenes (one instance = 0.1 %; a test view costs ~1.3 s and a scene ~1.2 s more at
-    # 256x192 and 4 samples, so the 800 views over the first 200 add ~25 min and shrink the seeds x
-    # instances part of the CI's variance 5-fold); 180 gdr epochs (~22 min per model, two at a time: ~11
-    # min each): I-IV with 3 seeds, V and the noise grid (thinned to the paper's thresholds) with one,
-    # 15 models in ~2.8 h
-    "small": dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
-                  seeds=3, grid="thresholds", one_seed=("V",)),
+    "small": _SMALL,
     # one CPU night on 2 cores (~8 h): small's data (so a small study folder grows into it, its render,
     # variants and models reused) with 5 seeds of every variant I-V. The small study's power figures put
     # most of an ordering's variance in the seeds (README: 75-94 % on ADD-(S) at 1000 instances x 3
     # seeds), so seeds, not test views, buy decisions; V gets them too, for II < V < IV.
-    "medium": dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
-                   seeds=5, grid="thresholds", one_seed=()),
+    "medium": dict(_SMALL, seeds=5, one_seed=()),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40,
                   seeds=3, grid="full"),
 }
