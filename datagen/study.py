@@ -19,7 +19,7 @@ from .pose.evaluate import evaluate_files
 from .fileio import read_json, write_bytes_atomic, write_json_atomic
 from .guard import check_out, record_path
 from .perturb import PAPER_GRID, noise_name, perturb_grid
-from .pose.power import SCALE_SEARCH_SEEDS, Components, cheapest_scale, power, seed_components
+from .pose.power import MIN_SEEDS, SCALE_SEARCH_SEEDS, Components, cheapest_scale, power, seed_components
 from .pose.realtest import build_view, match_objects, parse_spec
 from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
 from .pose.train import predict, train
@@ -266,7 +266,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
         comparisons = compare_orderings(results, grid, removers)
         for r in real:
             r["comparisons"] = compare_orderings(r["results"], [], removers)
-        cost = _cost_model(steps.times, comparisons, order, n_seeds)
+        cost = _cost_model(steps.times, comparisons, order, n_seeds, train_s, jobs)
         add_cheapest_scales(comparisons, cost)
     from .pose.gdr import DEFAULT_SOLVER
     summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds,
@@ -373,22 +373,26 @@ def compare_orderings(results: dict, grid, removers=()) -> list[dict]:
     for a, rel, b, what in todo:
         if a not in results or b not in results:
             continue
-        (ka, ea, da), (kb, eb, _) = _per_instance(results[a]), _per_instance(results[b])
+        matched = _matched(results[a], results[b])
+        ra, rb = (sorted(results[x], key=lambda r: r["seed"]) for x in (a, b))
+        (ka, ea, da), (kb, eb, _) = _per_instance(ra), _per_instance(rb)
         if ka != kb:
             raise DatagenError(f"{a} and {b} were tested on different instances; rerun the study")
-        row = {"a": a, "relation": rel, "b": b, "what": what, "instances": len(ka), "seeds": [len(ea), len(eb)]}
+        row = {"a": a, "relation": rel, "b": b, "what": what, "instances": len(ka), "seeds": [len(ea), len(eb)],
+               "seeds_matched": matched}
         for metric in ("add_s", "auc_add_s"):
             va, vb = instance_values(ea, da, metric), instance_values(eb, da, metric)
-            c = compare(va, vb, success_a=ea < 0.1 * da, success_b=eb < 0.1 * da)
+            c = compare(va, vb, success_a=ea < 0.1 * da, success_b=eb < 0.1 * da, matched=matched)
             v = verdict(c, rel)
             if metric == "add_s" and not (ea < 0.1 * da).any() and not (eb < 0.1 * da).any():  # 0 = 0 says nothing
                 v = "not separable at this scale"
             row[metric] = {"diff": c.diff, "lo": c.lo, "hi": c.hi, "verdict": v,
-                           "power": power(va, vb, rel, seed_var=(fallback[metric],) * 2).as_dict()}
+                           "power": power(va, vb, rel, seed_var=(fallback[metric],) * 2, matched=matched).as_dict()}
             if metric == "add_s":
                 row["mcnemar_p"], row["discordant"] = c.mcnemar_p, [c.a_only, c.b_only]
                 row["verdict"] = v
         out.append(row)
+    _plan_matched(out)
     chain = [r for r in out if r["what"].startswith("Table 2: V lies between")]
     if len(chain) == 2:
         for metric in ("add_s", "auc_add_s"):
@@ -400,20 +404,56 @@ def compare_orderings(results: dict, grid, removers=()) -> list[dict]:
     return out
 
 
-def _cost_model(times: dict, comparisons: list[dict], order: list, n_seeds: dict) -> dict | None:
+def _matched(rows_a: list[dict], rows_b: list[dict]) -> bool:
+    """Seed s of every dataset of the study starts from the same weights (torch.manual_seed(s)) and sees
+    the same training samples in the same order with the same augmentation draws (the epoch's stream
+    from (s, epoch); the datasets share their instances): two variants with the same 2 or more seeds are
+    compared seed by seed, so the part of a seed's effect the variants share cancels."""
+    sa, sb = [r["seed"] for r in rows_a], [r["seed"] for r in rows_b]
+    return len(sa) >= 2 and len(set(sa)) == len(sa) and sorted(sa) == sorted(sb)
+
+
+def _plan_matched(rows: list[dict]) -> None:
+    """What a study of more seeds would see for an ordering with a one-seed variant: its seeds matched
+    too, with the seed part of the difference (per metric) the mean of the matched orderings'. It costs
+    the cheapest deciding scale (`plan` beside the power's own components)."""
+    for m in ("add_s", "auc_add_s"):
+        got = [r[m]["power"]["components"] for r in rows if r["seeds_matched"]]
+        if not got:
+            continue
+        sv, se = float(np.mean([c["svA"] for c in got])), float(np.mean([c["seA"] for c in got]))
+        for r in rows:
+            p = r[m]["power"]
+            if not r["seeds_matched"] and p.get("components") and min(r["seeds"]) == 1:
+                p["plan"] = dict(Components(p["components"]["su2"], sv, se, 0.0, 0.0, True).__dict__)
+
+
+def train_wall(times: dict, train_s: dict | None, jobs: int) -> float:
+    """Wall time of the study's training: its step time, or, where runs were killed and resumed (a
+    killed process records no step time), their own training times (kept across resumptions) over the
+    models trained at once, whichever is larger."""
+    own = sum(x for v in (train_s or {}).values() for x in v if x) / max(1, jobs)
+    return max(times.get("train", 0.0), own)
+
+
+def _cost_model(times: dict, comparisons: list[dict], order: list, n_seeds: dict, train_s: dict | None = None,
+                jobs: int = 1) -> dict | None:
     """Seconds per markerless test instance (the test render, with its marker twins, and every model's
     prediction and scoring), per seed (training one model of each variant that takes the study's
     seeds) and for the rest (the training render, variants, one-seed models), from this study's own
     step times: what a study of another scale would take on this machine."""
-    if not comparisons or not order or not times.get("train"):
+    trained = train_wall(times, train_s, jobs)
+    if not comparisons or not order or not trained:
         return None
+    times = dict(times, train=trained)
     n = comparisons[0]["instances"]
     multi = [v for v, s in n_seeds.items() if s > 1] or list(n_seeds)
     seeds = max(n_seeds[v] for v in multi)
-    per_model = times["train"] / len(order)
+    per_model = trained / len(order)
     instance_s = sum(times.get(k, 0.0) for k in ("render test", "predict", "evaluate")) / max(1, n)
     seed_s = per_model * len(multi)
     return {"instance_s": instance_s, "seed_s": seed_s, "model_s": per_model, "models_per_seed": len(multi),
+            "train_s": trained, "jobs": jobs,
             "fixed_s": max(0.0, sum(times.values()) - n * instance_s - seeds * seed_s)}
 
 
@@ -427,8 +467,8 @@ def add_cheapest_scales(comparisons: list[dict], cost: dict | None) -> None:
             p = c[m].get("power") or {}
             found = None
             if p.get("components") and p.get("target", 0) > 0:
-                found = cheapest_scale(Components(**p["components"]), p["target"], cost["instance_s"], cost["seed_s"],
-                                       fixed_s=cost["fixed_s"])
+                found = cheapest_scale(Components(**(p.get("plan") or p["components"])), p["target"],
+                                       cost["instance_s"], cost["seed_s"], fixed_s=cost["fixed_s"])
             c[m]["cheapest"] = found.as_dict() if found else None
 
 
@@ -531,9 +571,11 @@ def _ordering_table(comparisons: list[dict]) -> list[str]:
                      f"{c['mcnemar_p']:.3g} ({c['discordant'][0]} / {c['discordant'][1]}) | {named(c, 'add_s')} | "
                      f"{named(c, 'auc_add_s')} |")
     lines += ["", f"Differences are A - B in points on the same {comparisons[0]['instances'] if comparisons else 0} "
-              f"test instances, averaged over seeds; the CI resamples test instances (paired) and each variant's "
-              f"seeds (10,000 bootstrap draws). `holds`: the whole CI is on the paper's side of 0; `reversed`: the "
-              f"whole CI is on the other side; `~` holds when the CI lies within ±5 points. McNemar's exact test "
+              f"test instances, averaged over seeds; the CI resamples test instances (paired) and seeds (10,000 "
+              f"bootstrap draws): jointly where both variants have the same seeds, since seed s of every dataset "
+              f"starts from the same weights and sees the same samples in the same order, so the part of a "
+              f"seed's effect they share cancels (seeds matched); each variant's own otherwise. `holds`: the whole "
+              f"CI is on the paper's side of 0; `reversed`: the whole CI is on the other side; `~` holds when the CI lies within ±5 points. McNemar's exact test "
               f"pairs seed s of A with seed s of B on each instance."]
     return lines + _power(comparisons)
 
@@ -557,9 +599,9 @@ def _power(comparisons: list[dict]) -> list[str]:
     if not rows:
         return []
     lines = ["", "### What scale would decide each ordering", "",
-             "| ordering | metric | Δ | SE | Var from test instances | Var from seeds | test instances to decide "
-             "(at these seeds) | seeds per variant to decide (at these instances) | cheapest scale that decides it "
-             "(this machine) |", "|---|---|---|---|---|---|---|---|---|"]
+             "| ordering | metric | seeds (A / B) | Δ | SE | Var from test instances | Var from seeds | test instances "
+             "to decide (at these seeds) | seeds per variant to decide (at these instances) | cheapest scale that "
+             "decides it (this machine) |", "|---|---|---|---|---|---|---|---|---|---|"]
     sources = set()
     for c, m in rows:
         p = c[m]["power"]
@@ -570,7 +612,8 @@ def _power(comparisons: list[dict]) -> list[str]:
             need_n = f"{p['need_instances']:,}" if p["need_instances"] else "none: the seed part alone is too large"
             need_s = f"{p['need_seeds']}" if p["need_seeds"] else "none (over 1000, or the instance part alone is too large)"
         share = p["var_instances"] + p["var_seeds"]
-        lines.append(f"| {c['a']} {c['relation']} {c['b']} | {'ADD-(S)' if m == 'add_s' else 'AUC of ADD-(S)'} | "
+        seeds = " / ".join(map(str, c.get("seeds", p["seeds"]))) + (", matched" if c.get("seeds_matched") else "")
+        lines.append(f"| {c['a']} {c['relation']} {c['b']} | {'ADD-(S)' if m == 'add_s' else 'AUC of ADD-(S)'} | {seeds} | "
                      f"{p['diff']:+.1f} | {p['se']:.2f} | {p['var_instances']:.2f} ({100 * p['var_instances'] / share if share else 0:.0f} %) | "
                      f"{p['var_seeds']:.2f} ({100 * p['var_seeds'] / share if share else 0:.0f} %) | {need_n} | {need_s} | "
                      f"{_scale_cell(c[m])} |")
@@ -579,10 +622,15 @@ def _power(comparisons: list[dict]) -> list[str]:
                   "take them, a one-seed variant too) of the least costly study that decides it, costed with this "
                   "study's own step times (seconds per test instance for rendering, predicting and scoring it, per "
                   "seed for training one model of each variant trained with several, and the rest as it took "
-                  f"here); up to {SCALE_SEARCH_SEEDS} seeds are searched."]
+                  f"here); from {MIN_SEEDS} (one seed cannot measure the seed part its own CI would leave out) "
+                  f"up to {SCALE_SEARCH_SEEDS} seeds are searched."
+                  + (" An ordering with a one-seed variant is costed with its seeds matched, as they would be, and the "
+                     "seed part of its difference taken as the mean of the matched orderings'."
+                     if any(c[m]["power"].get("plan") for c, m in rows) else "")]
     lines += ["", "Decided: the 95 % CI excludes 0 for `>`, lies within ±5 points for `~`, for a true difference "
               "of the size observed (normal approximation, `datagen.pose.power`). Variance in points²; the seed "
-              "part falls only with more trained models, the instance part with more test views."
+              "part falls only with more trained models, the instance part with more test views; with seeds "
+              "matched it is the variance of the seed-by-seed difference, without the effect the seeds share."
               + (" A variant with one seed is given the mean seed variance of the variants with several."
                  if "borrowed" in sources else "")
               + (" No variant has several seeds, so the seed part is unknown and taken as 0 where a variant has "
@@ -674,7 +722,12 @@ def write_report(out: Path, summary: dict) -> None:
         lines += [f"| {k} | {v:.0f} |" for k, v in summary["step_seconds"].items()]
         ts = [x for v in summary.get("train_seconds", {}).values() for x in v if x]
         if ts:
-            lines.append(f"| training, per model (mean of {len(ts)}) | {np.mean(ts):.0f} |")
+            lines.append(f"| training, per model (mean of {len(ts)}, each over all its runs) | {np.mean(ts):.0f} |")
+        cost = summary.get("cost_model") or {}
+        if cost.get("train_s", 0) > summary["step_seconds"].get("train", 0) + 1:
+            lines += ["", f"Training was interrupted and resumed (a killed run records no step time): from the "
+                          f"models' own times, {cost['jobs']} at a time, it took about {cost['train_s']:.0f} s, the "
+                          f"figure the cheapest scales are costed with."]
     lines += ["", "Every number above is reproduced by `datagen evaluate --dataset D --split test --results CSV` "
               "on the CSVs in `results/` (the paths are in study.json)."]
     write_bytes_atomic(out / "report.md", ("\n".join(lines) + "\n").encode())

@@ -111,8 +111,11 @@ def test_training_is_deterministic_and_resumes_after_sigkill(tiny_dataset_320, t
         os.killpg(p.pid, signal.SIGKILL)
     p.wait()
     assert (run / "checkpoint.pt").exists() and not (run / "run.json").exists(), "killed before it finished"
+    killed_s = torch.load(run / "checkpoint.pt", weights_only=True)["seconds"]
     again = train(tiny_dataset_320, run, epochs=40, seed=3, device="cpu", progress=False, ema=0.1)
     assert again["loss_history"] == ref["loss_history"]
+    # the training time counts the killed run's epochs too (what the study's cost model reads)
+    assert 0 < killed_s < again["seconds"], (killed_s, again["seconds"])
     # model.pt is the weight average (--ema), resumed with the checkpoint: the same tensors
     a, b = (torch.load(r / "model.pt", weights_only=True)["model"] for r in (tmp_path / "ref", run))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -222,10 +225,13 @@ def test_tiny_study_end_to_end(tmp_path):
             # the cheapest deciding scale, costed with the study's own step times, decides it if one exists
             found = c[m]["cheapest"]
             assert found is None or (found["seconds"] > 0 and found["instances"] >= 2 and found["seeds"] >= 1 and sum(
-                Components(**pw["components"]).parts(found["instances"], found["seeds"], found["seeds"]))
+                Components(**(pw.get("plan") or pw["components"])).parts(found["instances"], found["seeds"], found["seeds"]))
                 <= pw["target"] + 1e-9), (key, m, found)
     cost = summary["cost_model"]
     assert cost["instance_s"] > 0 and cost["seed_s"] > 0 and cost["models_per_seed"] >= 1, cost
+    # training's wall time: the step's, or the models' own over the models trained at once, if larger
+    own = sum(x for v in summary["train_seconds"].values() for x in v) / cost["jobs"]
+    assert cost["train_s"] == pytest.approx(max(summary["step_seconds"]["train"], own), abs=0.1), (cost, own)
     assert "cheapest scale that decides it (this machine)" in report
     # every number is reproduced from the saved CSV: by the `datagen evaluate` command for a markerless
     # and a marker-split result, by the function it calls for the others (one process less each)

@@ -172,7 +172,7 @@ def test_cheapest_deciding_scale_is_the_analytic_optimum():
     assert target == pytest.approx((2.0 / Z95) ** 2)
     got = cheapest_scale(c, target, instance_s=2.0, seed_s=3600.0)
     best = None
-    for S in range(1, 101):
+    for S in range(2, 101):  # a deciding study has 2 seeds or more (one cannot measure its seed part)
         if target > 13 / S:
             n = max(2, math.ceil((900 + 800 / S) / (target - 13 / S)))
             cost = 2.0 * n + 3600.0 * S
@@ -185,3 +185,87 @@ def test_cheapest_deciding_scale_is_the_analytic_optimum():
     assert cheap_seeds.seeds > got.seeds and cheap_seeds.instances < got.instances, (cheap_seeds, got)
     assert cheapest_scale(c, 0.0, 2.0, 3600.0) is None  # nothing decides a zero difference
     assert cheapest_scale(c, target, 2.0, 3600.0, max_seeds=12) is None  # 12 seeds cannot
+
+
+def _simulate_shared(rng, n, seeds, mu, su, shared, sw, se):
+    """As _simulate, with the seed effect split into a part every variant of that seed shares (the same
+    initial weights and sample order: `shared`, one value per seed, passed in) and its own of sd sw."""
+    return mu + su[None, :] + shared[:, None] + rng.normal(0, sw, (seeds, 1)) + rng.normal(0, se, (seeds, n))
+
+
+def test_matched_seeds_cancel_the_shared_seed_effect():
+    """A seed effect of sd 5 that both variants share, own seed effects of sd 1 and 1.5, interactions of
+    sd 20, paired instance sd 30: matched components estimate the difference's own seed variance 1 + 2.25
+    and interaction 800 (within 20 % from 600 seeds), independent ones count the shared 25 twice; the
+    matched formula is the spread of repeated studies (within 25 % over 400 studies, whose own relative
+    sd is 7 %), the matched CI is under half as wide and still covers the truth about 95 % of the time."""
+    from datagen.pose.power import components
+    rng = np.random.default_rng(11)
+    n, S = 1000, 600
+    u = rng.normal(0, 30, n)
+    v = rng.normal(0, 5, S)
+    a = _simulate_shared(rng, n, S, 52.0, u, v, 1.0, 20.0)
+    b = _simulate_shared(rng, n, S, 50.0, np.zeros(n), v, 1.5, 20.0)
+    m, source = components(a, b, matched=True)
+    assert source == "estimated" and m.matched and m.svB == m.seB == 0
+    for k, want in dict(su2=900.0, svA=3.25, seA=800.0).items():
+        assert abs(getattr(m, k) / want - 1) < 0.2, (k, getattr(m, k), want)
+    ind, _ = components(a, b)
+    assert abs(ind.svA / 26.0 - 1) < 0.2 and abs(ind.svB / 27.25 - 1) < 0.2, ind
+    with pytest.raises(ValueError, match="same seeds"):
+        components(a[:3], b[:2], matched=True)
+    # repeated studies of 3 seeds x 200 instances: the matched formula is their spread
+    from datagen.pose.power import Components
+    vi, vs = Components(900.0, 3.25, 800.0, 0.0, 0.0, True).parts(200, 3, 3)
+    diffs = []
+    for _ in range(400):
+        u, v = rng.normal(0, 30, 200), rng.normal(0, 5, 3)
+        diffs.append(_simulate_shared(rng, 200, 3, 52.0, u, v, 1.0, 20.0).mean()
+                     - _simulate_shared(rng, 200, 3, 50.0, 0 * u, v, 1.5, 20.0).mean())
+    assert abs(np.var(diffs) / (vi + vs) - 1) < 0.25, (np.var(diffs), vi + vs)
+    # one study of 3 seeds x 1000 instances: the matched CI is the narrower (2.2x here) and holds the truth
+    u, v = rng.normal(0, 30, 1000), rng.normal(0, 5, 3)
+    a, b = (_simulate_shared(rng, 1000, 3, mu, uu, v, sw, 20.0) for mu, uu, sw in ((52.0, u, 1.0), (50.0, 0 * u, 1.5)))
+    cm, ci = compare(a, b, n_boot=2000, matched=True), compare(a, b, n_boot=2000)
+    assert cm.diff == ci.diff and 1.5 * (cm.hi - cm.lo) < ci.hi - ci.lo and cm.lo < 2.0 < cm.hi, (cm, ci)
+    with pytest.raises(ValueError, match="as many seeds"):
+        compare(a, b[:2], matched=True)
+    covered, widths = 0, []
+    for k in range(40):  # no true difference, the same shared seed effect: the CI holds 0 about 95 % of the time
+        u, v = rng.normal(0, 30, 300), rng.normal(0, 5, 3)
+        x = _simulate_shared(rng, 300, 3, 50.0, u, v, 1.0, 20.0)
+        y = _simulate_shared(rng, 300, 3, 50.0, 0 * u, v, 1.5, 20.0)
+        c, c_ind = compare(x, y, n_boot=1000, seed=k, matched=True), compare(x, y, n_boot=1000, seed=k)
+        covered += c.lo <= 0 <= c.hi
+        widths.append((c.hi - c.lo, c_ind.hi - c_ind.lo))
+    # expected about 37 of 40 (the 3-seed bootstrap is a little short), widths in a ratio near 0.55 (here: 39, 0.64)
+    w = np.mean(widths, axis=0)
+    assert covered >= 34 and w[0] < 0.75 * w[1], (covered, w)
+
+
+def test_the_study_matches_seeds_only_where_both_variants_have_the_same(tiny_dataset, tmp_path):
+    """compare_orderings on hand-made results CSVs: I and II with seeds 0 and 1 are compared seed by seed;
+    IV with seeds 1 and 2 and V with one seed are not, and V's cheapest scale is planned with matched
+    seeds and the seed part of the matched orderings."""
+    from datagen.study import compare_orderings
+    ds, rows = tiny_dataset, {}
+
+    def add(name, seed, every):
+        csv = _csv(tmp_path / f"{name}_{seed}.csv", ds, shift_every=every)
+        rows.setdefault(name, []).append({"csv": str(csv), "dataset": str(ds), "split": "train_pbr", "seed": seed})
+    for name, seed, every in [("I", 1, 5), ("I", 0, 3), ("II", 0, 2), ("II", 1, 4), ("IV", 1, 3), ("IV", 2, 6),
+                              ("V", 0, 2)]:
+        add(name, seed, every)
+    out = {(c["a"], c["b"]): c for c in compare_orderings(rows, [])}
+    i_ii = out[("I", "II")]
+    assert i_ii["seeds_matched"] and i_ii["add_s"]["power"]["matched"] and i_ii["add_s"]["power"]["components"]["matched"]
+    assert not out[("IV", "II")]["seeds_matched"] and not out[("V", "II")]["seeds_matched"]
+    # seed s of I against seed s of II, whatever the order the rows came in
+    keys, e, d = per_instance_errors([(ds, "train_pbr", r["csv"]) for r in sorted(rows["I"], key=lambda r: r["seed"])])
+    _, f, _ = per_instance_errors([(ds, "train_pbr", r["csv"]) for r in rows["II"]])
+    from datagen.pose.power import components
+    want, _ = components(instance_values(e, d, "add_s"), instance_values(f, d, "add_s"), matched=True)
+    assert i_ii["add_s"]["power"]["components"] == pytest.approx(dict(want.__dict__))
+    plan = out[("V", "II")]["add_s"]["power"]["plan"]
+    assert plan["matched"] and plan["svA"] == pytest.approx(want.svA) and plan["seA"] == pytest.approx(want.seA)
+    assert "plan" not in out[("IV", "II")]["add_s"]["power"]  # several seeds each, just not the same ones

@@ -10,6 +10,13 @@ The study's difference D = mean(a) - mean(b) then has
 with su2 = var(u_A - u_B). The first term shrinks with more test instances (cheap: renders), the second
 only with more seeds (each one a trained model). The components come from a two-way ANOVA of each
 variant's (seeds x instances) matrix and the variance of the seed-averaged paired differences.
+
+Matched seeds: the study trains seed s of every dataset from the same initial weights, with the same
+samples in the same order and the same augmentation draws, so v_Xs = v_s + w_Xs and the shared v_s
+cancels in a - b of the same seed (common random numbers). The difference d = a - b, seed by seed, is
+then one (seeds x instances) matrix of its own: its two-way ANOVA gives the seed effect of the
+difference (var(w_A - w_B)) and its interaction, stored as svA and seA with svB = seB = 0, so that
+`parts` and everything built on it read the same.
 Normal approximation (z = 1.96); the report's CIs are the bootstrap's, which agree at these sizes.
 """
 from __future__ import annotations
@@ -21,7 +28,8 @@ import numpy as np
 
 Z95 = 1.959963984540054
 MAX_SEEDS = 1000            # beyond this a "seeds needed" figure says nothing a user can act on
-SCALE_SEARCH_SEEDS = 100    # cheapest_scale looks at 1..this many seeds per variant
+SCALE_SEARCH_SEEDS = 100    # cheapest_scale looks at MIN_SEEDS..this many seeds per variant
+MIN_SEEDS = 2               # the fewest a deciding study may have: one seed leaves the seed part out of its own CI
 
 
 def seed_components(x: np.ndarray) -> tuple[float | None, float | None]:
@@ -40,12 +48,14 @@ def seed_components(x: np.ndarray) -> tuple[float | None, float | None]:
 @dataclass
 class Components:
     """Variance components of a paired difference (points^2): su2 the paired instance term, sv*/se* each
-    variant's seed effect and seed-instance interaction."""
+    variant's seed effect and seed-instance interaction (matched: svA, seA those of the seed-by-seed
+    difference, svB = seB = 0)."""
     su2: float
     svA: float
     seA: float
     svB: float
     seB: float
+    matched: bool = False
 
     def parts(self, n: float, sa: float, sb: float) -> tuple[float, float]:
         """(instance part, seed part) of Var(diff) at n instances and sa, sb seeds."""
@@ -61,7 +71,7 @@ class Components:
         if target <= self.su2 / n:
             return None
         s = math.ceil((self.seA / n + self.svA + self.seB / n + self.svB) / (target - self.su2 / n))
-        return max(1, s) if s <= MAX_SEEDS else None
+        return max(MIN_SEEDS, s) if s <= MAX_SEEDS else None  # one seed cannot measure its own seed part
 
 
 @dataclass
@@ -76,15 +86,16 @@ class Scale:
 
 
 def cheapest_scale(c: Components, target: float, instance_s: float, seed_s: float,
-                   max_seeds: int = SCALE_SEARCH_SEEDS, fixed_s: float = 0.0) -> Scale | None:
+                   max_seeds: int = SCALE_SEARCH_SEEDS, fixed_s: float = 0.0, min_seeds: int = MIN_SEEDS) -> Scale | None:
     """The cheapest (test instances, seeds) at which Var(diff) falls to `target`, both variants with the
     same seeds: each seed costs `seed_s` (the study's models of one seed), each test instance `instance_s`
     (its render and every model's prediction), and the rest of the study `fixed_s`. Seeds beyond
-    max_seeds are not searched (None: no scale up to it decides). A plain scan is exact and cheap."""
+    max_seeds are not searched (None: no scale up to it decides), nor under min_seeds: a study of one
+    seed cannot measure the seed part its own CI would then leave out. A plain scan is exact and cheap."""
     if target <= 0:
         return None
     best = None
-    for S in range(1, max_seeds + 1):
+    for S in range(min_seeds, max_seeds + 1):
         n = c.need_instances(target, S, S)
         if n is None:
             continue
@@ -95,13 +106,20 @@ def cheapest_scale(c: Components, target: float, instance_s: float, seed_s: floa
 
 
 def components(a: np.ndarray, b: np.ndarray,
-               seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None)
-               ) -> tuple[Components, str]:
+               seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None),
+               matched: bool = False) -> tuple[Components, str]:
     """The components of a - b, and where the seed terms came from: 'estimated' (both variants' own
     seeds), 'borrowed' (a one-seed variant took seed_var's (sv2, se2), e.g. the mean of the study's other
     variants) or 'unknown' (a one-seed variant with nothing to borrow: taken as 0, so the scale needed
-    is a lower bound)."""
+    is a lower bound). matched: row s of a and of b share their training seed (module docstring)."""
     a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
+    if matched:
+        if a.shape != b.shape or len(a) < 2:
+            raise ValueError(f"matched seeds need the same seeds (at least 2) for both variants, got {a.shape} and {b.shape}")
+        d = a - b
+        sv2, se2 = seed_components(d)
+        su2 = max(0.0, float(d.mean(0).var(ddof=1)) - se2 / len(d))
+        return Components(su2, sv2, se2, 0.0, 0.0, True), "estimated"
     comps, source = [], "estimated"
     for x, fallback in ((a, seed_var[0]), (b, seed_var[1])):
         sv2, se2 = seed_components(x)
@@ -143,21 +161,24 @@ class Power:
     decidable: bool             # False: no scale decides it (no difference for '>', one beyond the margin for '~')
     components: dict | None = None  # Components' fields: what cheapest_scale needs
     target: float = 0.0         # the Var(diff) that decides it (decision_variance)
+    matched: bool = False       # seeds matched (components)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__, seeds=list(self.seeds))
 
 
 def power(a: np.ndarray, b: np.ndarray, relation: str = ">", margin: float = 5.0,
-          seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None)) -> Power:
-    """a, b: (seeds, instances) per-instance values of two variants on the same instances."""
+          seed_var: tuple[tuple[float, float] | None, tuple[float, float] | None] = (None, None),
+          matched: bool = False) -> Power:
+    """a, b: (seeds, instances) per-instance values of two variants on the same instances (rows matched
+    by seed when `matched`)."""
     a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
     (Sa, n), Sb = a.shape, b.shape[0]
-    c, source = components(a, b, seed_var)
+    c, source = components(a, b, seed_var, matched)
     diff = float(a.mean() - b.mean())
     vi, vs = c.parts(n, Sa, Sb)
     target = decision_variance(diff, relation, margin)
     need_n = c.need_instances(target, Sa, Sb) if target > 0 else None
     need_s = c.need_seeds(target, n) if target > 0 else None
     return Power(diff, math.sqrt(vi + vs), vi, vs, n, (Sa, Sb), need_n, need_s, source, target > 0,
-                 dict(c.__dict__), target)
+                 dict(c.__dict__), target, matched)

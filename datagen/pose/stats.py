@@ -4,7 +4,9 @@ Per test instance i and training seed s, a model either succeeds (ADD-(S) < 0.1 
 contributes (T - e)/T to the AUC (T = 0.1 m, 0 beyond). Both metrics are means of these per-instance
 values, so a difference between two variants is a mean of paired differences, and its uncertainty
 comes from two sources: which test instances were drawn and which training seeds. The bootstrap
-resamples both: instances jointly for the two variants (paired), seeds independently per variant.
+resamples both: instances jointly for the two variants (paired), and seeds jointly as well where the
+two variants' seeds are matched (seed s of each started from the same weights and saw the same samples
+in the same order: the seed's shared effect cancels in the difference), else independently per variant.
 McNemar's exact test asks whether the discordant instances (one succeeds, the other fails, seed by
 seed) split unevenly.
 """
@@ -62,12 +64,15 @@ class Comparison:
 
 
 def compare(a: np.ndarray, b: np.ndarray, success_a: np.ndarray | None = None, success_b: np.ndarray | None = None,
-            n_boot: int = 10000, seed: int = 0, level: float = 0.95) -> Comparison:
+            n_boot: int = 10000, seed: int = 0, level: float = 0.95, matched: bool = False) -> Comparison:
     """a, b: (seeds, instances) per-instance values of two variants on the same instances (columns
-    aligned). success_*: the same shape, booleans for McNemar (defaults to a > 0, b > 0)."""
+    aligned). success_*: the same shape, booleans for McNemar (defaults to a > 0, b > 0). matched: row s
+    of a and of b share their training seed, so seeds are resampled jointly."""
     a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
     if a.shape[1] != b.shape[1] or a.shape[1] == 0:
         raise ValueError(f"paired comparison needs the same test instances (got {a.shape[1]} and {b.shape[1]})")
+    if matched and len(a) != len(b):
+        raise ValueError(f"matched seeds need as many seeds for both variants (got {len(a)} and {len(b)})")
     n = a.shape[1]
     rng = np.random.default_rng(seed)
     diffs = np.empty(n_boot)
@@ -75,7 +80,7 @@ def compare(a: np.ndarray, b: np.ndarray, success_a: np.ndarray | None = None, s
         m = min(500, n_boot - k)
         idx = rng.integers(0, n, (m, n))
         sa = rng.integers(0, len(a), (m, len(a)))
-        sb = rng.integers(0, len(b), (m, len(b)))
+        sb = sa if matched else rng.integers(0, len(b), (m, len(b)))
         # mean over resampled seeds of each variant, on the resampled instances
         ma = np.stack([a[sa[j]][:, idx[j]].mean() for j in range(m)])
         mb = np.stack([b[sb[j]][:, idx[j]].mean() for j in range(m)])

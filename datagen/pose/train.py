@@ -268,6 +268,8 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
     start, history = 0, []
     if c is not None:
         start, history = _resume(c, ckpt, ckpt_fix, model, opt, sched, epochs, average)
+    # training time over every run that resumed this one (a killed run leaves its epochs' time here)
+    before = float(c.get("seconds", 0.0)) if c is not None and isinstance(c.get("seconds"), (int, float)) else 0.0
     cache = ImageCache()
     from tqdm import tqdm
     t0 = time.perf_counter()
@@ -315,12 +317,12 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         history.append(float(np.mean(losses)) if losses else float("nan"))
         save_torch_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                            "epoch": epoch + 1, "history": history, "config": cfg,
-                           "torch_rng": torch.get_rng_state()}
+                           "torch_rng": torch.get_rng_state(), "seconds": before + time.perf_counter() - t0}
                           | ({"ema": average.avg.state_dict()} if average is not None else {}), ckpt)
     final = average.weights() if average is not None else model.state_dict()
     save_torch_atomic({"model": final, "obj_ids": obj_ids, "config": cfg}, run / "model.pt")
     rec = {"config": cfg, "loss_history": history, "instances": len(items),
-           "seconds": round(time.perf_counter() - t0, 2), "device": str(dev)}
+           "seconds": round(before + time.perf_counter() - t0, 2), "device": str(dev)}
     write_json_atomic(done, rec)
     return rec
 
