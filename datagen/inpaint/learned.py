@@ -47,6 +47,10 @@ DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "remover.pt"
 DEFAULT_CONFIG = {"format": FORMAT, "version": VERSION, "inputs": INPUTS, "widths": [24, 32, 48, 64],
                   "reach": 16, "feather": 6, "context": 12, "dilations": [4, 8], "element": "cross"}
 ALIGN = 16  # pixel unshuffle (2) x three poolings (8)
+# Training crops are scaled by 0.6-1.6 (remover_train.sample_crop), so a model knows markers up to 1.6x
+# the median radius of its training markers (config `marker_radius_px`); an image whose markers are larger
+# (a high-resolution capture, a close camera) is removed at the scale where they have that median radius.
+RESCALE_ABOVE = 1.6
 REGION_PAD = 8  # px of context around a part of the hole that the region-wise fill reads
 # Crops are small: one intra-op thread runs them faster than two (no hand-off per layer) and is far
 # less hurt by a busy CPU (measured on 2 cores: 2 threads 10x slower under load); parallelism comes
@@ -170,6 +174,13 @@ def net_input(rgb: np.ndarray, m0: np.ndarray, m4: np.ndarray, m8: np.ndarray, r
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
+def marker_radius(m0: np.ndarray) -> float | None:
+    """Median equivalent radius (px) of the visible markers' parts of 3 px or more; None without any."""
+    n, _, st, _ = cv2.connectedComponentsWithStats(m0.astype(np.uint8), connectivity=8)
+    r = [np.sqrt(a / np.pi) for a in st[1:, cv2.CC_STAT_AREA] if a >= 3]
+    return float(np.median(r)) if r else None
+
+
 def _aligned_box(y0, y1, x0, x1, H, W):
     """Grow a box to multiples of ALIGN, inside the image where it fits (more real context, less padding)."""
     out = []
@@ -213,13 +224,55 @@ class LearnedRemover:
         if not masks.m8.any():
             return out
         w_all = support_weight(masks.m8, c["reach"], c["feather"])
+        s = self.scale(masks.m0)
         threads = torch.get_num_threads()
         torch.set_num_threads(INFER_THREADS)
         try:
-            self._crops(img, masks, w_all, out)
+            if s < 1.0:
+                self._rescaled(img, masks, w_all, out, s)
+            else:
+                self._crops(img, masks, w_all, out)
         finally:
             torch.set_num_threads(threads)
         return out
+
+    def scale(self, m0: np.ndarray) -> float:
+        """1, or the factor that brings markers larger than the model knows to its training median radius
+        (models without `marker_radius_px`, made before it was recorded, always run at 1)."""
+        known, r = self.config.get("marker_radius_px"), marker_radius(m0)
+        if not known or r is None or r <= RESCALE_ABOVE * known:
+            return 1.0
+        return known / r
+
+    def _rescaled(self, img, masks, w_all, out, s: float) -> None:
+        """Remove at scale `s` (< 1), then bring it back: inside the marker (M0 grown by the low-resolution
+        pixel, feathered) the upsampled result; around it the image's own pixels plus the upsampled
+        correction, so the ring keeps its full-resolution detail. Written only where the full-resolution
+        support is, so far pixels stay byte-identical at any scale."""
+        c = self.config
+        H, W = masks.m0.shape
+        h, w = max(1, round(H * s)), max(1, round(W * s))
+        small = lambda a, interp: cv2.resize(a, (w, h), interpolation=interp)
+        b = small(img, cv2.INTER_AREA)
+        m0 = small(masks.m0.astype(np.float32), cv2.INTER_AREA) > 0.5
+        (d4, d8), e = c["dilations"], c["element"]
+        reg = small(masks.regions, cv2.INTER_NEAREST) if masks.regions is not None else None
+        alb = None
+        if masks.albedo is not None:
+            alb = (small(masks.albedo[0], cv2.INTER_AREA),
+                   small(masks.albedo[1].astype(np.float32), cv2.INTER_AREA) > 0.999)
+        low = MarkerMasks(m0, dilate(m0, d4, e), dilate(m0, d8, e), reg, alb)
+        lo = b.copy()
+        if m0.any():
+            self._crops(b, low, support_weight(low.m8, c["reach"], c["feather"]), lo)
+        big = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        up = big(lo)
+        k = int(np.ceil(1.0 / s))
+        alpha = cv2.GaussianBlur(dilate(masks.m0, k + 1, "square").astype(np.float32), (0, 0), k / 2.0)
+        alpha = np.maximum(alpha, masks.m0)[..., None]
+        o = alpha * up + (1.0 - alpha) * (img.astype(np.float32) + w_all[..., None] * (up - big(b)))
+        keep = w_all > 0
+        out[keep] = np.clip(np.rint(o), 0, 255).astype(np.uint8)[keep]
 
     def _crops(self, img, masks, w_all, out) -> None:
         """Boxes around M8's parts with reach + context margins are merged until disjoint, so the support

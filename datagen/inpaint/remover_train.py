@@ -29,7 +29,7 @@ from ..markers.masks import dilate, project_markers
 from ..markers.stage import depth_folder
 from .albedo import MARGIN, AlbedoModels, read_albedo, uses_albedo
 from .backends import read_regions
-from .learned import (CHANNELS, DEFAULT_CONFIG, RemoverNet, load_remover, net_input, save_remover, support_weight,
+from .learned import (CHANNELS, DEFAULT_CONFIG, RemoverNet, load_remover, marker_radius, net_input, save_remover, support_weight,
                       uses_regions)
 
 DEPTH_TOL_REL = 0.5  # `datagen masks`' default
@@ -211,6 +211,10 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
     from ..pose.train import pick_device
     dev = pick_device(device)
     pairs = [p for d in datasets for p in load_pairs(d, split, list(variants), albedo=uses_albedo(cfg))]
+    # the markers' size it learns from: inference removes larger ones at the scale of this one
+    radii = [r for r in (marker_radius(p.m0) for p in pairs) if r is not None]
+    if radii:
+        cfg["marker_radius_px"] = round(float(np.median(radii)), 3)
     if threads > 0:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
