@@ -77,7 +77,7 @@ def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = 
                                         [m["radius"] for m in lst], depth, ds)
                 m4, m8 = dilate(m0, 4), dilate(m0, 8)
                 t1 = time.perf_counter()
-                albedo = (read_albedo(models, gt.get(im_key, []), K, regions, m0,
+                albedo = (read_albedo(models, gt.get(im_key, []), K, regions, m0, fn.albedo_margin(m0),
                                       where=f"{sd / 'scene_gt.json'}: image {im}")
                           if uses_albedo(getattr(fn, "config", {})) else None)  # None without regions
                 run_passes(img, m4, m8, fn, "paper", m0, regions, albedo)

@@ -73,3 +73,35 @@ def real_style(ds: Path, tmp_path: Path):
         Twc = invert_pose(Tcw)
         world[str(int(sd.name))] = [(Twc[:3, :3] @ m["center_cam"] + Twc[:3, 3]).tolist() for m in mk]
     return real, world
+
+
+def upscaled(ds: Path, dst: Path, F: int) -> Path:
+    """A render seen by a camera of F times its resolution (markers F times larger): colour images bicubic,
+    depth and masks nearest, intrinsics scaled with pixel centres kept; marker masks are left for
+    `datagen masks` to make at the new size."""
+    dst.mkdir(parents=True)
+    (dst / "models").symlink_to((ds / "models").resolve())
+    c = (F - 1) / 2
+    cam = json.loads((ds / "camera.json").read_text())
+    cam.update(fx=cam["fx"] * F, fy=cam["fy"] * F, cx=cam["cx"] * F + c, cy=cam["cy"] * F + c,
+               width=cam["width"] * F, height=cam["height"] * F)
+    (dst / "camera.json").write_text(json.dumps(cam))
+    for sd in scenes(ds):
+        od = dst / "train_pbr" / sd.name
+        od.mkdir(parents=True)
+        for f in sd.glob("*.json"):
+            body = json.loads(f.read_text())
+            if f.name == "scene_camera.json":
+                for v in body.values():
+                    K = v["cam_K"]
+                    K[0], K[4], K[2], K[5] = K[0] * F, K[4] * F, K[2] * F + c, K[5] * F + c
+            (od / f.name).write_text(json.dumps(body))
+        for f in sd.iterdir():
+            if not f.is_dir() or f.name.endswith(("_proj", "_d4", "_d8")):
+                continue
+            (od / f.name).mkdir()
+            interp = cv2.INTER_CUBIC if f.name.startswith("rgb") else cv2.INTER_NEAREST
+            for p in sorted(f.iterdir()):
+                a = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                cv2.imwrite(str(od / f.name / p.name), cv2.resize(a, None, fx=F, fy=F, interpolation=interp))
+    return dst

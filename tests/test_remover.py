@@ -15,7 +15,7 @@ from datagen.inpaint.learned import load_remover
 from datagen.inpaint.remover_train import train_remover
 
 from conftest import datagen
-from helpers import read_mask, real_style, scenes
+from helpers import read_mask, real_style, scenes, upscaled
 
 pytestmark = pytest.mark.slow
 REACH = 12  # px the tiny model may change beyond M8 (markers are 3-5 px in radius at 320x240)
@@ -168,6 +168,47 @@ def test_learned_backend_on_a_real_style_capture(tiny_dataset_320, tiny_remover,
             src = cv2.imread(str(p))
             far = _far(read_mask(sd / "mask_marker_d8" / p.name), REACH)
             assert out.shape == src.shape and np.array_equal(out[far], src[far])
+
+
+def test_markers_larger_than_the_model_knows_are_removed_at_its_scale(tiny_dataset_320, tmp_path):
+    """The shipped model records its training markers' median radius. The tiny render's markers (3-5 px)
+    are within what it knows and run at scale 1; the render seen at 4x the resolution (a high-resolution
+    capture, markers 4x larger) runs through `datagen inpaint` at the scale that brings them back to that
+    radius, object regions and albedo prior included: closer to the twin inside M8 than the same model
+    run at scale 1, far pixels byte-identical at both."""
+    from datagen.inpaint.learned import DEFAULT_MODEL, LearnedRemover, marker_radius
+    rem = LearnedRemover(device="cpu")
+    known = rem.config["marker_radius_px"]
+    assert 4.0 < known < 8.0, known  # the default recipe's markers at 640x480
+    for sd in scenes(tiny_dataset_320):
+        for p in sorted((sd / "mask_marker_proj").iterdir()):
+            assert rem.scale(read_mask(p)) == 1.0, p
+    up = upscaled(tiny_dataset_320, tmp_path / "x4", 4)
+    datagen("masks", up, "--no-progress")
+    blob = torch.load(DEFAULT_MODEL, weights_only=True)
+    del blob["config"]["marker_radius_px"]  # as a model made before the radius was recorded: scale 1
+    unscaled = tmp_path / "scale1.pt"
+    torch.save(blob, unscaled)
+    datagen("inpaint", up, "--backend", "learned", "--name", "rgb_scaled", "--device", "cpu", "--no-progress")
+    datagen("inpaint", up, "--backend", "learned", "--remover", unscaled, "--name", "rgb_scale1", "--device", "cpu",
+            "--no-progress")
+    err, n = {"rgb_scaled": 0.0, "rgb_scale1": 0.0}, 0
+    for sd in scenes(up):
+        for p in sorted((sd / "rgb_marker").iterdir()):
+            m0, m8 = read_mask(sd / "mask_marker_proj" / p.name), read_mask(sd / "mask_marker_d8" / p.name)
+            if marker_radius(m0) is None:
+                continue
+            assert rem.scale(m0) == pytest.approx(known / marker_radius(m0)) and rem.scale(m0) < 1
+            marked, plain = cv2.imread(str(p)), cv2.imread(str(sd / "rgb" / p.name)).astype(float)
+            far = _far(m8, rem.config["reach"])
+            for k in err:
+                out = cv2.imread(str(sd / k / p.name))
+                assert np.array_equal(out[far], marked[far]), (k, p)
+                err[k] += float(((out[m8] - plain[m8]) ** 2).sum())
+            n += int(m8.sum())
+    assert n
+    gain = 10 * np.log10(err["rgb_scale1"] / err["rgb_scaled"])
+    assert gain > 0.25, gain  # measured +0.65 dB with the shipped model
 
 
 def test_variant_iii_with_the_shipped_default_remover(tiny_dataset_320, tmp_path):

@@ -192,7 +192,7 @@ def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn
             albedo = None
             if options.get("albedo") and m0 is not None:  # None without regions
                 K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
-                albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0,
+                albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0, fn.albedo_margin(m0),
                                      where=f"{sd / 'scene_gt.json'}: image {im}")
             _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
             write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)

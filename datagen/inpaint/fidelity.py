@@ -131,7 +131,8 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                         raise DatagenError(f"{m0_p}: M0 missing (the {b} backend reads it); rerun `datagen masks`")
                     objects = read_regions(sd, im, len(gt[im_key]))
                     t0 = time.perf_counter()  # the albedo prior's ray casting is part of the remover's time
-                    albedo = (read_albedo(models, gt[im_key], K, objects, m0, where=f"{sd / 'scene_gt.json'}: image {im}")
+                    albedo = (read_albedo(models, gt[im_key], K, objects, m0, fn.albedo_margin(m0),
+                                          where=f"{sd / 'scene_gt.json'}: image {im}")
                               if uses_albedo(fn.config) else None)  # None without regions
                     out = fn.remove(marked, MarkerMasks(m0, m4, m8, objects, albedo))
                     seconds[b][REMOVER_MODE] += time.perf_counter() - t0

@@ -12,7 +12,8 @@ the untouched RGB shows the net the marker's shading and its shadow. The residua
 to `reach - feather` px from it, falls linearly to 0 at `reach` px, and is 0 beyond: the remover may
 fix shadows and reflections next to a marker, and every pixel farther than `reach` from M8 is copied
 byte for byte. The first layer works on 2x2 pixel blocks (pixel unshuffle) so no convolution runs at
-full resolution: that, and running only on crops, is what makes it fast on a CPU.
+full resolution: that, and running only on crops, is what makes it fast on a CPU. Markers larger than
+the model's training markers (a high-resolution capture) are removed at the scale of those (`scale`).
 
 Model files are `torch.save` of plain data (a config dict, tensors, training notes) and are opened
 with `torch.load(weights_only=True)`, which refuses pickled objects: a model file cannot run code.
@@ -28,7 +29,7 @@ from torch import nn
 
 from ..errors import DatagenError
 from ..markers.masks import dilate
-from .albedo import albedo_guess
+from .albedo import RING, albedo_guess
 from .backends import MarkerMasks, mask_crops
 
 FORMAT = "datagen-remover"
@@ -244,6 +245,11 @@ class LearnedRemover:
             return 1.0
         return known / r
 
+    def albedo_margin(self, m0: np.ndarray) -> int:
+        """Px around M0 the albedo prior is cast with (`albedo.read_albedo`): the hole's pixel and the
+        prior's light-fitting ring at the scale the model runs at (RING + 1 at scale 1)."""
+        return int(np.ceil((RING + 2) / self.scale(m0))) - 1
+
     def _rescaled(self, img, masks, w_all, out, s: float) -> None:
         """Remove at scale `s` (< 1), then bring it back: inside the marker (M0 grown by the low-resolution
         pixel, feathered) the upsampled result; around it the image's own pixels plus the upsampled
@@ -265,14 +271,14 @@ class LearnedRemover:
         lo = b.copy()
         if m0.any():
             self._crops(b, low, support_weight(low.m8, c["reach"], c["feather"]), lo)
-        big = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        keep = w_all > 0  # the blend is computed on these pixels only (a fifth of the frame or less)
+        big = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR)[keep].astype(np.float32)
         up = big(lo)
         k = int(np.ceil(1.0 / s))
         alpha = cv2.GaussianBlur(dilate(masks.m0, k + 1, "square").astype(np.float32), (0, 0), k / 2.0)
-        alpha = np.maximum(alpha, masks.m0)[..., None]
-        o = alpha * up + (1.0 - alpha) * (img.astype(np.float32) + w_all[..., None] * (up - big(b)))
-        keep = w_all > 0
-        out[keep] = np.clip(np.rint(o), 0, 255).astype(np.uint8)[keep]
+        alpha = np.maximum(alpha, masks.m0)[keep][:, None]
+        o = alpha * up + (1.0 - alpha) * (img[keep].astype(np.float32) + w_all[keep][:, None] * (up - big(b)))
+        out[keep] = np.clip(np.rint(o), 0, 255).astype(np.uint8)
 
     def _crops(self, img, masks, w_all, out) -> None:
         """Boxes around M8's parts with reach + context margins are merged until disjoint, so the support
