@@ -271,7 +271,7 @@ class LearnedRemover:
         lo = b.copy()
         if m0.any():
             self._crops(b, low, support_weight(low.m8, c["reach"], c["feather"]), lo)
-        keep = w_all > 0  # the blend is computed on these pixels only (a fifth of the frame or less)
+        keep = w_all > 0  # the blend is computed on the support's pixels only, not the whole frame
         big = lambda a: cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR)[keep].astype(np.float32)
         up = big(lo)
         k = int(np.ceil(1.0 / s))
