@@ -35,8 +35,8 @@ render:
   intrinsics: {fx: 610.0, fy: 610.0, cx: 322.5, cy: 237.0}
   # 16 samples and 2 bounces keep `make render` near 10 minutes on 2 CPU cores with the realistic room
   # (measured from a fresh clone: 24 samples took 14.1 min to render, 42.3 s per view; at 16 samples
-  # `make bench` rendered the 20 views in 6.6 min, 19.9 s per view, the influence twins costing 1.39x
-  # one render); blender_scenes/gpu.yaml is the clean recipe for a GPU.
+  # the 20 views render in 5.9 min, 17.6 s per view, the influence twins costing 1.25x one render);
+  # blender_scenes/gpu.yaml is the clean recipe for a GPU.
   samples: 16
   adaptive_threshold: 0
   denoiser: none

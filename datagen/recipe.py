@@ -318,8 +318,14 @@ class MarkersCfg(Strict):
     material: MarkerMaterialCfg = MarkerMaterialCfg()
     indirect: bool = Field(False, description=(
         "markers seen by diffuse and glossy rays too (their reflections, bounced light and indirect "
-        "occlusion, ~1/255 near a 6 mm marker); off, a marker changes only its silhouette and its shadows "
-        "and neighbourhood, so influence twins equal full twins (see README)"))
+        "occlusion, ~1/255 near a 6 mm marker) and shadowing bounced light; off, a marker changes only its "
+        "silhouette and the shadows and neighbourhood the camera sees, so influence twins equal full twins "
+        "(see README)"))
+    bounce_shadows: bool = Field(False, description=(
+        "markers seen by shadow rays of every path vertex, not only the camera's hits: the light that "
+        "surfaces in their shadows bounce on is shadowed too, and single paths of it land anywhere in the "
+        "frame (the twins' regions miss them; renders from before this field did so); with indirect: true "
+        "they always are"))
 
     @field_validator("radius_mm")
     @classmethod

@@ -86,7 +86,7 @@ def test_region_boxes_split_far_parts_and_merge_near_ones():
     m[10:20, 10:20] = m[100:110, 140:150] = True
     assert region_boxes(m, overhead_px=50, margin_px=0) == [(10, 10, 20, 20), (140, 100, 150, 110)]
     assert region_boxes(m, overhead_px=1e5, margin_px=0) == [(10, 10, 150, 110)]  # one render is cheaper
-    assert region_boxes(m, overhead_px=50) == [(6, 6, 24, 24), (136, 96, 154, 114)]  # 4 px kept around
+    assert region_boxes(m, overhead_px=50, margin_px=4) == [(6, 6, 24, 24), (136, 96, 154, 114)]  # 4 px kept around
     m[:] = False
     m[10:20, 10:20] = m[10:20, 24:30] = True
     assert region_boxes(m, overhead_px=50, margin_px=0) == [(10, 10, 30, 20)]
@@ -277,9 +277,10 @@ def test_hdri_twins_keep_labels_and_meet_the_bound(hdri_sun_pair):
     bound (outside the borders mean <= 0.1/255, 99.99th percentile <= 4/255, no blob > 4 px above
     8/255; inside identical), the pixels a marker changes by more than 8/255 lie in the region but for
     isolated single pixels, and some lie more than 12 px from the marker: the sun's shadows are in the
-    test. The single pixels are one path each: a bounce whose next vertex lies near a marker sends a
-    shadow ray the marker blocks, and one such path of a bright sky moves a pixel by up to 13/255 at 32
-    samples (measured: 6 pixels in 4 twins, each alone; mean outside the borders 0.003/255)."""
+    test. The single pixels are one path each: a camera-seen point's light sample toward the bright
+    sky that the marker blocks moves a pixel by up to 13/255 at 32 samples. Markers cast no shadow from
+    a path's later vertices (their material), which once doubled such pixels: above 4/255 outside the
+    region, 22 in these 4 twins with those shadows, 9 without (measured)."""
     from datagen.bench import twin_bound
     inf, full = hdri_sun_pair
     for f in sorted(p.relative_to(inf) for p in inf.rglob("*") if p.is_file()):
@@ -287,7 +288,7 @@ def test_hdri_twins_keep_labels_and_meet_the_bound(hdri_sun_pair):
             assert (inf / f).read_bytes() == (full / f).read_bytes(), f
     b = twin_bound(inf, full)
     assert b["meets_bound"], b
-    far = 0
+    far = outside = 0
     for sd in scenes(inf):
         world = json.loads((sd / "scene_world.json").read_text())
         assert world["hdri"] and not world["ceiling_on"] and not world["point_on"]
@@ -303,7 +304,9 @@ def test_hdri_twins_keep_labels_and_meet_the_bound(hdri_sun_pair):
                 k, _, st, _ = cv2.connectedComponentsWithStats(out, connectivity=8)
                 assert k == 1 or st[1:, 4].max() == 1, f"{sd.name}/{im} {v}: a blob outside the region"
                 assert out.sum() <= 5, f"{sd.name}/{im} {v}: {out.sum()} px outside the region"
+                outside += int(((np.abs(b_ - plain).max(-1) > 4) & ~region).sum())
                 sil = cv2.imread(str(sd / f"mask_{v}" / name), cv2.IMREAD_UNCHANGED) > 0
                 dist = cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, 3)
                 far += int((changed & region & (dist > 12)).sum())
+    assert outside <= 14, f"{outside} px changed by more than 4/255 outside the region"
     assert far > 0, "no marker shadow landed away from its marker"

@@ -136,6 +136,23 @@ def test_a_render_from_before_twins_resumes_as_full_twins_only(tiny_dataset, tmp
     assert (old / "recipe.yaml").read_bytes() == written
 
 
+def test_a_render_from_before_camera_only_shadows_resumes_with_bounce_shadows_only(tiny_dataset, tmp_path):
+    """A dataset whose recipe.yaml predates `markers.bounce_shadows` rendered markers that shadowed every
+    path vertex: resuming it with today's defaults is refused by that name, and with the field set it
+    is accepted with a warning (influence twins miss the bounced paths), its recipe.yaml left as written."""
+    old = tmp_path / "old"
+    shutil.copytree(tiny_dataset, old)
+    body = yaml.safe_load((old / "recipe.yaml").read_text())
+    assert body["markers"].pop("bounce_shadows") is False  # today's default, written out
+    (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+    written = (old / "recipe.yaml").read_bytes()
+    _assert_fails(datagen("render", TINY, "--out", old, *TINY_ARGS, check=False), "markers.bounce_shadows")
+    r = _recipe_variant(tmp_path, lambda d: d.setdefault("markers", {}).update({"bounce_shadows": True}))
+    p = datagen("render", r, "--out", old, *TINY_ARGS)
+    assert "markers.bounce_shadows: true with render.twins: influence" in p.stderr  # its regions miss some paths
+    assert (old / "recipe.yaml").read_bytes() == written
+
+
 def test_user_models_folder_and_texture_folder_render(tmp_path):
     """A YCB-V-style models folder (textured PLY, own ids, no markers.json) and a folder of room images."""
     import json

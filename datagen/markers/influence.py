@@ -2,9 +2,11 @@
 
 A marker changes a pixel only if the ray through it meets the marker (its silhouette), if the
 pixel's surface point sees part of a light through the marker (its shadow), or if the point is close
-enough to take light the marker bounces or blocks (its neighbourhood). Rendering a twin inside this
-region only and compositing it onto the markerless render gives the full twin at a fraction of the
-cost; `datagen bench` measures how close. Plain numpy: the renderer and the tests share it.
+enough to take sky light the marker blocks (its neighbourhood). Markers shadow only what the camera
+sees (the renderer makes them transparent to the shadow rays of a path's later vertices), so no
+light bounced off a marker's shadow carries a change elsewhere in the frame. Rendering a twin inside
+this region only and compositing it onto the markerless render gives the full twin at a fraction of
+the cost; `datagen bench` measures how close. Plain numpy: the renderer and the tests share it.
 """
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-REACH_RADII = 12.0  # the neighbourhood: surface points within this many marker radii of a centre
+REACH_RADII = 4.0  # the neighbourhood: surface points within this many marker radii of a centre (README)
 SLACK_RADII = 4.0  # a pixel's footprint counts up to this many marker radii
 PAD_PX = 3  # pixels around the region: the pixel filter (1.5 px), depth edges and grazing surfaces
 
@@ -129,7 +131,7 @@ def influence_region(depth_mm: np.ndarray, K: np.ndarray, centers: np.ndarray, r
 
 
 RENDER_OVERHEAD = 0.01  # one border render's fixed cost, as a share of a full frame's (README: measured)
-COVER_MARGIN_PX = 4  # borders keep this much more around the region: where single light paths land (README)
+COVER_MARGIN_PX = 2  # borders keep this much more around the region: where single light paths land (README)
 
 
 def _area(b) -> int:

@@ -387,9 +387,11 @@ class BlenderScene:
 
     # ------------------------------------------------------------------ markers
 
-    def set_markers(self, variant: str, markers: list[dict], material, indirect: bool = False) -> None:
+    def set_markers(self, variant: str, markers: list[dict], material, indirect: bool = False,
+                    bounce_shadows: bool = False) -> None:
         """Create the marker spheres of a variant (hidden until shown). Each dict: host, center_model, radius.
-        Without `indirect` only camera and shadow rays see them (recipe markers.indirect)."""
+        Without `indirect` only camera and shadow rays see them, and without `bounce_shadows` only the
+        shadow rays of the camera's hits (recipe markers.indirect, markers.bounce_shadows)."""
         for ob in self.markers.pop(variant, []):
             bpy.data.objects.remove(ob, do_unlink=True)
         obs = []
@@ -398,7 +400,7 @@ class BlenderScene:
             me = self._sphere_mesh(m["radius"])
             ob = bpy.data.objects.new(f"marker_{variant}_{i}", me)
             self.sc.collection.objects.link(ob)
-            ob.data.materials.append(self._marker_material(material[i]))
+            ob.data.materials.append(self._marker_material(material[i], indirect or bounce_shadows))
             c = np.array(host.matrix_world) @ np.append(np.asarray(m["center_model"]) * MM, 1.0)
             ob.location = tuple(c[:3])
             ob.pass_index = MARKER_BASE + i
@@ -415,18 +417,39 @@ class BlenderScene:
         tm = trimesh.creation.icosphere(subdivisions=4, radius=radius_mm)
         return mesh_from_data(key, MeshData(np.asarray(tm.vertices), np.asarray(tm.faces)))
 
-    def _marker_material(self, p: dict):
-        key = f"marker_{p['grey']:.4f}_{p['roughness']:.4f}_{p['specular']:.4f}"
+    def _marker_material(self, p: dict, every_shadow: bool = True):
+        """The marker's Principled BSDF. Without `every_shadow` it is also transparent to shadow rays cast
+        from a path's later vertices (Light Path: a shadow ray of depth 2 or more; Cycles counts a
+        shadow ray one bounce past its vertex, so the camera's hits cast depth 1): a marker shadows what
+        the camera sees, not the surfaces whose bounced light reaches other pixels, whose single paths
+        would land anywhere in the frame and leave no region exact (README, influence twins)."""
+        key = f"marker_{p['grey']:.4f}_{p['roughness']:.4f}_{p['specular']:.4f}_{'all' if every_shadow else 'cam'}"
         if key in bpy.data.materials:
             return bpy.data.materials[key]
         mat = bpy.data.materials.new(key)
         mat.use_nodes = True
-        bsdf = mat.node_tree.nodes["Principled BSDF"]
+        nodes, links = mat.node_tree.nodes, mat.node_tree.links
+        bsdf = nodes["Principled BSDF"]
         g = p["grey"]
         bsdf.inputs["Base Color"].default_value = (g, g, g, 1)
         bsdf.inputs["Roughness"].default_value = p["roughness"]
         bsdf.inputs["Specular IOR Level"].default_value = p["specular"]
         bsdf.inputs["Coat Weight"].default_value = 0.3
+        if not every_shadow:
+            path = nodes.new("ShaderNodeLightPath")
+            later = nodes.new("ShaderNodeMath")
+            later.operation = "GREATER_THAN"
+            later.inputs[1].default_value = 1.5
+            links.new(path.outputs["Ray Depth"], later.inputs[0])
+            both = nodes.new("ShaderNodeMath")
+            both.operation = "MULTIPLY"
+            links.new(path.outputs["Is Shadow Ray"], both.inputs[0])
+            links.new(later.outputs["Value"], both.inputs[1])
+            mix = nodes.new("ShaderNodeMixShader")
+            links.new(both.outputs["Value"], mix.inputs["Fac"])
+            links.new(bsdf.outputs["BSDF"], mix.inputs[1])
+            links.new(nodes.new("ShaderNodeBsdfTransparent").outputs["BSDF"], mix.inputs[2])
+            links.new(mix.outputs["Shader"], nodes["Material Output"].inputs["Surface"])
         return mat
 
     def show_markers(self, variant: str | None) -> None:

@@ -146,13 +146,17 @@ def _differing(a: dict, b: dict, prefix: str = "") -> list[str]:
 def _migrate(old: dict) -> dict:
     """A recipe written by an older version, as this version reads it: renders from before
     `render.twins` rendered every twin in full (or in a box, `twin_margin_px`, which stays a difference),
-    before `markers.indirect` every ray saw the markers, and before `room.style` rooms were randomised."""
+    before `markers.indirect` every ray saw the markers, before `markers.bounce_shadows` markers seen by
+    shadow rays shadowed every vertex's, and before `room.style` rooms were randomised."""
     room = old.get("room")
     if isinstance(room, dict) and "style" not in room:  # before room.style every room was randomised
         old = {**old, "room": {**room, "style": "randomised"}}
     m = old.get("markers")
     if isinstance(m, dict) and "indirect" not in m:  # markers were seen by every ray
-        old = {**old, "markers": {**m, "indirect": True}}
+        m = {**m, "indirect": True}
+        old = {**old, "markers": m}
+    if isinstance(m, dict) and "bounce_shadows" not in m:  # shadow rays of every vertex saw them
+        old = {**old, "markers": {**m, "bounce_shadows": not m.get("indirect", False)}}
     r = old.get("render")
     if isinstance(r, dict) and "twins" not in r:
         r = dict(r)
@@ -220,7 +224,8 @@ class SceneRenderer:
                 m = models[o.name]
                 fixed += [{"host": o.name, "center_model": c.tolist(), "radius": m.marker_radius}
                           for c in m.marker_centers]
-        self.bs.set_markers("marker", fixed, marker_materials(len(fixed)), Mcfg.indirect)
+        self.bs.set_markers("marker", fixed, marker_materials(len(fixed)), Mcfg.indirect,
+                            Mcfg.bounce_shadows)
 
         dirs = ["rgb", "rgb_marker", "rgb_markeraug", "depth", "depth_marker", "depth_markeraug", "mask",
                 "mask_visib", "mask_marker", "mask_markeraug", "mask_marker_id", "mask_markeraug_id"]
@@ -308,7 +313,8 @@ class SceneRenderer:
                     log.warning("scene %d view %d: placed %d of %d random markers on %s (markers.max_tries=%d)",
                                 scene_id, im_id, len(cs), want, o.name, Mcfg.max_tries)
                 aug += [{"host": o.name, "center_model": c.tolist(), "radius": Mcfg.radius_mm} for c in cs]
-            self.bs.set_markers("markeraug", aug, marker_materials(len(aug)), Mcfg.indirect)
+            self.bs.set_markers("markeraug", aug, marker_materials(len(aug)), Mcfg.indirect,
+                                Mcfg.bounce_shadows)
             t["markers"] += time.perf_counter() - t0
 
             # ---- the three twins: same scene, camera, lights and Cycles seed
@@ -695,6 +701,10 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         log.warning("markers.indirect: true with render.twins: influence: the markers' bounced light and "
                     "reflections reach beyond their influence region, so these twins differ from full twins "
                     "at single pixels (README, `make bench`); use --twins full for exact twins")
+    elif recipe.markers.bounce_shadows and recipe.render.twins == "influence":
+        log.warning("markers.bounce_shadows: true with render.twins: influence: light bounced off the markers' "
+                    "shadows reaches beyond their influence region, so these twins differ from full twins at "
+                    "single pixels (README); use --twins full for exact twins")
     intr = resolve_intrinsics(recipe, resolution)
     if resolution is not None:  # validated like the recipe itself, before anything is written
         body = recipe.model_dump(mode="json")
