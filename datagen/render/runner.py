@@ -697,14 +697,13 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     if twins is not None:
         overrides["render.twins"] = twins
     recipe = load_recipe(recipe_path, overrides, RENDER_FLAGS)
-    if recipe.markers.indirect and recipe.render.twins == "influence":
-        log.warning("markers.indirect: true with render.twins: influence: the markers' bounced light and "
-                    "reflections reach beyond their influence region, so these twins differ from full twins "
-                    "at single pixels (README, `make bench`); use --twins full for exact twins")
-    elif recipe.markers.bounce_shadows and recipe.render.twins == "influence":
-        log.warning("markers.bounce_shadows: true with render.twins: influence: light bounced off the markers' "
-                    "shadows reaches beyond their influence region, so these twins differ from full twins at "
-                    "single pixels (README); use --twins full for exact twins")
+    M = recipe.markers  # what reaches beyond the influence region, if markers are seen by more rays
+    leak = (("markers.indirect", "the markers' bounced light and reflections reach") if M.indirect else
+            ("markers.bounce_shadows", "light bounced off the markers' shadows reaches") if M.bounce_shadows else None)
+    if leak and recipe.render.twins == "influence":
+        log.warning("%s: true with render.twins: influence: %s beyond their influence region, so these twins "
+                    "differ from full twins at single pixels (README, `make bench`); use --twins full for exact "
+                    "twins", *leak)
     intr = resolve_intrinsics(recipe, resolution)
     if resolution is not None:  # validated like the recipe itself, before anything is written
         body = recipe.model_dump(mode="json")
