@@ -30,13 +30,13 @@ bench-pose: $(STAMP)
 
 # The learned remover's default model (datagen/inpaint/weights/remover.pt, shipped): two renders of the
 # tea box among distractors with seeds of their own (`make render` uses 0): default.yaml at 8 samples
-# without a denoiser (seed 100, 8 scenes) and remover.yaml with OIDN and 3-8 random markers (seed 200,
+# without its denoiser (seed 100, 8 scenes) and remover.yaml with OIDN and 3-8 random markers (seed 200,
 # 4 scenes): 60 views, 120 twin pairs; then seeded training on one CPU thread (README, "The learned remover").
 REMOVER_RENDER      ?= output/remover_render
 REMOVER_RENDER_OIDN ?= output/remover_render_oidn
 REMOVER_STEPS       ?= 6000
 remover: $(STAMP)
-	$(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) --scenes 8 --samples 8 --seed 100
+	$(BIN)/datagen render blender_scenes/default.yaml --out $(REMOVER_RENDER) --scenes 8 --samples 8 --seed 100 --denoiser none
 	$(BIN)/datagen render blender_scenes/remover.yaml --out $(REMOVER_RENDER_OIDN) --scenes 4
 	$(BIN)/datagen train-remover $(REMOVER_RENDER) $(REMOVER_RENDER_OIDN) --out datagen/inpaint/weights/remover.pt \
 		--seed 0 --steps $(REMOVER_STEPS) --batch 16 --crop 64 --lr 1e-3 --threads 1

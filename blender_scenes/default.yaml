@@ -33,13 +33,16 @@ cameras:
 render:
   resolution: [640, 480]
   intrinsics: {fx: 610.0, fy: 610.0, cx: 322.5, cy: 237.0}
-  # 16 samples and 2 bounces keep `make render` near 10 minutes on 2 CPU cores with the realistic room
-  # (measured from a fresh clone: 24 samples took 14.1 min to render, 42.3 s per view; at 16 samples
-  # the 20 views render in 5.9 min, 17.6 s per view, the influence twins costing 1.25x one render);
-  # blender_scenes/gpu.yaml is the clean recipe for a GPU.
-  samples: 16
+  # Clean as a photograph (README, "Image noise and the denoiser"): 8 samples denoised by OIDN with its
+  # guides as rendered (fast prefilter) measure a wavelet noise sigma of 0.7-0.8 (LM-O's real photographs
+  # 0.7-1.5) and 42-43 dB against a 128-sample render, where 16 samples without a denoiser measured 4.3 and
+  # 33.7 dB; the accurate prefilter adds ~1 dB for 5x the denoising time on 2 cores (31.5 s a view against
+  # 5.9). `make render` took 9 min 19 s on 2 cores (27.0 s per view; 16 samples without the denoiser
+  # 10 min 23 s, 30.7 s per view, the same hour). blender_scenes/gpu.yaml is the recipe for a GPU.
+  samples: 8
   adaptive_threshold: 0
-  denoiser: none
+  denoiser: oidn
+  denoise_prefilter: fast
   max_bounces: 2
   light_tree: false
   seed: 0

@@ -37,6 +37,7 @@ render:
   samples: 128
   adaptive_threshold: 0
   denoiser: oidn
+  denoise_prefilter: accurate  # the guides denoised too: on a GPU the two more OIDN passes cost little
   max_bounces: 4
   device: auto
   light_tree: false

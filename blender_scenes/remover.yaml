@@ -1,7 +1,8 @@
 # Training pairs for the learned marker remover's default model (`make remover` renders this beside
 # default.yaml). The tea box among distractors as in default.yaml, with two changes that teach the
-# remover more per render: the OIDN denoiser (default.yaml renders without one, so the model sees both
-# noisy and denoised images) and 3-8 random markers per view. Units: mm and degrees.
+# remover more per render: the OIDN denoiser with its accurate prefilter (`make remover` renders
+# default.yaml without one, so the model sees both noisy and denoised images) and 3-8 random markers per
+# view. Units: mm and degrees.
 name: remover
 scenes: 4
 objects:
@@ -32,6 +33,7 @@ render:
   samples: 8
   adaptive_threshold: 0
   denoiser: oidn
+  denoise_prefilter: accurate  # as the shipped model's training pairs were rendered
   max_bounces: 2
   light_tree: false
   seed: 200

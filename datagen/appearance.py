@@ -136,7 +136,10 @@ def _tokens(p: Path) -> set[str]:
 
 def read_any_image(path: Path) -> np.ndarray:
     """Decode an image fully (PNG, JPEG, TIFF, EXR, HDR) as float32, or fail naming the file: a map
-    Blender cannot read would render pink, not fail."""
+    Blender cannot read would render pink, not fail. Its size is read from the header first: a map of
+    more than `fileio.MAX_IMAGE_PIXELS` is refused before it is decoded."""
+    from .fileio import check_image_size
+    check_image_size(path, fix="downscale it (e.g. to 8192 px wide), or remove it from the folder")
     if path.suffix.lower() == ".exr":
         import OpenEXR
         try:
@@ -195,6 +198,11 @@ def room_textures(texture_dir: Path | None) -> tuple[list[str], list[dict]]:
                            f"texture folders, or remove the field")
     images = sorted(str(p) for p in d.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     folders = [pbr_maps(p) for p in sorted(d.iterdir()) if p.is_dir() and not p.name.startswith(".")]
+    if not images and not folders:  # no texture would be drawn, silently
+        found = sorted(p.name for p in d.iterdir() if not p.name.startswith("."))
+        raise DatagenError(f"{d}: room.texture_dir holds no images ({', '.join(IMAGE_SUFFIXES)}) and no PBR texture "
+                           f"folders (found: {', '.join(found[:8]) or 'nothing'}{', ...' if len(found) > 8 else ''}); "
+                           f"add textures, or remove the field")
     for path in images + [v for m in folders for k, v in m.items() if k != "normal_dx"]:
         _checked(path, Path(path).stat().st_mtime)
     return images, folders
@@ -232,8 +240,15 @@ def hdri_stats(path: str) -> dict:
     upper hemisphere, cosine-weighted (`strength` is relative to it, so every map lights alike), and
     its bright spots as distant lights (map directions, before rotation)."""
     img = read_any_image(Path(path))
-    if img.ndim != 3 or img.shape[2] < 3 or not np.isfinite(img).all():
-        raise DatagenError(f"{path}: not an RGB radiance map (3 finite channels)")
+    if img.ndim != 3 or img.shape[2] < 3:
+        raise DatagenError(f"{path}: not an RGB radiance map (3 channels)")
+    bad = ~np.isfinite(img[..., :3])
+    if bad.any():  # a NaN or inf would make the sky's mean NaN (and the render black or white)
+        y, x = np.argwhere(bad.any(-1))[0]
+        nan = int(np.isnan(img[..., :3]).sum())
+        raise DatagenError(f"{path}: {nan} NaN and {int(bad.sum()) - nan} infinite value(s) in its RGB (the first at "
+                           f"row {y}, column {x}): a radiance map needs finite values; repair or re-export the map, or "
+                           f"remove it from lights.hdri_dir")
     img = np.maximum(img[..., :3], 0.0)  # lossy EXR codecs leave tiny negatives
     H, W = img.shape[:2]
     if W != 2 * H:
@@ -248,7 +263,10 @@ def hdri_stats(path: str) -> dict:
     cosw = np.sin(np.maximum(elev, 0))[:, None] * solid
     mean_up = float((L * cosw)[up].sum() / cosw[up].sum())
     if not mean_up > 0:
-        raise DatagenError(f"{path}: the map's upper hemisphere is black; it would light nothing")
+        raise DatagenError(f"{path}: the map's upper hemisphere is black (every value 0); it would light nothing. A "
+                           f"map made from NaN or infinite values reads so: Radiance .hdr (RGBE) stores them as 0, "
+                           f"while an EXR keeps them and is refused by name; re-export it from finite values, or "
+                           f"remove it from lights.hdri_dir")
     return {"mean_up": mean_up, "suns": _bright_spots(L, solid, elev, mean_up)}
 
 

@@ -38,7 +38,24 @@ def bench_render(dataset: Path, split: str = "train_pbr") -> dict:
             "cycles_seconds_per_view": cycles,
             "overhead_ratio": per_view["total"] / cycles if cycles else None,
             "overhead_ratio_beauty_only": per_view["total"] / beauty if beauty else None,
-            "label_render_share": per_view.get("labels", 0.0) / cycles if cycles else None}
+            "label_render_share": per_view.get("labels", 0.0) / cycles if cycles else None,
+            "image": bench_image_noise(dataset, split)}
+
+
+def bench_image_noise(dataset: Path, split: str = "train_pbr", n: int = 50) -> dict | None:
+    """How clean the markerless views are, beside what they cost: the wavelet noise sigma (0-255) and the
+    spectral step of up to `n` views (image-stats' measures; LM-O's real photographs: sigma 0.7-1.5)."""
+    from .errors import DatagenError
+    from .imstats import image_set, noise_sigma, spectral_step
+    if not list_scenes(dataset / split):
+        return None
+    try:
+        ims = [im for _, im in image_set(str(dataset), n)]
+    except DatagenError:  # images too small for the spectrum (the test suite's 80x60 renders)
+        return None
+    sig, step = [noise_sigma(im) for im in ims], [spectral_step(im) for im in ims]
+    return {"views": len(ims), "noise_sigma_median": float(np.median(sig)), "noise_sigma_range": [min(sig), max(sig)],
+            "spectral_step_median": float(np.nanmedian(step)), "spectral_step_max": float(np.nanmax(step))}
 
 
 def bench_masks_inpaint(dataset: Path, split: str = "train_pbr", variant: str = "marker",
@@ -123,6 +140,36 @@ def bench_remover_cores(dataset: Path, variant: str = "marker", backend: str = "
             "markers_per_image": sum(r["markers_per_image"] * r["images"] for r in parts) / max(n, 1),
             "max_markers_per_image": max(r["max_markers_per_image"] for r in parts),
             "images_per_second": n / seconds if seconds else None, "resolution": parts[0]["resolution"]}
+
+
+def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned", workers=(1, 2)) -> dict:
+    """`datagen inpaint` as a user runs it, on a linked view of the dataset (its images and labels shared,
+    nothing of it written): masks first (untimed), then the wall time of the command per image and its
+    split by part (reading, the albedo prior, removal, writing), in one process and in `workers`
+    processes. The model's first image, which sets up torch's kernels, is inside these figures."""
+    import shutil
+
+    from .inpaint.driver import inpaint_dataset
+    from .links import link_tree
+    from .markers.stage import make_masks
+    view = Path(out) / "inpaint_view"
+    if view.exists():
+        shutil.rmtree(view)
+    link_tree(dataset, view, skip=lambda rel: rel.parts[0] in ("inpaint.json", "masks.json")
+              or any(p.startswith(("rgb_inpaint", "mask_marker_proj", "mask_marker_d")) for p in rel.parts))
+    make_masks(view, progress=False)
+    res = {}
+    for w in workers:
+        t0 = time.perf_counter()
+        rec = inpaint_dataset(view, backend=backend, name=f"rgb_bench_w{w}", progress=False, workers=w)
+        wall = time.perf_counter() - t0
+        res[f"{w} worker{'s' if w > 1 else ''}"] = {
+            "images": rec["images_made"], "wall_seconds": wall, "images_per_second": rec["images_made"] / wall,
+            "ms_per_image": {k: 1000 * v for k, v in rec["seconds_per_image"].items()}}
+    first = next(iter(sorted(view.glob("train_pbr/*/rgb_marker/*"))), None)
+    size = list(read_image(first).shape[1::-1]) if first else None
+    shutil.rmtree(view)
+    return {"backend": backend, "resolution": size, **res}
 
 
 def bench_remover_markers(recipe: Path, out: Path, count: int = 10, scenes: int = 2, views: int = 10) -> dict:
@@ -388,6 +435,7 @@ def run_bench(dataset: Path, out: Path, recipe: Path | None = None, tiny: Path |
     res = {"dataset": str(dataset), "render": bench_render(dataset), "masks_inpaint": bench_masks_inpaint(dataset),
            "remover": bench_masks_inpaint(dataset, backend="learned") if DEFAULT_MODEL.is_file() else None,
            "remover_two": bench_remover_cores(dataset) if DEFAULT_MODEL.is_file() else None,
+           "inpaint_command": bench_inpaint_command(dataset, out) if DEFAULT_MODEL.is_file() else None,
            "raycast_labels": bench_raycast_labels(dataset)}
     if not quick:
         if DEFAULT_MODEL.is_file():
@@ -412,6 +460,11 @@ def markdown(res: dict) -> str:
              f"labels and three twins)", "",
              "| stage | seconds per view |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in r["seconds_per_view"].items()]
+    im = r.get("image")
+    if im:
+        lines += ["", f"- image noise of {im['views']} markerless views: wavelet sigma median {im['noise_sigma_median']:.2f} "
+                      f"({im['noise_sigma_range'][0]:.2f}-{im['noise_sigma_range'][1]:.2f}; real photographs 0.7-1.5), "
+                      f"spectral step median {im['spectral_step_median']:.2f} (max {im['spectral_step_max']:.2f})"]
     lines += ["", f"- three twins / one render (Cycles time): {r['twin_cost_ratio']:.2f}",
               f"- total wall / Cycles render time (overhead ratio): {r['overhead_ratio']:.3f} (the label renders, "
               f"{100 * r['label_render_share']:.0f} % of Cycles time, counted as Cycles; against the beauty renders "
@@ -427,6 +480,13 @@ def markdown(res: dict) -> str:
     if res.get("remover_two"):
         m = res["remover_two"]
         lines += [f"- in {m['processes']} processes of one thread at once: {m['images_per_second']:.1f} images/s"]
+    if res.get("inpaint_command"):
+        c = res["inpaint_command"]
+        for k, v in c.items():
+            if isinstance(v, dict):
+                lines.append(f"- `datagen inpaint --backend {c['backend']}` as a user runs it ({k}, {v['images']} images at "
+                             f"{c['resolution']}, wall time): {v['images_per_second']:.1f} images/s; per image "
+                             + ", ".join(f"{p} {ms:.1f} ms" for p, ms in v["ms_per_image"].items()))
     if res.get("remover_10"):
         r = res["remover_10"]
         lines += [f"- at {r['markers']} random markers per image (markeraug, {r['one']['images']} images at "

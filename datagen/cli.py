@@ -40,7 +40,8 @@ def cmd_render(a) -> int:
                              resolution=a.resolution, samples=a.samples, threads=a.threads,
                              progress=not a.no_progress, workers=a.workers,
                              max_scenes_per_worker=a.max_scenes_per_worker, executor=a.executor,
-                             address=a.address, shard=a.shard, device=a.device, gpus=a.gpus, twins=a.twins)
+                             address=a.address, shard=a.shard, device=a.device, gpus=a.gpus, twins=a.twins,
+                             bop_dataset=a.bop_dataset, denoiser=a.denoiser)
     d = summary["device"]
     print(f"device: {d['type']} ({', '.join(d['names']) or 'CPU'})")
     spv = summary.get("seconds_per_view")
@@ -52,11 +53,29 @@ def cmd_render(a) -> int:
     return 0
 
 
+def _size_in(lo: int, hi: int, option: str):
+    """An argparse type: WxH with each side in lo..hi px."""
+    def parse(s: str) -> tuple[int, int]:
+        try:
+            w, h = (int(v) for v in s.lower().split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option} must look like 320x240, got '{s}'") from None
+        if not (lo <= w <= hi and lo <= h <= hi):
+            raise argparse.ArgumentTypeError(f"{option} needs each side in {lo}..{hi} px, got {s}")
+        return w, h
+    return parse
+
+
 def cmd_sheet_materials(a) -> int:
-    from .guard import check_out
+    from . import appearance
+    from .guard import check_own_files, check_out, record_own_files
     from .render.sheet import render_sheet
     out = check_out(a.out, "--out")
+    names = [f"{label}.png" for label in [*appearance.FAMILIES, *(Path(p).stem for p in appearance.hdri_files(None))]]
+    names.append("materials_sheet.png")
+    check_own_files(out, names, "sheet-materials")  # a user's files of these names are never replaced
     res = render_sheet(out, a.size, a.samples, a.seed, a.threads)
+    record_own_files(out, [Path(p).name for p in [*res["tiles"].values(), res["sheet"]]], "sheet-materials")
     print(f"{len(res['tiles'])} tiles in {out}; sheet: {res['sheet']}")
     return 0
 
@@ -120,11 +139,17 @@ def cmd_inpaint(a) -> int:
     from .inpaint.driver import inpaint_dataset
     rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
                           progress=not a.no_progress, remover=a.remover, workers=a.workers)
+    if rec.get("note"):
+        print(f"note: {rec['note']}", file=sys.stderr)
     print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
           f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
           f"{Path(a.dataset) / 'inpaint.json'})")
+    if rec["images_made"]:
+        ms = rec["seconds_per_image"]
+        print(f"inpaint: {rec['images_made'] / rec['seconds']:.1f} images per second end to end; per image "
+              + ", ".join(f"{k} {1000 * v:.1f} ms" for k, v in ms.items()))
     if a.report:
-        _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [a.backend], a.max_images,
+        _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [rec["backend"]], a.max_images,
                   a.lama_weights, a.device, a.remover)
     return 0
 
@@ -206,6 +231,8 @@ def cmd_variants(a) -> int:
     from .variants import build_variants
     s = build_variants(a.render_dir, a.out, a.mix, a.inpaint_backend, a.inpaint_mode, a.seed,
                        a.variants, progress=not a.no_progress)
+    if s.get("note"):
+        print(f"note: {s['note']}", file=sys.stderr)
     for v, m in s["variants"].items():
         print(f"{v:>3}: {m['description']}: {m['counts']['images']} images -> {Path(a.out) / v}")
     d = s["disk"]
@@ -333,6 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "--workers, one per worker)")
     r.add_argument("--twins", choices=["influence", "full"], help="marker twins rendered only where their markers "
                    "can change the image, or in full (default: render.twins, influence)")
+    r.add_argument("--denoiser", choices=["none", "oidn", "optix"], help="denoiser (default: render.denoiser; "
+                   "default.yaml: oidn)")
+    r.add_argument("--bop-dataset", metavar="DIR", help="a BOP dataset (models/, models_info.json, camera.json): "
+                   "render its objects, all of them targets, with its camera instead of the recipe's "
+                   "(objects.bop_dataset; e.g. with blender_scenes/bop_pbr.yaml)")
     _progress(r)
 
     m = _command(sub, "masks", "marker masks M0/M4/M8 from known 3D marker positions and depth",
@@ -355,14 +387,15 @@ def build_parser() -> argparse.ArgumentParser:
     from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     from .inpaint.passes import MODES
     i = _command(sub, "inpaint", "remove markers: pass 1 with M4, pass 2 with M8",
-                 "datagen inpaint output/default --backend fsr --report output/fidelity", cmd_inpaint)
+                 "datagen inpaint output/default --report output/fidelity", cmd_inpaint)
     i.add_argument("dataset", help="BOP dataset root (masks made with `datagen masks`)")
     i.add_argument("--split", default="train_pbr", help="split folder")
     i.add_argument("--variant", default="marker", help="the marker images' variant (as given to `datagen masks`)")
-    i.add_argument("--backend", default=DEFAULT_BACKEND, help=f"one of {sorted(BACKENDS)}")
+    i.add_argument("--backend", help=f"one of {sorted(BACKENDS)} (default: {DEFAULT_BACKEND}, or the backend an "
+                   f"existing --name folder was made with)")
     i.add_argument("--name", default="rgb_inpaint", help="output image folder per scene")
-    i.add_argument("--mode", default=DEFAULT_MODE, choices=MODES, help="second pass: paper (M4 then M8), ring, "
-                   "feather, or 4x / 8x alone")
+    i.add_argument("--mode", choices=MODES, help=f"second pass of the classical backends: paper (M4 then M8), ring, "
+                   f"feather, or 4x / 8x alone (default: {DEFAULT_MODE}; the learned remover runs its own)")
     i.add_argument("--lama-weights", help="TorchScript big-lama file (backend lama)")
     i.add_argument("--remover", help="model file from `datagen train-remover` (backend learned; default: the "
                    "shipped model, built by `make remover`)")
@@ -447,7 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     vr.add_argument("render_dir", help="a datagen render (train_pbr/, optional test/) or a `datagen capture`")
     vr.add_argument("--out", required=True, help="folder of the variants I..V")
     vr.add_argument("--mix", type=float, default=0.5, help="fraction of V's scenes taken from II (rest from IV)")
-    vr.add_argument("--inpaint-backend", help="backend for III (default: the inpaint default)")
+    vr.add_argument("--inpaint-backend", help="backend for III (default: the inpaint default, learned, or the "
+                    "backend an existing III or the render's rgb_inpaint/ was made with)")
     vr.add_argument("--inpaint-mode", help="second-pass mode for III (default: the inpaint default)")
     vr.add_argument("--seed", type=int, default=0, help="seed of V's scene choice")
     vr.add_argument("--variants", type=lambda s: s.split(","), help="subset, e.g. I,II,III (default: all; a "
@@ -528,7 +562,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also test every model of I-V on a real BOP test split (e.g. YCB-V's test; objects matched "
                          "by names.json or geometry, boxes from its scene_gt_info); repeatable; SPLIT defaults to test")
     st.add_argument("--compare-remover", action="append", metavar="BACKEND",
-                    help="also build III with this inpainting backend (e.g. learned) as III-BACKEND, train on it and "
+                    help="also build III with this inpainting backend (e.g. fsr; III itself is learned) as III-BACKEND, train on it and "
                          "compare it with III and I (paired CIs); repeatable")
     st.add_argument("--external", action="append", metavar="TRAINER:VARIANT=CSV",
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
@@ -550,17 +584,19 @@ def build_parser() -> argparse.ArgumentParser:
     sm = _command(sub, "sheet-materials", "render every material family and bundled HDRI into a labelled sheet",
                   "datagen sheet-materials --out output/materials --size 320x240", cmd_sheet_materials)
     sm.add_argument("--out", required=True, help="folder for the tiles and materials_sheet.png")
-    sm.add_argument("--size", type=_resolution, default=(160, 120), help="WxH of each tile")
+    sm.add_argument("--size", type=_size_in(16, 2048, "--size"), default=(160, 120),
+                    help="WxH of each tile, each side 16..2048 px (the sheet is 4 tiles wide)")
     sm.add_argument("--samples", type=int_in(1, 65_536, " (Cycles' limit)"), default=16, help="Cycles samples per tile")
     sm.add_argument("--seed", type=SEED, default=0, help="seed of the families' parameters and of Cycles")
     sm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0, help="CPU threads (0: all cores)")
 
-    st = _command(sub, "image-stats", "saturation, colourfulness and power-spectrum slope and peak of image sets",
+    st = _command(sub, "image-stats", "saturation, colourfulness, power-spectrum slope, peak and step, and noise sigma "
+                  "of image sets",
                   "datagen image-stats realistic=output/default photos=skimage --short-side 480", cmd_image_stats)
     st.add_argument("sets", nargs="+", help="NAME=SOURCE: a dataset (its markerless rgb/), a folder of images, "
                     "or 'skimage' (its six bundled colour photographs)")
     st.add_argument("--n", type=int_in(1, 100_000), default=50, help="images per set (the first, in order)")
-    st.add_argument("--short-side", type=int_in(32, 8192), default=None,
+    st.add_argument("--short-side", type=int_in(64, 8192, " px (the spectrum's band needs 64)"), default=None,
                     help="resize every image to this short side first (compare sets at one scale)")
     st.add_argument("--out", default=None, help="folder for image_stats.json and image_stats.md")
 

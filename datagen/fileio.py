@@ -108,9 +108,71 @@ def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: in
     write_bytes_atomic(path, buf.tobytes())
 
 
+# The largest image datagen decodes: 2^27 pixels, a 16K equirectangular HDRI (16384x8192), 400 MB as 8-bit
+# RGB. A PNG of a few MB can claim 30000x30000 (900 Mpx, several GB decoded): its header is read first.
+MAX_IMAGE_PIXELS = 2**27
+
+
+def image_header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from the header alone (PIL; OpenEXR for .exr; the resolution line of a Radiance
+    .hdr), or None for a file none of them reads (left to the decoder's own message)."""
+    ext = path.suffix.lower()
+    if ext == ".exr":
+        try:
+            import OpenEXR
+            with OpenEXR.File(str(path), header_only=True) as f:
+                (x0, y0), (x1, y1) = f.header()["dataWindow"]
+            return int(x1) - int(x0) + 1, int(y1) - int(y0) + 1
+        except Exception:
+            return None
+    if ext == ".hdr":  # Radiance RGBE: text header, a blank line, then e.g. "-Y 1024 +X 2048"
+        try:
+            with open(path, "rb") as f:
+                head = f.read(65536).split(b"\n")
+            line = head[head.index(b"") + 1].split()
+            dims = {line[0][1:]: int(line[1]), line[2][1:]: int(line[3])}
+            return dims[b"X"], dims[b"Y"]
+        except (OSError, ValueError, IndexError, KeyError):
+            return None
+    import warnings
+
+    from PIL import Image
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                return im.size
+    except Image.DecompressionBombError:  # PIL's own bomb limit: read the size without it
+        old, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        try:
+            with Image.open(path) as im:
+                return im.size
+        finally:
+            Image.MAX_IMAGE_PIXELS = old
+    except (OSError, ValueError, SyntaxError):
+        return None
+
+
+def check_image_size(path: str | os.PathLike, max_pixels: int = MAX_IMAGE_PIXELS, fix: str = "",
+                     what: str = "") -> None:
+    """Refuse an image whose header claims more than `max_pixels` before it is decoded (a missing or
+    unreadable file is left to the decoder's message); `what` says whose limit it is."""
+    size = image_header_size(Path(path))
+    if size and size[0] * size[1] > max_pixels:
+        w, h = size
+        what = what or (f"the {max_pixels / 1e6:.0f} megapixels datagen decodes (a 16K HDRI, 16384x8192, is "
+                        f"{2**27 / 1e6:.0f})")
+        raise DatagenError(f"{path}: {w}x{h} ({w * h / 1e6:.0f} megapixels) by its header, more than {what}; "
+                           f"{fix or 'downscale it (e.g. to 8192 px wide) or remove it'}")
+    if size and min(size) < 1:
+        raise DatagenError(f"{path}: {size[0]}x{size[1]} by its header, an empty image; replace or remove it")
+
+
 def read_image(path: str | os.PathLike, unchanged: bool = False) -> np.ndarray:
-    """Read an image; colour images come back RGB, 16-bit PNGs keep their dtype."""
+    """Read an image; colour images come back RGB, 16-bit PNGs keep their dtype. Its header is read first:
+    an image of more than MAX_IMAGE_PIXELS is refused before it is decoded."""
     path = Path(path)
+    check_image_size(path)
     flag = cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_COLOR
     img = cv2.imread(str(path), flag)
     if img is None:

@@ -129,9 +129,11 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-# BOP labels are written from double or float32 matrices (errors ~1e-6); 1e-4 also passes labels
-# rounded to 6 decimals, and a rotation that fails it is wrong by far more than any label noise.
-ROTATION_TOL = 1e-4
+# How far from orthonormal a label's rotation may be. The benchmarks ship ground truth rounded and
+# re-estimated: a real LM-O test scene's scene_gt.json is up to 9.6e-3 off (median 2.2e-4, 64 % of its
+# labels above 1e-4), and the BOP toolkit scores those labels. 2e-2 reads them; a matrix scaled by 1 % or
+# more, a shear, R = 2I or any other matrix that is not a rotation is still refused.
+ROTATION_TOL = 2e-2
 
 
 def rotation_problem(R, tol: float = ROTATION_TOL) -> str | None:
@@ -145,7 +147,7 @@ def rotation_problem(R, tol: float = ROTATION_TOL) -> str | None:
         return "is not finite (NaN or inf)"
     err = float(np.abs(R @ R.T - np.eye(3)).max())
     det = float(np.linalg.det(R))
-    if err > tol or abs(det - 1) > tol:
+    if err > tol or det <= 0:  # orthonormal rows give |det| within ~1.5 tol of 1: only the sign is left to test
         kind = "a reflection" if det < 0 else "not orthonormal"
         return (f"is not a rotation, {kind} (|R R^T - I| = {err:.2e}, det {det:.4f}; the tolerance is "
                 f"{tol:g}): it must be orthonormal with det +1")

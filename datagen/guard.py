@@ -89,6 +89,9 @@ def float_in(lo: float, hi: float, note: str = "", low_open: bool = False):
 
 def check_out(out: str | Path, option: str, inputs: tuple = (), allow_existing: bool = True) -> Path:
     """An output folder argument: not an existing file, not an input, not inside one, none inside it."""
+    if not str(out).strip():  # Path('') is the current folder: an empty value is a slip, not a choice
+        raise DatagenError(f"{option} '{out}': empty; give the folder to write into (e.g. {option} output/x; "
+                           f"{option} . for the current folder)")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DatagenError(f"{option} {out}: is an existing file, not a folder; choose a folder path")
@@ -103,6 +106,31 @@ def check_out(out: str | Path, option: str, inputs: tuple = (), allow_existing: 
         if r_out in r_src.parents:
             raise DatagenError(f"{option} {out}: contains the input {src}; choose a folder beside it, not above it")
     return out
+
+
+def check_own_files(folder: Path, names: list[str], command: str, option: str = "--out") -> None:
+    """A command that writes files of fixed names into a folder of the user's choice replaces only the
+    files it wrote there itself, unchanged since (sha256 in the folder's `.<command>.datagen.json`): a
+    user's file of the same name is named and kept, before anything is written."""
+    folder = Path(folder)
+    rec_path = folder / f".{command}{RECORD}"
+    try:
+        mine = json.loads(rec_path.read_text()).get("files", {})
+    except (OSError, ValueError, AttributeError):
+        mine = {}
+    theirs = [n for n in names if (folder / n).exists()
+              and not ((folder / n).is_file() and mine.get(n) == file_digest(folder / n))]
+    if theirs:
+        raise DatagenError(f"{option} {folder}: holds {', '.join(theirs[:4])}{' ...' if len(theirs) > 4 else ''} "
+                           f"({len(theirs)} file(s)) that `datagen {command}` did not write (or that changed since), "
+                           f"and would replace; choose a new or empty folder, or move them")
+
+
+def record_own_files(folder: Path, names: list[str], command: str) -> None:
+    """What `check_own_files` lets a rerun replace: the digests of the files just written."""
+    folder = Path(folder)
+    write_json_atomic(folder / f".{command}{RECORD}",
+                      {"command": command, "files": {n: file_digest(folder / n) for n in names if (folder / n).is_file()}})
 
 
 def _holder(path: Path) -> str:

@@ -97,16 +97,33 @@ class DistractorSpec(Strict):
 
 
 class ObjectsCfg(Strict):
+    bop_dataset: Optional[Path] = Field(None, description=(
+        "a BOP dataset folder (models/ with models_info.json, camera.json): its models are the library, "
+        "every one of its objects a target unless targets are given, and its camera.json the camera unless "
+        "render.intrinsics or render.camera_json is set (README, 'Training data for a BOP dataset')"))
     models_dir: Optional[Path] = Field(None, description="BOP models folder; default: the shipped objects/models")
-    targets: list[TargetSpec] = Field(max_length=50)
+    targets: list[TargetSpec] = Field(default_factory=list, max_length=1000, description=(
+        "objects labelled in every scene (at least one; with bop_dataset, default: all of its objects)"))
+    targets_per_scene: Optional[IntRange] = Field(None, description=(
+        "a random subset of this many of the targets in each scene (default: all of them), as BOP's PBR "
+        "training sets draw a dataset's objects"))
     distractors: DistractorSpec = DistractorSpec()
 
-    @field_validator("targets")
-    @classmethod
-    def _t(cls, v):
-        if not v:
-            raise ValueError("at least one target object is needed")
-        return v
+    @model_validator(mode="after")
+    def _t(self):
+        if not self.targets and self.bop_dataset is None:
+            raise ValueError("targets: at least one target object is needed (or objects.bop_dataset, or "
+                             "`datagen render --bop-dataset DIR`: a BOP dataset whose objects are all targets)")
+        n = sum(t.count for t in self.targets)
+        if self.targets_per_scene is not None:
+            lo, hi = self.targets_per_scene
+            if not 1 <= lo <= hi or (self.targets and hi > n):
+                raise ValueError(f"targets_per_scene {list(self.targets_per_scene)} must be a range within 1.."
+                                 f"{n or 'the number of targets'}")
+        if n > 50 and (self.targets_per_scene is None or self.targets_per_scene[1] > 50):
+            raise ValueError(f"targets: {n} target instances per scene; at most 50 (use targets_per_scene to "
+                             f"draw a subset of a larger set)")
+        return self
 
 
 class RoomCfg(Strict):
@@ -268,6 +285,10 @@ class RenderCfg(Strict):
         "on the CPU or the rendering GPU; each twin is composited from its noisy borders first and then "
         "denoised whole, so influence twins agree with full ones) or optix (Cycles' own, --device optix, "
         "full twins only)"))
+    denoise_prefilter: Literal["fast", "accurate"] = Field("fast", description=(
+        "how the denoiser treats its albedo and normal guides: fast takes them as rendered (first-hit "
+        "passes, already clean at 8 samples), accurate denoises them first (two more OIDN passes: about 5x "
+        "the time on a CPU); see README, 'Image noise and the denoiser'"))
     max_bounces: int = Field(2, ge=0, le=1024)  # Cycles' own limit
     light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
     threads: int = Field(0, ge=0, le=1024, description="0: all cores")
@@ -488,6 +509,9 @@ def load_recipe(path: str | Path, overrides: dict | None = None, flags: dict[str
         raise DatagenError(format_errors(str(path), e, flags)) from None
     # relative paths in a recipe are relative to the recipe file
     upd = {}
+    if recipe.objects.bop_dataset and not recipe.objects.bop_dataset.is_absolute():
+        recipe = recipe.model_copy(update={"objects": recipe.objects.model_copy(
+            update={"bop_dataset": (base / recipe.objects.bop_dataset).resolve()})})
     if recipe.objects.models_dir and not recipe.objects.models_dir.is_absolute():
         upd["objects"] = recipe.objects.model_copy(update={"models_dir": (base / recipe.objects.models_dir).resolve()})
     if recipe.room.texture_dir and not recipe.room.texture_dir.is_absolute():
@@ -496,4 +520,47 @@ def load_recipe(path: str | Path, overrides: dict | None = None, flags: dict[str
         upd["lights"] = recipe.lights.model_copy(update={"hdri_dir": (base / recipe.lights.hdri_dir).resolve()})
     if recipe.render.camera_json and not recipe.render.camera_json.is_absolute():
         upd["render"] = recipe.render.model_copy(update={"camera_json": (base / recipe.render.camera_json).resolve()})
-    return recipe.model_copy(update=upd) if upd else recipe
+    recipe = recipe.model_copy(update=upd) if upd else recipe
+    return with_bop_dataset(recipe, str(path)) if recipe.objects.bop_dataset else recipe
+
+
+def with_bop_dataset(recipe: Recipe, where: str) -> Recipe:
+    """The recipe with its BOP dataset's parts filled in: models/ as the library, all of its objects as
+    targets (when none are named), its camera.json as the camera (when the recipe sets none). Checked
+    here, before anything renders, with the file and field named."""
+    import json
+    root = recipe.objects.bop_dataset
+    models, camera = root / "models", root / "camera.json"
+    info = models / "models_info.json"
+    fix = "objects.bop_dataset must be a BOP dataset folder (models/obj_XXXXXX.ply, models/models_info.json, camera.json)"
+    if not root.is_dir():
+        raise DatagenError(f"{where}: objects.bop_dataset {root}: folder not found; {fix}")
+    if not info.is_file():
+        raise DatagenError(f"{info}: not found; {fix}")
+    o, r = recipe.objects, recipe.render
+    if o.models_dir is not None and o.models_dir.resolve() != models.resolve():
+        raise DatagenError(f"{where}: objects.models_dir {o.models_dir} and objects.bop_dataset {root} name two "
+                           f"libraries; give one of them")
+    upd_o: dict = {"models_dir": models.resolve()}
+    if not o.targets:
+        try:
+            ids = sorted(int(k) for k in json.loads(info.read_text()))
+        except (ValueError, AttributeError, TypeError) as e:
+            raise DatagenError(f"{info}: not a BOP models_info.json (object ids as keys): {e}") from None
+        if not ids:
+            raise DatagenError(f"{info}: lists no objects; {fix}")
+        upd_o["targets"] = [TargetSpec(object=i) for i in ids]
+        n = len(ids)
+        if n > 50 and o.targets_per_scene is None:
+            raise DatagenError(f"{where}: {info} lists {n} objects, more than the 50 a scene holds; set "
+                               f"objects.targets_per_scene (e.g. [10, 20])")
+        if o.targets_per_scene is not None and o.targets_per_scene[1] > n:
+            raise DatagenError(f"{where}: objects.targets_per_scene {list(o.targets_per_scene)} asks for more than "
+                               f"the {n} objects of {info}")
+    upd_r = {}
+    if r.intrinsics is None and r.camera_json is None:
+        if not camera.is_file():
+            raise DatagenError(f"{camera}: not found; {fix}, or set render.intrinsics")
+        upd_r["camera_json"] = camera.resolve()
+    return recipe.model_copy(update={"objects": o.model_copy(update=upd_o),
+                                     **({"render": r.model_copy(update=upd_r)} if upd_r else {})})

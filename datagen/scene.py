@@ -217,10 +217,13 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
     _sample_light_mix(desc, rl, L, real)
 
     entries: list[tuple[str, int | None, dict | None, Material]] = []
-    for spec in recipe.objects.targets:
-        oid = library.resolve(spec.object)
-        for _ in range(spec.count):
-            entries.append(("target", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))))
+    targets = [library.resolve(spec.object) for spec in recipe.objects.targets for _ in range(spec.count)]
+    if recipe.objects.targets_per_scene is not None:  # a subset, in the recipe's order
+        lo, hi = recipe.objects.targets_per_scene
+        keep = ro.choice(len(targets), size=int(ro.integers(lo, hi + 1)), replace=False)
+        targets = [targets[i] for i in sorted(keep)]
+    for oid in targets:
+        entries.append(("target", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))))
     D = recipe.objects.distractors
     n_dis = int(ro.integers(D.count[0], D.count[1] + 1))
     lib_ids = [library.resolve(x) for x in D.library]

@@ -24,7 +24,7 @@ from .pose.realtest import build_view, match_objects, parse_spec
 from .pose.stats import combine, compare, instance_values, per_instance_errors, verdict
 from .pose.train import predict, train
 from .render.runner import render_dataset
-from .variants import VARIANTS, build_variants
+from .variants import VARIANTS, build_variants, iii_backend
 
 # one CPU afternoon on 2 cores: 500 training images from 100 scenes, 1000 markerless test instances
 # from 500 other scenes (one instance = 0.1 %; a test view costs ~1.3 s and a scene ~1.2 s more at
@@ -161,7 +161,13 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     if jobs is not None and not 1 <= jobs <= 256:
         raise DatagenError(f"--jobs must be >= 1 and at most 256 (models trained at once), got {jobs}")
     reals = [parse_spec(r) for r in real_tests or []]
-    removers = _check_removers(removers or [])
+    _check_reals(real_tests or [], reals)
+    out_path = Path(out)
+    own = iii_backend(out_path / "render", out_path / "variants", None, None)[0]  # the backend of the study's III
+    removers = _check_removers(removers or [], own)
+    if device in ("auto", "cpu", "cuda"):  # training's device, checked before the first render
+        from .pose.train import pick_device
+        pick_device(device)
     if reals:  # objects matched before any work (against the recipe's library, which the datasets' models come from)
         from .objects import ObjectLibrary
         from .recipe import load_recipe
@@ -279,16 +285,39 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     return summary
 
 
-def _check_removers(removers: list[str]) -> list[str]:
+def _check_removers(removers: list[str], own: str) -> list[str]:
+    """`own`: the backend of the study's III (learned, or what an older study's III was made with)."""
     from .inpaint.backends import BACKENDS
-    from .inpaint.driver import DEFAULT_BACKEND
     for b in removers:
-        if b not in BACKENDS or b == DEFAULT_BACKEND:
+        if b not in BACKENDS or b == own:
             raise DatagenError(f"--compare-remover {b}: choose an inpainting backend other than the study's own "
-                               f"III ({DEFAULT_BACKEND}): one of {sorted(set(BACKENDS) - {DEFAULT_BACKEND})}")
+                               f"III ({own}): one of {sorted(set(BACKENDS) - {own})}")
     if len(set(removers)) != len(removers):
         raise DatagenError(f"--compare-remover: {removers} names a backend twice")
+    if "lama" in removers:  # refused now, not after the renders and variants
+        raise DatagenError("--compare-remover lama: the study takes no LaMa weights (--lama-weights; they are never "
+                           "downloaded), so it cannot build III-lama; compare LaMa on a render with `datagen fidelity "
+                           "DATASET --out DIR --backends lama,fsr --lama-weights FILE`, or compare another backend here (e.g. fsr)")
+    if "learned" in removers or own == "learned":  # the shipped model must be built and sound before any work
+        from .inpaint.learned import DEFAULT_MODEL, load_remover
+        load_remover(DEFAULT_MODEL, "cpu")
     return removers
+
+
+def _check_reals(specs: list[str], reals: list[tuple[Path, str]]) -> None:
+    """Each real test split once: two that name the same split (or the same folder name and split, which
+    the study's views and CSVs are named by) would be one test counted twice, or overwrite each other."""
+    seen: dict[str, tuple[str, Path]] = {}
+    for spec, (root, split) in zip(specs, reals):
+        tag = "".join(ch for ch in f"{root.name}{split}" if ch.isalnum()) or "real"
+        if tag in seen:
+            first, first_root = seen[tag]
+            if first_root == root.resolve():
+                raise DatagenError(f"--real-test {spec}: the same split as --real-test {first}; give each real test "
+                                   f"split once")
+            raise DatagenError(f"--real-test {spec}: the same folder name and split as --real-test {first}, which name "
+                               f"the study's views and results; link one under another name to test both")
+        seen[tag] = (spec, root.resolve())
 
 
 def _removal_variant(render_dir: Path, out: Path, backend: str, progress: bool) -> Path:

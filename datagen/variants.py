@@ -146,12 +146,11 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
     """Build (or reuse) each variant (default: all a render or a capture gives). A variant already in OUT
     is reused only when it was built with the same options from unchanged inputs; otherwise the command
     stops and says how to rebuild it."""
-    from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     render_dir = Path(render_dir)
-    backend, mode = inpaint_backend or DEFAULT_BACKEND, inpaint_mode or DEFAULT_MODE
     if not 0.0 <= mix <= 1.0:
         raise DatagenError(f"--mix must be in [0, 1], got {mix}")
     out = check_out(out, "--out", inputs=(render_dir,))
+    backend, mode, note = iii_backend(render_dir, out, inpaint_backend, inpaint_mode)
     capture = is_capture(render_dir)
     variants = tuple(variants or (CAPTURE_SOURCES if capture else VARIANTS))
     bad = [v for v in variants if v not in VARIANTS]
@@ -179,8 +178,22 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
     splits = ["train_pbr"] + (["test"] if test_dir.is_dir() else [])
     require_valid(render_dir, splits, why="; variants are built from it")
     with output_lock(out):
-        return _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir,
-                             capture)
+        summary = _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir,
+                                capture)
+    return dict(summary, note=note) if note and "III" in variants else summary
+
+
+def iii_backend(render_dir: Path, out: Path, backend: str | None, mode: str | None) -> tuple[str, str, str | None]:
+    """III's inpainting backend and mode, and a note. With none given, a III already in OUT, or else the
+    render's rgb_inpaint/, made with another backend (fsr, the default before the learned remover) keeps
+    it: a rerun without options reuses what it made instead of refusing it (driver.resolve_backend)."""
+    from .inpaint.driver import recorded_backend, resolve_backend
+    m = out / "III" / "manifest.json"
+    o = ((read_json(m).get("options") or {}).get("inpaint") or {}) if m.is_file() else {}
+    if o.get("backend") not in (None, "learned", "lama"):
+        return resolve_backend((o["backend"], o["mode"]), backend, mode, str(out / "III"))
+    return resolve_backend(recorded_backend(render_dir, "train_pbr", "rgb_inpaint"), backend, mode,
+                           f"{render_dir / 'train_pbr'}/*/rgb_inpaint/")
 
 
 def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir, capture) -> dict:

@@ -39,6 +39,25 @@ def tiny_dataset_again(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_dataset_fxfy(tmp_path_factory) -> Path:
+    """The tiny recipe through a camera with non-square pixels (fy = 1.1 fx, as no real camera has,
+    so a label that treats the pixels as square misses by pixels) and the principal point off-centre."""
+    import yaml
+    recipe = yaml.safe_load(TINY.read_text())
+    recipe["render"]["intrinsics"] = {"fx": 75.0, "fy": 82.5, "cx": 42.2, "cy": 27.6}
+    root = tmp_path_factory.mktemp("tiny_fxfy")
+    (root / "tiny_fxfy.yaml").write_text(yaml.safe_dump(recipe))
+    datagen("render", root / "tiny_fxfy.yaml", "--out", root / "ds", *TINY_ARGS)
+    return root / "ds"
+
+
+@pytest.fixture(scope="session", params=["square", "fx!=fy"])
+def any_camera_dataset(request) -> Path:
+    """The tiny render with square pixels, then with fx != fy: the label tests run on both."""
+    return request.getfixturevalue("tiny_dataset" if request.param == "square" else "tiny_dataset_fxfy")
+
+
+@pytest.fixture(scope="session")
 def tiny_dataset_320(tmp_path_factory) -> Path:
     """320x240: markers cover 20-50 px, enough to measure masks marker by marker."""
     out = tmp_path_factory.mktemp("tiny320") / "ds"

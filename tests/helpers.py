@@ -40,6 +40,13 @@ def rasterize(K, R, t, vertices, faces, shape) -> np.ndarray:
     return mask
 
 
+def far_from(m8: np.ndarray, reach: int) -> np.ndarray:
+    """Pixels farther than `reach` from M8 (L2), with one pixel of slack for the distance transform:
+    those the learned remover copies byte for byte."""
+    d = cv2.distanceTransform((~m8).astype(np.uint8), cv2.DIST_L2, 5)
+    return d > reach + 1
+
+
 def read_mask(path: Path) -> np.ndarray:
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert m is not None, path

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.imstats import colourfulness, image_stats, spectrum
+from datagen.imstats import colourfulness, image_stats, noise_sigma, spectral_step, spectrum
 
 from conftest import datagen
 
@@ -36,6 +36,31 @@ def test_spectrum_slope_of_a_power_law_field(beta):
     checker = (((x // 16 + y // 16) % 2) * 200 + 20).astype(np.uint8)
     slope, peak = spectrum(np.stack([checker] * 3, -1))
     assert peak > 18 and slope > -1, (slope, peak)
+
+
+def test_noise_sigma_measures_added_gaussian_noise():
+    """The wavelet estimate adds in quadrature to what the clean image already shows: on a smooth f^-4
+    field, sigma(image + N(0, s))^2 - sigma(image)^2 = s^2 within 15 % for s = 1.5, 3 and 6 (0-255)."""
+    rng = np.random.default_rng(0)
+    base = _power_law_field(4.0, 0, 240, 320).astype(float)
+    s0 = noise_sigma(base.astype(np.uint8))
+    for s in (1.5, 3.0, 6.0):
+        noisy = np.clip(base + rng.normal(0, s, base.shape), 0, 255).round().astype(np.uint8)
+        got = np.sqrt(max(noise_sigma(noisy) ** 2 - s0 ** 2, 0))
+        assert abs(got - s) < 0.15 * s, (s, got, s0)
+
+
+def test_spectral_step_finds_a_repeating_weave():
+    """A natural-image-like f^-3 field rises by its rings' sampling noise only (measured 0.25); a weave of
+    period 6-20 px at a tenth of its contrast puts a bump in the spectrum (0.7-1.7 measured)."""
+    base = _power_law_field(3.0, 0, 240, 320).astype(float)
+    plain = spectral_step(base.astype(np.uint8))
+    y, x = np.mgrid[0:240, 0:320]
+    for period in (6, 10, 20):
+        weave = np.maximum(np.sin(2 * np.pi * x / period), np.sin(2 * np.pi * y / period))[..., None]
+        step = spectral_step(np.clip(base + 12 * weave, 0, 255).astype(np.uint8))
+        assert step > plain + 0.3 and step > 0.6, (period, step, plain)
+    assert plain < 0.4, plain
 
 
 def test_colourfulness_and_saturation_of_known_images():

@@ -216,7 +216,7 @@ def test_denoised_influence_twins_agree_with_denoised_full_twins(denoised_pair):
 
 def test_denoising_the_passes_is_cycles_own_denoiser(denoised_pair, tmp_path):
     """The compositor's OIDN on a full frame's passes writes the bytes Cycles' built-in OIDN writes
-    (same guides, prefilter, quality and view transform) up to the view transform's rounding, and it
+    (same guides, prefilter, quality and view transform; both prefilters) up to the view transform's rounding, and it
     removes noise. Under Standard (randomised style) they were byte-identical; under AgX (realistic)
     1 of 14,400 values differs, by 1/255: the bound allows 1/255 on 0.1 % of the values."""
     inf, _ = denoised_pair
@@ -233,23 +233,28 @@ lib = ObjectLibrary(R.objects.models_dir)
 bs = BlenderScene(lib, resolve_intrinsics(R))
 bs.build(sample_scene(R, lib, 0, "train_pbr", R.render.seed))
 bs.set_camera(look_at_cv(np.array([450.0, -300.0, 500.0]), np.zeros(3)))
-own, _ = bs.render_beauty(R.render, 3)
-passes, _ = bs.render_passes(R.render, 3)
-ours, _ = bs.denoise(passes)
+out = {{}}
+for pf in ("fast", "accurate"):  # render.denoise_prefilter: the guides as rendered, or denoised first
+    cfg = R.render.model_copy(update={{"denoise_prefilter": pf}})
+    out["own_" + pf], _ = bs.render_beauty(cfg, 3)
+    passes, _ = bs.render_passes(cfg, 3)
+    out["ours_" + pf], _ = bs.denoise(passes, prefilter=pf)
 noisy, _ = bs.render_beauty(R.render.model_copy(update={{"denoiser": "none"}}), 3)
-np.savez({str(tmp_path / 'd.npz')!r}, own=own, ours=ours, noisy=noisy)
+np.savez({str(tmp_path / 'd.npz')!r}, noisy=noisy, **out)
 """
     import subprocess
     import sys
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-3000:]
     d = np.load(tmp_path / "d.npz")
-    diff = np.abs(d["ours"].astype(int) - d["own"])
-    assert diff.max() <= 1 and (diff > 0).mean() <= 0.001, (diff.max(), (diff > 0).mean())
 
     def roughness(x):
         return np.abs(cv2.Laplacian(x.astype(np.float64).mean(-1), cv2.CV_64F)).mean()
-    assert roughness(d["ours"]) < 0.8 * roughness(d["noisy"])
+    for pf in ("fast", "accurate"):
+        diff = np.abs(d["ours_" + pf].astype(int) - d["own_" + pf])
+        assert diff.max() <= 1 and (diff > 0).mean() <= 0.001, (pf, diff.max(), (diff > 0).mean())
+        assert roughness(d["ours_" + pf]) < 0.8 * roughness(d["noisy"]), pf
+    assert not np.array_equal(d["ours_fast"], d["ours_accurate"])  # the field reaches the denoiser
 
 
 # ---- HDRI light: the map's sun casts marker shadows like a distant light

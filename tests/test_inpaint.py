@@ -201,13 +201,15 @@ def test_distorted_camera_is_rejected(tiny_dataset_320, tmp_path):
 def test_default_backend_beats_raw_and_telea_8x_at_default_resolution(tmp_path):
     """At 640x480 (the default recipe's resolution), where markers are 5-10 px in radius."""
     from conftest import TINY
-    from datagen.inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
+    from datagen.inpaint.driver import DEFAULT_BACKEND, resolve_backend
     out = tmp_path / "vga"
     datagen("render", TINY, "--out", out, "--resolution", "640x480", "--scenes", "1", "--no-progress")
     datagen("masks", out, "--no-progress")
-    rep = fidelity_report(out, tmp_path / "fid", backends=tuple({"telea", DEFAULT_BACKEND}))
+    rep = fidelity_report(out, tmp_path / "fid", backends=("telea", "fsr", DEFAULT_BACKEND))
     s = rep["summary"]
-    best = s[f"{DEFAULT_BACKEND}/{DEFAULT_MODE}"]
-    for region in ("m8", "influence"):
-        assert best[region]["psnr"] > s["raw"][region]["psnr"], region
+    backend, mode, _ = resolve_backend(None, None, None, "")
+    best = s[f"{backend}/{mode}"]
+    for region in ("m8", "influence"):  # a default that does worse than leaving the markers in is a defect
+        assert best[region]["psnr"] > s["raw"][region]["psnr"] + 1.0, region
         assert best[region]["psnr"] > s["telea/8x"][region]["psnr"], region
+        assert best[region]["psnr"] > s["fsr/feather"][region]["psnr"], region

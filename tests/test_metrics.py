@@ -102,7 +102,7 @@ def test_results_rows_whose_R_is_no_rotation_are_refused(tmp_path, R, needle):
 
 def test_results_rotations_rounded_by_other_writers_are_accepted(tmp_path):
     """4 decimals (the coarsest rounding seen in trainers' CSVs) leaves R ~1e-4 off orthonormal, inside
-    the 1e-3 tolerance; a 1 % scale (1e-2 off) is far outside it."""
+    the 2e-2 tolerance (the benchmarks' own labels' reach); a 1 % scale (2e-2 off) is outside it."""
     p = tmp_path / "r.csv"
     p.write_text("scene_id,im_id,obj_id,score,R,t,time\n"
                  f"0,3,1,0.9,{' '.join(f'{x:.4f}' for x in R0.ravel())},1 2 600,0.01\n")

@@ -183,14 +183,14 @@ def _foreign_layout(src, dst, ids: dict[int, int]):
 def test_tiny_study_end_to_end(tmp_path):
     out = tmp_path / "study"
     # --prepare-only (make bench-pose's first step): the datasets and no report; the full run resumes from them
-    rem = ("--compare-remover", "learned")  # III again, by the shipped learned remover, beside fsr's III
+    rem = ("--compare-remover", "fsr")  # III again, by fsr (the default before), beside the learned remover's III
     p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress", "--prepare-only",
                 *rem)
     assert f"I: {out / 'variants' / 'I'}" in p.stdout and not (out / "report.md").exists(), p.stdout[-2000:]
-    assert f"III-learned: {out / 'variants-learned' / 'III'}" in p.stdout, p.stdout[-2000:]
-    assert json.loads((out / "render-learned" / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["backend"] == "learned"
-    assert json.loads((out / "render" / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["backend"] == "fsr"
-    datagen("validate", out / "variants-learned" / "III")
+    assert f"III-fsr: {out / 'variants-fsr' / 'III'}" in p.stdout, p.stdout[-2000:]
+    assert json.loads((out / "render-fsr" / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["backend"] == "fsr"
+    assert json.loads((out / "render" / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["backend"] == "learned"
+    datagen("validate", out / "variants-fsr" / "III")
     assert not (out / "runs").exists()
     datagen("validate", out / "variants" / "I")
     p = datagen("study", TINY, "--out", out, "--scale", "tiny", "--device", "cpu", "--no-progress", *rem)
@@ -198,7 +198,7 @@ def test_tiny_study_end_to_end(tmp_path):
         assert "2 at a time" in p.stdout, p.stdout[-2000:]
     report = (out / "report.md").read_text()
     summary = json.loads((out / "study.json").read_text())
-    for v in ("I", "II", "III", "III-learned", "IV", "V", "VI", "VII"):
+    for v in ("I", "II", "III", "III-fsr", "IV", "V", "VI", "VII"):
         row = [ln for ln in report.splitlines() if ln.startswith(f"| {v} |")]
         assert row, v
         cells = [c.strip() for c in row[0].split("|")[3:6]]
@@ -209,7 +209,7 @@ def test_tiny_study_end_to_end(tmp_path):
     orderings = {(c["a"], c["relation"], c["b"]): c for c in summary["comparisons"]}
     for key in [("I", ">", "II"), ("III", ">", "II"), ("IV", ">", "II"), ("V", ">", "II"), ("IV", ">", "V"),
                 ("III", "~", "I"), ("VII", ">", "VI"), ("I", ">", "noiseR2.5t0"), ("I", ">", "noiseR0t4"),
-                ("III-learned", ">", "III"), ("III-learned", "~", "I")]:
+                ("III-fsr", ">", "III"), ("III-fsr", "~", "I")]:
         c = orderings[key]
         assert c["add_s"]["lo"] <= c["add_s"]["diff"] <= c["add_s"]["hi"] and 0 <= c["mcnemar_p"] <= 1
         assert c["verdict"] in ("holds", "reversed", "not separable at this scale", "differs") or \

@@ -12,8 +12,17 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "blender_scenes").glob("*.yaml")))
-def test_shipped_recipes_validate(name):
-    r = load_recipe(ROOT / "blender_scenes" / f"{name}.yaml")
+def test_shipped_recipes_validate(name, tmp_path):
+    over = None
+    if name == "bop_pbr":  # made for a BOP dataset: the shipped models with a camera.json stand in for one
+        import shutil
+        shutil.copytree(ROOT / "objects" / "models", tmp_path / "models")
+        (tmp_path / "camera.json").write_text('{"fx": 572.4, "fy": 573.6, "cx": 325.3, "cy": 242.0, '
+                                              '"width": 640, "height": 480, "depth_scale": 1.0}')
+        with pytest.raises(DatagenError, match="--bop-dataset DIR"):
+            load_recipe(ROOT / "blender_scenes" / f"{name}.yaml")
+        over = {"objects.bop_dataset": str(tmp_path)}
+    r = load_recipe(ROOT / "blender_scenes" / f"{name}.yaml", over)
     assert r.objects.targets
 
 

@@ -15,7 +15,7 @@ from datagen.inpaint.learned import load_remover
 from datagen.inpaint.remover_train import train_remover
 
 from conftest import datagen
-from helpers import read_mask, real_style, scenes, upscaled
+from helpers import far_from, read_mask, real_style, scenes, upscaled
 
 pytestmark = pytest.mark.slow
 REACH = 12  # px the tiny model may change beyond M8 (markers are 3-5 px in radius at 320x240)
@@ -29,10 +29,7 @@ def tiny_remover(tiny_dataset_320, tmp_path_factory):
     return model
 
 
-def _far(m8: np.ndarray, reach: int) -> np.ndarray:
-    """Pixels farther than `reach` from M8 (L2), with one pixel of slack for the distance transform."""
-    d = cv2.distanceTransform((~m8).astype(np.uint8), cv2.DIST_L2, 5)
-    return d > reach + 1
+_far = far_from
 
 
 def test_a_few_training_steps_lower_the_error_against_the_twin(tiny_dataset_320, tiny_remover, tmp_path):

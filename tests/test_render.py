@@ -51,9 +51,9 @@ def test_layout(tiny_dataset):
     assert (ds / "contact_sheet_train_pbr.png").is_file()
 
 
-def test_projected_models_match_rendered_masks(tiny_dataset):
+def test_projected_models_match_rendered_masks(any_camera_dataset):
     ious = []
-    for sd, im, gts, cam in _views(tiny_dataset):
+    for sd, im, gts, cam in _views(any_camera_dataset):
         K = np.array(cam["cam_K"]).reshape(3, 3)
         for g, gt in enumerate(gts):
             mask = read_mask(sd / "mask" / f"{im:06d}_{g:06d}.png")
@@ -67,8 +67,8 @@ def test_projected_models_match_rendered_masks(tiny_dataset):
     assert min(ious) >= 0.98, ious
 
 
-def test_mask_visib_inside_mask_and_info_consistent(tiny_dataset):
-    for sd in scenes(tiny_dataset):
+def test_mask_visib_inside_mask_and_info_consistent(any_camera_dataset):
+    for sd in scenes(any_camera_dataset):
         info = json.loads((sd / "scene_gt_info.json").read_text())
         for im, insts in info.items():
             for g, inf in enumerate(insts):
@@ -80,7 +80,7 @@ def test_mask_visib_inside_mask_and_info_consistent(tiny_dataset):
                     assert inf["visib_fract"] == pytest.approx(v.sum() / inf["px_count_all"])
 
 
-def test_gt_info_is_what_the_bop_toolkit_computes(tiny_dataset):
+def test_gt_info_is_what_the_bop_toolkit_computes(any_camera_dataset):
     """The computation of the toolkit's scripts/calc_gt_info.py: the whole silhouette on a canvas three
     times the image (centred), boxes by misc.calc_2d_bbox ([x_min, y_min, x_max - x_min, y_max - y_min],
     [-1] * 4 when no pixel is visible), px_count_valid over the in-image silhouette. Inside the image
@@ -92,7 +92,7 @@ def test_gt_info_is_what_the_bop_toolkit_computes(tiny_dataset):
         return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
     truncated = checked = 0
-    for sd, im, gts, cam in _views(tiny_dataset):
+    for sd, im, gts, cam in _views(any_camera_dataset):
         infos = json.loads((sd / "scene_gt_info.json").read_text())[str(im)]
         K = np.array(cam["cam_K"]).reshape(3, 3)
         depth = cv2.imread(str(sd / "depth" / f"{im:06d}.png"), cv2.IMREAD_UNCHANGED)
@@ -128,9 +128,9 @@ def test_gt_info_is_what_the_bop_toolkit_computes(tiny_dataset):
     assert checked and truncated, "some instance reaches beyond the image, so the amodal part is tested"
 
 
-def test_depth_lies_on_posed_model(tiny_dataset):
+def test_depth_lies_on_posed_model(any_camera_dataset):
     errors = []
-    for sd, im, gts, cam in _views(tiny_dataset):
+    for sd, im, gts, cam in _views(any_camera_dataset):
         K = np.array(cam["cam_K"]).reshape(3, 3)
         depth = cv2.imread(str(sd / "depth" / f"{im:06d}.png"), cv2.IMREAD_UNCHANGED) * cam["depth_scale"]
         for g, gt in enumerate(gts):
@@ -150,9 +150,9 @@ def test_depth_lies_on_posed_model(tiny_dataset):
     assert errors and max(errors) <= 1.0, errors
 
 
-def test_marker_ground_truth_matches_marker_masks(tiny_dataset):
+def test_marker_ground_truth_matches_marker_masks(any_camera_dataset):
     checked_visible = checked_hidden = 0
-    for sd, im, gts, cam in _views(tiny_dataset):
+    for sd, im, gts, cam in _views(any_camera_dataset):
         K = np.array(cam["cam_K"]).reshape(3, 3)
         markers = json.loads((sd / "scene_markers.json").read_text())[str(im)]
         for variant in ("marker", "markeraug"):
@@ -172,7 +172,7 @@ def test_marker_ground_truth_matches_marker_masks(tiny_dataset):
                 _, d, _ = trimesh.proximity.closest_point(LIB.get(m["obj_id"]).trimesh, [m["center_model"]])
                 assert d[0] == pytest.approx(m["radius"], abs=0.05)
                 u, v = project(K, np.eye(3), np.zeros(3), np.array([m["center_cam"]]))[0]
-                r_px = K[0, 0] * m["radius"] / m["center_cam"][2]
+                r_px = max(K[0, 0], K[1, 1]) * m["radius"] / m["center_cam"][2]
                 if m["visible"]:
                     checked_visible += 1
                     assert m["px_count"] > 0
@@ -186,9 +186,9 @@ def test_marker_ground_truth_matches_marker_masks(tiny_dataset):
     assert checked_visible > 0 and checked_hidden > 0
 
 
-def test_twins_differ_only_near_markers(tiny_dataset):
+def test_twins_differ_only_near_markers(any_camera_dataset):
     diffs = []
-    for sd, im, gts, cam in _views(tiny_dataset):
+    for sd, im, gts, cam in _views(any_camera_dataset):
         plain = read_image(sd / "rgb" / f"{im:06d}.png").astype(float)
         d_plain = cv2.imread(str(sd / "depth" / f"{im:06d}.png"), cv2.IMREAD_UNCHANGED)
         for variant in ("marker", "markeraug"):
@@ -264,11 +264,11 @@ def test_same_seed_same_labels(tiny_dataset, tiny_dataset_again):
                 assert p.read_bytes() == q.read_bytes(), p
 
 
-def test_labels_cast_at_the_scene_meshes_equal_the_cycles_label_renders(tiny_dataset):
+def test_labels_cast_at_the_scene_meshes_equal_the_cycles_label_renders(any_camera_dataset):
     """An independent path to the labels: pixel-centre rays cast by Embree at the world meshes of
     scene_world.json, the room and the marker spheres give the same masks and depth as Cycles."""
     from datagen.bench import bench_raycast_labels
-    r = bench_raycast_labels(tiny_dataset, max_views=4)
+    r = bench_raycast_labels(any_camera_dataset, max_views=4)
     d = r["pixels_differing"]
     assert r["views"] == 4
     assert d["mask"] + d["mask_visib"] + d["mask_marker"] + d["depth"] <= 1e-3 * r["pixels"], d

@@ -153,6 +153,24 @@ def test_a_render_from_before_camera_only_shadows_resumes_with_bounce_shadows_on
     assert (old / "recipe.yaml").read_bytes() == written
 
 
+def test_a_render_from_before_denoise_prefilter_resumes_as_it_was_made(tiny_dataset, tmp_path):
+    """A recipe.yaml that predates `render.denoise_prefilter`: without a denoiser the field changes nothing,
+    so the render resumes under today's defaults; with oidn its guides were prefiltered accurately, so
+    resuming with today's fast prefilter is refused by the field's name."""
+    old = tmp_path / "old"
+    shutil.copytree(tiny_dataset, old)
+    body = yaml.safe_load((old / "recipe.yaml").read_text())
+    assert body["render"].pop("denoise_prefilter") == "fast" and body["render"]["denoiser"] == "none"
+    (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+    written = (old / "recipe.yaml").read_bytes()
+    datagen("render", TINY, "--out", old, *TINY_ARGS)  # resumes: every scene is there, nothing rendered
+    assert (old / "recipe.yaml").read_bytes() == written
+    body["render"]["denoiser"] = "oidn"
+    (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+    _assert_fails(datagen("render", TINY, "--out", old, *TINY_ARGS, "--denoiser", "oidn", check=False),
+                  "render.denoise_prefilter")
+
+
 def test_user_models_folder_and_texture_folder_render(tmp_path):
     """A YCB-V-style models folder (textured PLY, own ids, no markers.json) and a folder of room images."""
     import json

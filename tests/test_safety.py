@@ -258,13 +258,36 @@ def test_interrupted_inpaint_rerun_with_another_backend_never_mix(ds, tmp_path, 
         with pytest.raises(KeyboardInterrupt):
             inpaint_dataset(ds, backend="telea", progress=False)
     assert read_record(scenes(ds)[0] / "rgb_inpaint")["options"]["backend"] == "telea"
-    rec = inpaint_dataset(ds, progress=False)  # back to the default: only the scene made with telea is redone
-    assert rec["complete"] and rec["scenes_made"] == 1
+    rec = inpaint_dataset(ds, backend=driver.DEFAULT_BACKEND, progress=False)  # back: only telea's scene is redone
+    assert rec["complete"] and rec["scenes_made"] == 1 and "note" not in rec
     for sd in scenes(ds):
-        assert read_record(sd / "rgb_inpaint")["options"]["backend"] == "fsr"
+        assert read_record(sd / "rgb_inpaint")["options"]["backend"] == driver.DEFAULT_BACKEND
     assert {sd.name: _digest(sd / "rgb_inpaint") for sd in scenes(ds)} == _fresh_iii(ds, tmp_path)
-    # and the same command again does nothing
+    # and the same command again does nothing, with or without the backend named
+    assert inpaint_dataset(ds, backend=driver.DEFAULT_BACKEND, progress=False)["scenes_made"] == 0
     assert inpaint_dataset(ds, progress=False)["scenes_made"] == 0
+
+
+def test_a_folder_made_with_the_old_default_is_kept_by_a_rerun_without_options(ds):
+    """fsr was the default before the learned remover: a rerun that names no backend resumes and keeps
+    such a folder (and says so) instead of silently redoing it with the new default or refusing it."""
+    make_masks(ds, progress=False)
+    inpaint_dataset(ds, backend=driver.OLD_DEFAULT_BACKEND, progress=False)
+    before = {sd.name: _digest(sd / "rgb_inpaint") for sd in scenes(ds)}
+    p = datagen("inpaint", ds, "--no-progress")
+    assert "0 scene(s) made" in p.stdout and f"made with {driver.OLD_DEFAULT_BACKEND} (feather), kept" in p.stderr
+    assert f"--backend {driver.DEFAULT_BACKEND} to redo it" in p.stderr, p.stderr
+    assert {sd.name: _digest(sd / "rgb_inpaint") for sd in scenes(ds)} == before
+    for sd in scenes(ds):
+        assert read_record(sd / "rgb_inpaint")["options"]["backend"] == driver.OLD_DEFAULT_BACKEND
+    # variants: an OUT whose III the old default made is reused, not refused; naming the new default redoes it
+    old = driver.OLD_DEFAULT_BACKEND
+    datagen("variants", ds, "--out", ds.parent / "V", "--variants", "III", "--inpaint-backend", old, "--no-progress")
+    made = _digest(ds.parent / "V" / "III")
+    p = datagen("variants", ds, "--out", ds.parent / "V", "--variants", "III", "--no-progress")
+    assert f"made with {old} (feather), kept" in p.stderr and _digest(ds.parent / "V" / "III") == made, p.stderr
+    _fails(datagen("variants", ds, "--out", ds.parent / "V", "--variants", "III", "--inpaint-backend",
+                   driver.DEFAULT_BACKEND, "--no-progress", check=False), f"inpaint.backend: '{old}' -> 'learned'")
 
 
 # ----------------------------------------------------------------------------- validated before written
@@ -624,9 +647,10 @@ REFUSED = {  # command: (arguments, with {root} for the fixture's folder; what t
                                                      "was not written by `datagen inpaint`"),
     "inpaint: --name a BOP split": (["inpaint", "{root}/R", "--name", "train_pbr"], "BOP split"),
     "variants: III with another backend (#24)": (["variants", "{root}/R", "--out", "{root}/V", "--variants", "I,III",
-                                                  "--inpaint-backend", "telea"], "inpaint.backend: 'fsr' -> 'telea'"),
-    "variants: III with another second pass": (["variants", "{root}/R", "--out", "{root}/V", "--variants", "III",
-                                                "--inpaint-mode", "8x"], "inpaint.mode: 'feather' -> '8x'"),
+                                                  "--inpaint-backend", "telea"], "inpaint.backend: 'learned' -> 'telea'"),
+    "variants: III with a second pass the remover has not": (["variants", "{root}/R", "--out", "{root}/V",
+                                                               "--variants", "III", "--inpaint-mode", "8x"],
+                                                              "the learned remover takes M0, M4 and M8 in one pass"),
     "perturb: other sigmas": (["perturb", "{root}/V/I", "--out", "{root}/N", "--sigma-r", "2", "--sigma-t", "1"],
                               "sigma_r_deg: 1.0 -> 2.0"),
     "perturb: a grid with one point made otherwise": (["perturb", "{root}/V/I", "--out", "{root}/G", "--grid"],

@@ -14,7 +14,7 @@ from datagen.bop.validate import validate
 from datagen.perturb import sample_noise
 
 from conftest import TINY, datagen
-from helpers import read_mask, scenes
+from helpers import far_from, read_mask, scenes
 
 
 def _digest(root):
@@ -81,7 +81,9 @@ def test_every_written_dataset_validates(tiny_dataset, render_with_test, variant
 
 @pytest.mark.slow
 def test_variants_content(render_with_test, variants):
+    from datagen.inpaint.learned import DEFAULT_MODEL, load_remover
     src = render_with_test / "train_pbr"
+    reach = load_remover(DEFAULT_MODEL, "cpu")[1]["reach"]
     for sd in scenes(variants / "I"):
         s = sd.name
         # I and II carry identical labels (the same files, linked)
@@ -94,7 +96,8 @@ def test_variants_content(render_with_test, variants):
             ii = cv2.imread(str(p))
             iii = cv2.imread(str(variants / "III/train_pbr" / s / "rgb" / p.name))
             m8 = read_mask(src / s / "mask_marker_d8" / p.name)
-            assert np.array_equal(ii[~m8], iii[~m8]) and not np.array_equal(ii[m8], iii[m8])
+            far = far_from(m8, reach)  # III's default remover may fix shadows up to its reach beyond M8
+            assert np.array_equal(ii[far], iii[far]) and not np.array_equal(ii[m8], iii[m8])
         assert (variants / "I/test" / "000000" / "rgb").is_dir() and (variants / "I/test_marker/000000/rgb").is_dir()
     man = json.loads((variants / "V" / "manifest.json").read_text())
     n = man["counts"]["scenes"]
@@ -217,6 +220,38 @@ def test_validate_catches_a_non_orthonormal_rotation(broken):
     sd = scenes(broken)[0]
     _edit_json(sd / "scene_gt.json", lambda d: d["0"][0].update(cam_R_m2c=[x * 1.1 for x in d["0"][0]["cam_R_m2c"]]))
     assert "is not a rotation" in _problems(broken)
+
+
+@pytest.mark.slow
+def test_benchmark_ground_truth_off_orthonormal_is_validated_and_scored(broken, tmp_path):
+    """Real BOP ground truth is up to ~1e-2 off orthonormal (an LM-O test scene: median 2.2e-4, max
+    9.6e-3). Labels that far off pass `validate` and are scored by `evaluate` (their own rotations,
+    orthonormalised, as the estimates: every instance right); R = 2I and NaN are still refused."""
+    for record in broken.rglob(".content.datagen.json"):  # as a benchmark ships it: no datagen records
+        record.unlink()
+    rng = np.random.default_rng(0)
+    rows, worst = ["scene_id,im_id,obj_id,score,R,t,time"], 0.0
+    for sd in scenes(broken):
+        gt = json.loads((sd / "scene_gt.json").read_text())
+        for im, insts in gt.items():
+            for inst in insts:
+                R = np.array(inst["cam_R_m2c"]).reshape(3, 3)
+                rows.append(f"{int(sd.name)},{im},{inst['obj_id']},1.0,{' '.join(map(str, R.ravel()))},"
+                            f"{' '.join(map(str, inst['cam_t_m2c']))},-1")
+                Rn = R + rng.uniform(-4e-3, 4e-3, (3, 3))
+                worst = max(worst, float(np.abs(Rn @ Rn.T - np.eye(3)).max()))
+                inst["cam_R_m2c"] = Rn.ravel().tolist()
+        (sd / "scene_gt.json").write_text(json.dumps(gt))
+    assert 5e-3 < worst < 2e-2, worst
+    assert validate(broken).ok, validate(broken).problems
+    (tmp_path / "est.csv").write_text("\n".join(rows) + "\n")
+    ev = datagen("evaluate", "--dataset", broken, "--split", "train_pbr", "--results", tmp_path / "est.csv",
+                 "--out", tmp_path / "ev")
+    res = json.loads((tmp_path / "ev.json").read_text())["overall"]
+    assert res["instances"] >= 4 and res["missing"] == 0 and res["add_s"] == pytest.approx(100.0), ev.stdout
+    for bad, needle in ((2 * np.eye(3), "not orthonormal"), (np.full((3, 3), np.nan), "needs cam_R_m2c (9 numbers)")):
+        _edit_json(scenes(broken)[0] / "scene_gt.json", lambda d: d["0"][0].update(cam_R_m2c=bad.ravel().tolist()))
+        assert needle in _problems(broken)
 
 
 @pytest.mark.slow

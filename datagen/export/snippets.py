@@ -318,7 +318,8 @@ def config_module(trainer: str, name: str, names: dict[int, str], scene_ids: dic
                  "    # the exported xyz_crop's (the full silhouette clipped to the image), what AMODAL_CLIP means",
                  '    BBOX_TYPE="VISIB",',
                  "    POSE_NET=dict(",
-                 "        XYZ_ONLINE=False,  # read the exported train_pbr/xyz_crop/ (no renderer needed)",
+                 "        XYZ_ONLINE=False,  # read the exported train_pbr/xyz_crop/ (no online rendering; their EGL",
+                 "        # renderer must still be built: main_gdrn.py imports it, see TRAINING.md)",
                  f"        NUM_CLASSES={len(names)},",
                  f"        GEO_HEAD=dict(NUM_REGIONS={fps_count}),{regions}",
                  "    ),"]
@@ -810,8 +811,29 @@ def _gdrn_howto(trainer: str, name: str, names: dict[int, str], scene_ids: dict,
     cfg_list = "\n".join(f"   - {k}" for k in cfg_keys)
     added = "\n".join(f"   - `{dst}` (the same text as `{src}` here)" for src, dst in new.items())
     guards = "".join(f";\n   - into `{path}`: a check that {why}" for path, _, _, _, why in t["guards"])
-    render_cache = ("\nTheir renderer (used with `TEST.USE_DEPTH_REFINE` or `DEBUG` only) caches models by path in "
-                    "`$GDRN/.cache/`:\n`rm -f $GDRN/.cache/models_*.pkl` after a re-export." if trainer == "gdrnpp" else "")
+    render_cache = ("\nTheir renderer (imported by every run; it renders with `XYZ_ONLINE=True`, `TEST.USE_DEPTH_REFINE` "
+                    "or `DEBUG`) caches models by path in `$GDRN/.cache/`:\n`rm -f $GDRN/.cache/models_*.pkl` after a "
+                    "re-export." if trainer == "gdrnpp" else "")
+    # what each trainer needs compiled before its main_gdrn.py runs at all
+    if trainer == "gdrnpp":
+        build = f"""
+
+**Build their EGL renderer first**, even though this export needs no rendering (`XYZ_ONLINE=False`):
+`{t["scripts"]}/main_gdrn.py` imports `core/gdrn_modeling/engine/engine_utils.py`, whose line 7 imports
+`lib.egl_renderer.egl_renderer_v3`, which loads the compiled `lib/egl_renderer/CppEGLRenderer` (and
+PyOpenGL and pyassimp): training and testing both fail at that import without it.
+
+    cd $GDRN && sh lib/egl_renderer/compile_cpp_egl_renderer.sh   # needs the EGL and OpenGL headers (e.g. libegl1-mesa-dev, libgl1-mesa-dev)
+    cd $GDRN && python -c "import lib.egl_renderer.egl_renderer_v3"   # prints nothing once it is built
+
+Nothing else of theirs needs building for this export: the FPS points (`models/fps_points.pkl`)
+and the xyz targets (`train_pbr/xyz_crop/`) come with it."""
+    else:
+        build = """
+
+Their renderer need not be built for this export: `main_gdrn.py` and what it imports at start
+(`engine.py`, `engine_utils.py`) import none, and the FPS points (`models/fps_points.pkl`) and
+the xyz targets (`train_pbr/xyz_crop/`) come with it, so their FPS and xyz tools are not needed."""
     split_lines = ", ".join(f"`{s}`" for s in [*train, *(f"{name}_bop_{s}" for s in tests)])
     test_steps = ""
     if first:
@@ -840,7 +862,7 @@ shell where
 
 Install {t["title"]} as its README says, then the pins their code needs, which their requirements leave open:
 
-    pip install "chardet<7" "numpy<1.24" "pytorch_lightning==1.7.7" "torchmetrics<0.12"
+    pip install "chardet<7" "numpy<1.24" "pytorch_lightning==1.7.7" "torchmetrics<0.12" "setuptools<81"
 
 - `chardet<7`: with chardet 7, their `lib/utils/is_binary_file.py` takes binary PLY models for text and
   `load_ply` fails with a UnicodeDecodeError;
@@ -848,7 +870,10 @@ Install {t["title"]} as its README says, then the pins their code needs, which t
 - `pytorch_lightning==1.7.7`: their `main_gdrn.py` and `core/utils/my_checkpoint.py` import
   `pytorch_lightning.lite.LightningLite` and `pytorch_lightning.lite.wrappers._LiteModule`, which
   1.8 and later no longer have (ModuleNotFoundError: pytorch_lightning.lite.wrappers); its
-  `torchmetrics` must be older than 0.12 (ImportError: `_compare_version`).
+  `torchmetrics` must be older than 0.12 (ImportError: `_compare_version`);
+- `setuptools<81`: `pytorch_lightning` 1.7.7 imports `pkg_resources`, which setuptools 81 and later
+  no longer ship (ModuleNotFoundError: No module named 'pkg_resources'), and without the pin this
+  same `pip install` may upgrade setuptools past it; `python -c "import pytorch_lightning"` checks it.{build}
 
 **Their scripts hide failures**: `main()` in `{t["scripts"]}/main_gdrn.py` is wrapped in loguru's
 `@logger.catch`, which logs the exception and returns, so `train_gdrn.sh` and `test_gdrn.sh` exit 0

@@ -131,9 +131,8 @@ class LamaBackend:
             raise DatagenError(f"{weights}: LaMa weights file not found")
         import torch
         self.torch = torch
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = device
+        from ..pose.train import pick_device
+        self.device = device = pick_device(device)
         try:
             self.model = torch.jit.load(str(weights), map_location=device).eval()
         except Exception as e:  # torch raises RuntimeError or ValueError for bad archives

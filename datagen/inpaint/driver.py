@@ -22,10 +22,16 @@ from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import get_backend, is_remover, read_regions
 from .passes import MODES, REMOVER_MODE, run_passes
 
-# Chosen by the fidelity report on the default dataset (README, "Marker removal"): FSR continues
-# texture and beats the diffusion backends; the feathered second pass beats the paper's second pass.
-DEFAULT_BACKEND = "fsr"
+# The learned remover with its shipped model: closest to the markerless twin of all backends, and the
+# only one that beat leaving the markers in on every measurement (README, "Marker removal": tiny at
+# 320x240 inside M8, raw 18.9 dB, fsr/feather 22.7, learned 24.9; the issue's run of the same recipe had
+# fsr/feather below raw). The classical backends' second pass is the feathered one, which beats the
+# paper's; a remover runs its own ('joint') mode.
+DEFAULT_BACKEND = "learned"
 DEFAULT_MODE = "feather"
+# The default until the learned remover replaced it: folders made with it are kept on a rerun that names
+# no backend (resolve_backend), never silently redone or refused.
+OLD_DEFAULT_BACKEND = "fsr"
 
 
 def mask_pair(record: dict) -> tuple[str, str]:
@@ -123,34 +129,74 @@ def check_inpaint_folders(dataset: Path, split: str, name: str) -> None:
                                f"choose another --name")
 
 
+def recorded_backend(dataset: Path, split: str, name: str) -> tuple[str, str] | None:
+    """The backend and mode inpaint.json records for `split/name`, where that folder was made with a
+    backend that takes no model or weights file (those a rerun cannot know without the file)."""
+    path = Path(dataset) / "inpaint.json"
+    r = (read_json(path) if path.is_file() else {}).get(f"{split}/{name}") or {}
+    o = r.get("options") or {}
+    if o.get("backend") in (None, "learned", "lama"):
+        return None
+    return o["backend"], o.get("mode", DEFAULT_MODE)
+
+
+def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str | None,
+                    where: str) -> tuple[str, str, str | None]:
+    """The backend and mode to run, and a note for the user. Given ones win; with none given, a folder
+    made with another backend (`prev`, e.g. fsr, the default before the learned remover) keeps it, so a
+    rerun without options resumes it instead of silently redoing it; otherwise the defaults."""
+    if backend is None and prev is not None and prev[0] != DEFAULT_BACKEND:
+        b, m = prev[0], mode or prev[1]
+        return b, m, (f"{where}: made with {b} ({m}), kept: a run that names no backend keeps the one a folder was "
+                      f"made with; the default is now {DEFAULT_BACKEND} (README, \"Marker removal\"); pass --backend "
+                      f"{DEFAULT_BACKEND} to redo it with the default")
+    backend = backend or DEFAULT_BACKEND
+    if backend == "learned":
+        if mode not in (None, REMOVER_MODE):
+            raise DatagenError(f"--mode {mode}: the learned remover takes M0, M4 and M8 in one pass of its own "
+                               f"('{REMOVER_MODE}'); the second-pass modes {list(MODES)} are the classical backends' "
+                               f"(e.g. --backend fsr --mode {mode})")
+        return backend, REMOVER_MODE, None
+    if mode == REMOVER_MODE:
+        raise DatagenError(f"--mode {mode}: the learned remover's one pass; {backend} fills holes in one of "
+                           f"{list(MODES)}")
+    return backend, mode or DEFAULT_MODE, None
+
+
 def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
-                    backend: str = DEFAULT_BACKEND, name: str = "rgb_inpaint", mode: str = DEFAULT_MODE,
+                    backend: str | None = None, name: str = "rgb_inpaint", mode: str | None = None,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True,
                     remover: str | Path | None = None, workers: int = 1) -> dict:
     """Inpaint every image of the variant. Scenes already inpainted with the same options and inputs are
     kept (a rerun resumes); scenes made with other options are redone; `inpaint.json` records the
-    settings when every scene is done. The learned backend uses `remover` (default: the shipped model).
+    settings when every scene is done. `backend` None: the default (learned), or the backend the folder
+    was made with (resolve_backend); the record's 'note' says when that happened. The learned backend
+    uses `remover` (default: the shipped model).
     `workers` > 1 inpaints that many scenes at once in spawned processes of one thread each (0: one per
     core); every image is removed alone, so the output is the same byte for byte."""
     dataset = Path(dataset)
     check_name(split, "--split")
     check_name(variant, "--variant")
     check_name(name, "--name", reserved=INPUT_FOLDERS)
-    if mode not in MODES:
+    if mode is not None and mode not in (*MODES, REMOVER_MODE):
         raise DatagenError(f"--mode must be one of {list(MODES)}, got '{mode}'")
     if not dataset.is_dir():
         raise DatagenError(f"{dataset}: dataset folder not found")
+    backend, mode, note = resolve_backend(recorded_backend(dataset, split, name), backend, mode,
+                                          f"{dataset / split}/*/{name}/")
     fn = get_backend(backend, lama_weights=lama_weights, remover=remover, device=device)
     if is_remover(fn):
-        rec = load_masks_record(dataset, split, variant)
-        fn.check_masks(rec["dilations"], rec["element"], dataset / "masks.json")
         remover, mode = fn.path, REMOVER_MODE
     if workers < 0:
         raise DatagenError(f"--workers must be 0 (one per core) or more, got {workers}")
     workers = workers or (os.cpu_count() or 1)
-    with output_lock(dataset):
-        return _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress,
-                               remover if is_remover(fn) else None, device, workers)
+    with output_lock(dataset):  # masks.json read under the lock: no other writer is changing it
+        if is_remover(fn):
+            masks = load_masks_record(dataset, split, variant)
+            fn.check_masks(masks["dilations"], masks["element"], dataset / "masks.json")
+        rec = _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress,
+                              remover if is_remover(fn) else None, device, workers)
+    return dict(rec, note=note) if note else rec
 
 
 _WORKER: dict = {}  # in a worker process: the backend it built and the dataset's models
@@ -168,19 +214,27 @@ def _worker_init(parent: int, backend: str, lama_weights, remover, device: str, 
     _WORKER["models"] = AlbedoModels(dataset / "models") if albedo else None
 
 
-def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mode: str) -> None:
-    _inpaint_scene(sd, sj, name, options, inputs, _WORKER["fn"], mode, _WORKER["models"])
+def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mode: str) -> dict:
+    return _inpaint_scene(sd, sj, name, options, inputs, _WORKER["fn"], mode, _WORKER["models"])
 
 
-def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models) -> None:
-    """One scene's images into a temporary folder, published whole as `sd/name`."""
+PARTS = ("read", "prior", "remove", "write")  # where an inpainted image's time goes
+
+
+def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models) -> dict:
+    """One scene's images into a temporary folder, published whole as `sd/name`; returns the seconds
+    spent on each of PARTS (reading images, masks and labels; the albedo prior; removal; writing)."""
     tmp = sd / f".{name}.tmp_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
+    sec = dict.fromkeys(PARTS, 0.0)
     try:
+        t0 = time.perf_counter()
         gt = read_json(sd / "scene_gt.json") if options.get("regions") else {}
         cams = read_json(sd / "scene_camera.json") if options.get("albedo") else {}
+        sec["read"] += time.perf_counter() - t0
         for _, im, img_p, m4_p, m8_p, m0_p in sj:
+            t0 = time.perf_counter()
             img = read_image(img_p)
             m4 = read_image(m4_p, unchanged=True) > 0
             m8 = read_image(m8_p, unchanged=True) > 0
@@ -189,16 +243,25 @@ def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn
             if regions is not None and regions.shape != m8.shape:
                 raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
                                    f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
+            t1 = time.perf_counter()
             albedo = None
             if options.get("albedo") and m0 is not None:  # None without regions
                 K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
                 albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0, fn.albedo_margin(m0),
                                      where=f"{sd / 'scene_gt.json'}: image {im}")
+            t2 = time.perf_counter()
             _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
+            t3 = time.perf_counter()
             write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
+            t4 = time.perf_counter()
+            for part, dt in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                sec[part] += dt
+        t0 = time.perf_counter()
         publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
+        sec["write"] += time.perf_counter() - t0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    return sec
 
 
 def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover, device,
@@ -227,6 +290,7 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     from tqdm import tqdm
     t0 = time.perf_counter()
     made = 0
+    parts = dict.fromkeys(PARTS, 0.0)
     todo = [(sd, sj, _inputs(sd, options)) for sd, sj in by_scene.items()]
     todo = [(sd, sj, inputs) for sd, sj, inputs in todo if not is_current(sd / name, STAGE, options, inputs)]
     bar = tqdm(total=len(by_scene), initial=len(by_scene) - len(todo), desc=f"inpaint {backend}", unit="scene",
@@ -234,7 +298,8 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     if workers <= 1 or len(todo) <= 1:
         models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
         for sd, sj, inputs in todo:
-            _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models)
+            for k, v in _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models).items():
+                parts[k] += v
             made += 1
             bar.update()
     else:
@@ -248,7 +313,8 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
             futs = [pool.submit(_worker_scene, sd, sj, name, options, inputs, mode) for sd, sj, inputs in todo]
             try:
                 for f in as_completed(futs):
-                    f.result()
+                    for k, v in f.result().items():
+                        parts[k] += v
                     made += 1
                     bar.update()
             except BaseException:
@@ -259,6 +325,9 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     record = {"name": name, "split": split, "variant": variant, "backend": backend, "mode": mode,
               "masks": options["masks"], "dilations": rec["dilations"], "element": rec["element"],
               "images": len(jobs), "seconds": round(seconds, 3), "scenes_made": made,
+              "images_made": sum(len(sj) for _, sj, _ in todo),
+              # seconds per image made by part, summed over the worker processes (their wall time is `seconds`)
+              "seconds_per_image": {k: round(v / max(1, sum(len(sj) for _, sj, _ in todo)), 5) for k, v in parts.items()},
               "lama_weights": str(lama_weights) if backend == "lama" else None,
               "remover": str(remover) if remover is not None else None,
               "options": options, "complete": True}

@@ -238,7 +238,8 @@ def markdown(rep: dict) -> str:
         lines.append(f"| {m} | {_fmt(s['m8']['psnr'])} | {_fmt(s['m8']['ssim'], 4)} | {_fmt(s['m8']['mae'])} | "
                      f"{_fmt(s['influence']['psnr'])} | {_fmt(s['influence']['ssim'], 4)} | "
                      f"{_fmt(s['image']['psnr'])} | {_fmt(s['image']['ssim'], 4)} |")
-    lines += ["", "Seconds per image:", ""]
+    lines += ["", "Seconds per image (the hole filling, or a remover's albedo prior and removal, the first image's "
+              "set-up included: `datagen inpaint`'s prior + remove parts, without its reading and writing):", ""]
     for b, d in rep["seconds_per_image"].items():
         lines.append(f"- {b}: " + ", ".join(f"{m} {s:.3f}" for m, s in d.items()))
     return "\n".join(lines) + "\n"

@@ -197,10 +197,9 @@ class LearnedRemover:
     """The `learned` backend: removes markers, their shadows and reflections from one image at once."""
 
     def __init__(self, path: str | Path | None = None, device: str = "auto"):
+        from ..pose.train import pick_device
         self.path = Path(path) if path else DEFAULT_MODEL
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
+        self.device = pick_device(device)
         self.net, self.config, self.training = load_remover(self.path, self.device)
         self.net.eval()
 
@@ -321,11 +320,13 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
             raise DatagenError(f"{path}: the default marker remover is not built; run `make remover` (or give "
                                f"--remover MODEL from `datagen train-remover`)")
         raise DatagenError(f"{path}: remover model file not found")
-    from ..pose.train import load_weights
-    try:
-        blob = load_weights(path, device, keys={})  # the unpickling only: a remover file is checked below
+    from ..pose.train import load_weights, non_finite
+    try:  # the unpickling only, onto the CPU (the device was checked by the caller): a remover file is checked below
+        blob = load_weights(path, "cpu", keys={}, finite=False)
     except DatagenError as e:  # the weights-only unpickler refused it: say why, not how to retrain a pose run
         why = str(e).split("(", 1)[-1].split(")")[0][:200]
+        if why.startswith("no torch file"):  # a text file, an empty one: not something torch wrote
+            raise _bad(path, why) from None
         raise _bad(path, f"not a weights-only model file: a pickle of Python objects, or corrupt ({why})") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT or not isinstance(blob.get("config"), dict):
         raise _bad(path, f"not a {FORMAT} file (no 'format': '{FORMAT}' and config)")
@@ -344,6 +345,11 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise _bad(path, f"weights do not fit the network its config describes ({first[:200]})") from None
+    found = non_finite(blob["state_dict"])
+    if found:  # NaN weights fill every marker with NaN, written as black
+        where, bad, total = found
+        raise _bad(path, f"tensor '{where}' holds {bad} NaN or infinite value(s) of {total} (a diverged or "
+                         f"damaged training)")
     return net.to(device), cfg, blob.get("training", {})
 
 

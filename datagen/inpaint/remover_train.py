@@ -202,14 +202,18 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
     if steps < 1 or batch < 1 or crop < 16 or crop % 16:
         raise DatagenError(f"--steps and --batch must be >= 1 and --crop a multiple of 16 (>= 16); got steps {steps}, "
                            f"batch {batch}, crop {crop}")
+    from ..pose.train import pick_device
+    dev = pick_device(device)  # before anything else: a GPU that is not there is a message, not a traceback
     if out.is_dir():
         raise DatagenError(f"{out}: is a folder; --out names the model file to write (e.g. remover.pt)")
+    for d in datasets:  # the model and its checkpoint beside it would land among the input's images
+        if d.resolve() in out.resolve().parents:
+            raise DatagenError(f"--out {out}: is inside the input dataset {d}, which is never written; write the "
+                               f"model beside it (e.g. --out {d.resolve().parent / 'remover.pt'})")
     if out.exists():
         load_remover(out, "cpu")  # only a remover file is ever replaced (exit 2 names it otherwise)
     cfg = dict(DEFAULT_CONFIG, reach=int(reach) if reach else DEFAULT_CONFIG["reach"],
                widths=[int(w) for w in widths] if widths else DEFAULT_CONFIG["widths"])
-    from ..pose.train import pick_device
-    dev = pick_device(device)
     pairs = [p for d in datasets for p in load_pairs(d, split, list(variants), albedo=uses_albedo(cfg))]
     # the markers' size it learns from: inference removes larger ones at the scale of this one
     radii = [r for r in (marker_radius(p.m0) for p in pairs) if r is not None]
@@ -288,6 +292,11 @@ def _resume(ckpt: Path, settings: dict, net, opt, sched, dev) -> tuple[int, list
         raise DatagenError(f"{ckpt}: unreadable remover checkpoint ({str(e).strip()[:160]}); {fix}") from None
     if not isinstance(c, dict) or c.get("format") != "datagen-remover-checkpoint":
         raise DatagenError(f"{ckpt}: not a remover checkpoint; {fix}")
+    from ..pose.train import non_finite
+    found = non_finite({"net": c.get("net"), "opt": c.get("opt")})
+    if found:
+        raise DatagenError(f"{ckpt}: tensor '{found[0]}' holds {found[1]} NaN or infinite value(s) of {found[2]} (a "
+                           f"diverged or damaged training); {fix}")
     if c.get("settings") != settings:
         other = sorted(k for k in settings if (c.get("settings") or {}).get(k) != settings[k])
         raise DatagenError(f"{ckpt}: an unfinished training with other settings ({', '.join(other)}); rerun with "

@@ -16,7 +16,7 @@ from ..bop.reader import label_pose, list_scenes
 from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import check_size, read_json, write_bytes_atomic, write_json_atomic
-from ..geometry import rotation_problem
+from ..geometry import ROTATION_TOL, rotation_problem
 from .metrics import (add, add_or_adds, adds, auc, is_symmetric, model_points, recall, rotation_error_deg,
                       translation_error_mm)
 from ..ply import read_ply
@@ -24,9 +24,12 @@ from ..ply import read_ply
 CSV_FIELDS = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 # The largest BOP test sets have ~10^4 targets, ~2 MB of results; 256 MiB holds about a million rows.
 RESULTS_MAX_BYTES = 256 << 20
-# Estimated rotations are written by other tools, often rounded to 4-6 decimals (~1e-4 off
-# orthonormal); 1e-3 passes those and refuses any matrix that is not a rotation.
-RESULTS_ROTATION_TOL = 1e-3
+# Estimated rotations are written by other tools, often rounded to 4-6 decimals (~1e-4 off orthonormal),
+# and an oracle's results repeat the benchmark's own labels (LM-O's up to 9.6e-3 off): the labels'
+# tolerance passes both and refuses any matrix that is not a rotation (a 1 % scale is 2e-2 off).
+RESULTS_ROTATION_TOL = ROTATION_TOL
+# A translation farther than 10 km from the camera is no pose estimate (t = 1e308 overflowed the metrics).
+RESULTS_MAX_T_MM = 1e7
 
 
 def write_results_csv(path: Path, rows: list[dict]) -> None:
@@ -61,6 +64,9 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
                     raise ValueError(f"R needs 9 numbers and t 3 (got {R.size} and {t.size})")
                 if not (np.isfinite(R).all() and np.isfinite(t).all()):
                     raise ValueError("non-finite R or t")
+                if np.abs(t).max() > RESULTS_MAX_T_MM:
+                    raise ValueError(f"t {' '.join(f'{v:g}' for v in t)} is farther than {RESULTS_MAX_T_MM:g} mm (10 km) "
+                                     f"from the camera; t is in millimetres, as BOP writes it")
                 problem = rotation_problem(R, RESULTS_ROTATION_TOL)
                 if problem:
                     raise ValueError(f"R {problem}; write the estimated rotation itself (9 numbers, row-major), "

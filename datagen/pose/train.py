@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import pickle
 import sys
 import time
 from pathlib import Path
@@ -58,10 +57,32 @@ def dataset_fingerprint(dataset: Path) -> dict:
             "hash": hashlib.sha256(json.dumps(objs, sort_keys=True).encode()).hexdigest()[:12]}
 
 
-def pick_device(name: str) -> torch.device:
+def pick_device(name: str, option: str = "--device") -> torch.device:
+    """auto (CUDA when torch sees a GPU, else the CPU), cpu, cuda or cuda:N, checked to exist on this
+    machine before any work starts: a missing GPU is a message naming the option, not a traceback
+    (or a model file called corrupt) later."""
+    name = str(name)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda", "mps"):
+        raise DatagenError(f"{option} '{name}': not a device datagen runs torch on; use auto (a GPU when torch "
+                           f"sees one), cpu, cuda or cuda:N")
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            raise DatagenError(f"{option} {name}: torch sees no CUDA GPU on this machine (torch {torch.__version__}, "
+                               f"built for CUDA {torch.version.cuda or 'none: a CPU-only build'}); use {option} cpu "
+                               f"or auto")
+        if dev.index is not None and dev.index >= n:
+            raise DatagenError(f"{option} {name}: this machine has {n} CUDA GPU(s), cuda:0..cuda:{n - 1}; choose one "
+                               f"of them")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise DatagenError(f"{option} {name}: Apple's MPS is not available on this machine; use {option} cpu or auto")
+    return dev
 
 
 class ObjectTables:
@@ -131,14 +152,23 @@ class WeightAverage:
         return self.avg.module.state_dict()
 
 
-def load_weights(path: Path, dev, keys: dict = MODEL_KEYS, fix: str = "retrain with `datagen train`") -> dict:
-    """A checkpoint or model file: tensors and plain data only, with the keys and types `train` writes.
-    torch's weights-only unpickler refuses any other object, so opening someone else's run folder never
-    runs their code; `fix` ends the message of a file that is not ours."""
+def load_weights(path: Path, dev, keys: dict = MODEL_KEYS, fix: str = "retrain with `datagen train`",
+                 finite: bool = True) -> dict:
+    """A checkpoint or model file: tensors and plain data only, with the keys and types `train` writes,
+    and (`finite`) no NaN or infinite value in any tensor. torch's weights-only unpickler refuses any
+    other object, so opening someone else's run folder never runs their code; `fix` ends the message of
+    a file that is not ours."""
     try:
         obj = torch.load(path, map_location=dev, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+    except Exception as e:  # UnpicklingError, RuntimeError, EOFError, ...; a text file: KeyError or IndexError
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        try:
+            with open(path, "rb") as f:
+                head = f.read(24)
+        except OSError:
+            head = b"PK"
+        if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip archive nor a legacy pickle
+            first = f"no torch file at all: it {'begins ' + repr(head) if head else 'is empty'}"
         raise DatagenError(f"{path}: not a datagen model or checkpoint, or corrupt ({first[:200]}); it is not "
                            f"loaded (files holding arbitrary Python objects could run code); {fix}") from None
     if not isinstance(obj, dict):
@@ -149,7 +179,35 @@ def load_weights(path: Path, dev, keys: dict = MODEL_KEYS, fix: str = "retrain w
         raise DatagenError(f"{path}: not a datagen {'checkpoint' if 'opt' in keys else 'model'}: "
                            f"{', '.join(repr(k) for k in bad)} missing or of another type (keys found: "
                            f"{sorted(map(str, obj))[:8]}); {fix}")
+    if finite:
+        check_finite(obj, path, fix)
     return obj
+
+
+def non_finite(obj, name: str = "") -> tuple[str, int, int] | None:
+    """The first floating-point tensor (by its dotted name) in nested dicts and lists holding NaN or
+    infinite values, with how many of how many; None when every value is finite."""
+    if isinstance(obj, torch.Tensor):
+        if obj.is_floating_point() or obj.is_complex():
+            bad = int((~torch.isfinite(obj)).sum())
+            if bad:
+                return name or "the tensor", bad, obj.numel()
+        return None
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for k, v in items:
+        found = non_finite(v, f"{name}.{k}" if name else str(k))
+        if found:
+            return found
+    return None
+
+
+def check_finite(obj, path: Path, fix: str) -> None:
+    """Refuse weights (or optimiser state) holding NaN or inf: a network of them predicts NaN everywhere."""
+    found = non_finite(obj)
+    if found:
+        where, bad, total = found
+        raise DatagenError(f"{path}: tensor '{where}' holds {bad} NaN or infinite value(s) of {total}: the weights "
+                           f"of a diverged or damaged training, not used; {fix}")
 
 
 def load_state(model: nn.Module, state: dict, path: Path, fix: str) -> None:
@@ -197,6 +255,7 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
     if not (np.isfinite(ema) and 0 <= ema <= 1):
         raise DatagenError(f"--ema must be in 0..1 (the fraction of the run's steps the weight average spans; 0: "
                            f"the last weights), got {ema}")
+    pick_device(device)  # a GPU that is not there is refused before anything is written
     run = check_out(run, "--out", inputs=(dataset,))
     if coords_cache is not None:
         coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))

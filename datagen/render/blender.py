@@ -100,8 +100,7 @@ def _png_output(sc) -> None:
 
 
 def _exr_channels(path: Path, suffixes: list[str]) -> dict[str, np.ndarray]:
-    """The channels of a multilayer EXR whose names end with `suffixes` (Blender prefixes the view
-    layer; bpy 5 writes each pass as its own part), by suffix; a missing one is an error."""
+    """The channels of an EXR whose names end with `suffixes`, by suffix; a missing one is an error."""
     out = {}
     with OpenEXR.File(str(path), separate_channels=True) as f:
         for part in f.parts:
@@ -113,6 +112,12 @@ def _exr_channels(path: Path, suffixes: list[str]) -> dict[str, np.ndarray]:
     if missing:
         raise DatagenError(f"{path}: Blender wrote no {', '.join(missing)} channel(s)")
     return out
+
+
+# Render-layer passes as the compositor names them, with the File Output item type that keeps them float
+# and the channels that single-layer EXR writes for that type.
+_PASS_ITEMS = {"Image": ("RGBA", "RGB"), "Denoising Albedo": ("RGBA", "RGB"), "Denoising Normal": ("VECTOR", "XYZ"),
+               "Depth": ("FLOAT", "R"), "Object Index": ("FLOAT", "R")}
 
 
 class BlenderScene:
@@ -497,38 +502,30 @@ class BlenderScene:
         self._setup_beauty(cfg, seed, region, denoise=False)
         vl = self.sc.view_layers[0]
         vl.cycles.denoising_store_passes = guides
-        s = self.sc.render.image_settings
-        s.media_type = "MULTI_LAYER_IMAGE"
-        s.file_format, s.color_depth, s.exr_codec = "OPEN_EXR_MULTILAYER", "32", "ZIP"
-        path = self._tmp / f"passes_{os.getpid()}.exr"
-        self.sc.render.filepath = str(path)
-        t0 = time.perf_counter()
         try:
-            bpy.ops.render.render(write_still=True)
+            got, dt = self._render_float_passes("passes", ["Image", "Denoising Albedo", "Denoising Normal"] if guides
+                                                else ["Image"])
         finally:
             vl.cycles.denoising_store_passes = False
             self.sc.render.use_border = False
-        dt = time.perf_counter() - t0
-        want = {"rgb": ("Combined", "RGB"), "albedo": ("Denoising Albedo", "RGB"), "normal": ("Denoising Normal", "XYZ")}
-        if not guides:
-            want = {"rgb": want["rgb"]}
-        ch = _exr_channels(path, [f"{p}.{c}" for p, comps in want.values() for c in comps])
-        return {k: np.stack([ch[f"{p}.{c}"] for c in comps], -1).astype(np.float32)
-                for k, (p, comps) in want.items()}, dt
+        names = {"rgb": "Image", "albedo": "Denoising Albedo", "normal": "Denoising Normal"}
+        return {k: got[n] for k, n in names.items() if n in got}, dt
 
-    def denoise(self, passes: dict[str, np.ndarray], linear: bool = False) -> tuple[np.ndarray, float]:
+    def denoise(self, passes: dict[str, np.ndarray], linear: bool = False,
+                prefilter: str = "accurate") -> tuple[np.ndarray, float]:
         """OpenImageDenoise on full-frame passes (the compositor's Denoise node: albedo and normal
-        guides, accurate prefilter, high quality, HDR), then the scene's view transform to uint8 RGB,
+        guides, prefiltered as `prefilter` says (render.denoise_prefilter), high quality, HDR), then the scene's view transform to uint8 RGB,
         as `render_beauty` writes it (`linear`: the denoised linear RGB, float32, for a camera model).
         Returns the image and the seconds."""
-        return self._composite("denoise", passes, linear)
+        return self._composite("denoise", passes, linear, prefilter)
 
     def tone_map(self, linear: np.ndarray) -> tuple[np.ndarray, float]:
         """Linear RGB (H x W x 3 float) through the scene's view transform (AgX or Standard) to uint8
         RGB, exactly as Cycles' own output is: the camera model's noise goes in before the tone curve."""
         return self._composite("tonemap", {"rgb": linear}, False)
 
-    def _composite(self, kind: str, passes: dict[str, np.ndarray], linear: bool) -> tuple[np.ndarray, float]:
+    def _composite(self, kind: str, passes: dict[str, np.ndarray], linear: bool,
+                   prefilter: str = "accurate") -> tuple[np.ndarray, float]:
         """Run a compositor-only scene (`denoise`: the Denoise node; `tonemap`: nothing) on float images."""
         sc, W, H = self.sc, self.intr.width, self.intr.height
         name = f"datagen_{kind}"
@@ -558,6 +555,9 @@ class BlenderScene:
                 n.image = im
                 tree.links.new(n.outputs["Image"], node.inputs[sock] if node is not None else out.inputs[0])
         ds.view_settings.view_transform = sc.view_settings.view_transform  # the room style may change it
+        if kind == "denoise":
+            next(n for n in ds.compositing_node_group.nodes if n.bl_idname == "CompositorNodeDenoise").inputs[
+                "Prefilter"].default_value = prefilter.capitalize()
         gpu = self.device is not None and self.device.type != "CPU"
         ds.render.compositor_device = "CPU"  # the GPU compositor needs a GPU context headless bpy may lack
         ds.render.compositor_denoise_device = "AUTO" if gpu else "CPU"  # OIDN itself on the rendering GPU
@@ -601,7 +601,7 @@ class BlenderScene:
         if c.use_denoising:  # guided by albedo and normal, prefiltered: the settings OIDN is trained for
             c.denoiser = "OPTIX" if cfg.denoiser == "optix" else "OPENIMAGEDENOISE"
             c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
-            c.denoising_prefilter = "ACCURATE"
+            c.denoising_prefilter = cfg.denoise_prefilter.upper()
             c.denoising_quality = "HIGH"
             c.denoising_use_gpu = self.device is not None and self.device.type != "CPU"
         c.max_bounces = cfg.max_bounces
@@ -616,6 +616,45 @@ class BlenderScene:
         dof.use_dof = self.focus is not None
         if dof.use_dof:
             dof.focus_distance, dof.aperture_fstop = self.focus[0] * MM, self.focus[1]
+
+    def _render_float_passes(self, kind: str, passes: list[str]) -> tuple[dict[str, np.ndarray], float]:
+        """Render the scene once and return its render-layer `passes` as float32 arrays (H x W x 3 for
+        colours and vectors, H x W for values, top row first) and the render seconds.
+
+        Each pass goes to a single-part EXR of its own through the compositor's File Output node:
+        bpy 5.0's multilayer EXR writer refuses any file of several parts when the pixels are not
+        square ('Conflicting attributes ... pixelAspectRatio'), and every real camera has fx != fy.
+        The values are those of the multilayer file, bit for bit."""
+        sc = self.sc
+        tree = bpy.data.node_groups.new(f"datagen_{kind}", "CompositorNodeTree")
+        rl = tree.nodes.new("CompositorNodeRLayers")
+        fo = tree.nodes.new("CompositorNodeOutputFile")
+        stem = f"{kind}_{os.getpid()}_"
+        fo.directory, fo.file_name = str(self._tmp), stem
+        f = fo.format
+        f.media_type, f.file_format, f.color_depth, f.exr_codec = "IMAGE", "OPEN_EXR", "32", "ZIP"
+        fo.file_output_items.clear()
+        paths = {}
+        for name in passes:
+            fo.file_output_items.new(_PASS_ITEMS[name][0], name)
+            tree.links.new(rl.outputs[name], fo.inputs[name])
+            paths[name] = self._tmp / f"{stem}{name}.exr"
+            paths[name].unlink(missing_ok=True)
+        sc.compositing_node_group = tree
+        t0 = time.perf_counter()
+        try:
+            bpy.ops.render.render(write_still=False)
+        finally:
+            sc.compositing_node_group = None
+            bpy.data.node_groups.remove(tree)
+        dt = time.perf_counter() - t0
+        out = {}
+        for name, path in paths.items():
+            comps = _PASS_ITEMS[name][1]
+            ch = _exr_channels(path, list(comps))
+            out[name] = np.stack([ch[c] for c in comps], -1).astype(np.float32) if len(comps) > 1 else ch[comps]
+            path.unlink()
+        return out, dt
 
     def render_labels(self, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
         """Exact per-pixel Z depth (mm, 0 = none) and object pass index at pixel centres.
@@ -632,19 +671,9 @@ class BlenderScene:
         c.filter_width = 0.01
         c.seed = seed
         self.camera.data.dof.use_dof = False  # depth and masks of the ray through each pixel centre
-        s = sc.render.image_settings
-        s.media_type = "MULTI_LAYER_IMAGE"
-        s.file_format = "OPEN_EXR_MULTILAYER"
-        s.color_depth = "32"
-        s.exr_codec = "ZIP"
-        path = self._tmp / f"labels_{os.getpid()}.exr"
-        sc.render.filepath = str(path)
-        t0 = time.perf_counter()
-        bpy.ops.render.render(write_still=True)
-        dt = time.perf_counter() - t0
-        ch = _exr_channels(path, ["Depth.Z", "Object Index.X"])
-        depth = ch["Depth.Z"].astype(np.float64)
-        index = np.rint(ch["Object Index.X"]).astype(np.int32)
+        got, dt = self._render_float_passes("labels", ["Depth", "Object Index"])
+        depth = got["Depth"].astype(np.float64)
+        index = np.rint(got["Object Index"]).astype(np.int32)
         depth = depth / MM
         depth[~np.isfinite(depth) | (depth > 1e8)] = 0.0
         return depth, index, dt

@@ -147,7 +147,9 @@ def _migrate(old: dict) -> dict:
     """A recipe written by an older version, as this version reads it: renders from before
     `render.twins` rendered every twin in full (or in a box, `twin_margin_px`, which stays a difference),
     before `markers.indirect` every ray saw the markers, before `markers.bounce_shadows` markers seen by
-    shadow rays shadowed every vertex's, and before `room.style` rooms were randomised."""
+    shadow rays shadowed every vertex's, before `render.denoise_prefilter` a denoiser's guides were
+    prefiltered accurately (without a denoiser the field changes nothing), and before `room.style` rooms
+    were randomised."""
     room = old.get("room")
     if isinstance(room, dict) and "style" not in room:  # before room.style every room was randomised
         old = {**old, "room": {**room, "style": "randomised"}}
@@ -158,6 +160,9 @@ def _migrate(old: dict) -> dict:
     if isinstance(m, dict) and "bounce_shadows" not in m:  # shadow rays of every vertex saw them
         old = {**old, "markers": {**m, "bounce_shadows": not m.get("indirect", False)}}
     r = old.get("render")
+    if isinstance(r, dict) and "denoise_prefilter" not in r:  # denoised guides were prefiltered accurately
+        r = {**r, "denoise_prefilter": "accurate" if r.get("denoiser", "none") != "none" else "fast"}
+        old = {**old, "render": r}
     if isinstance(r, dict) and "twins" not in r:
         r = dict(r)
         if r.get("twin_margin_px") is None:
@@ -332,7 +337,7 @@ class SceneRenderer:
             def finish(img, draw):
                 """The written 8-bit image of a composited twin: denoised, then the camera model."""
                 if passes:
-                    img, dt_d = self.bs.denoise(img, linear=realistic)
+                    img, dt_d = self.bs.denoise(img, linear=realistic, prefilter=rc.denoise_prefilter)
                     t["denoise"] += dt_d
                 elif realistic:
                     img = img["rgb"]
@@ -655,7 +660,8 @@ def _dispatch_now(jobs, executor, workers, max_scenes, address, on_done) -> None
 
 
 RENDER_FLAGS = {"scenes": "--scenes", "cameras.views_per_scene": "--views", "render.seed": "--seed",
-                "render.samples": "--samples", "render.device": "--device", "render.twins": "--twins"}
+                "render.samples": "--samples", "render.device": "--device", "render.twins": "--twins",
+                "objects.bop_dataset": "--bop-dataset", "render.denoiser": "--denoiser"}
 
 
 def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "train_pbr", scenes: int | None = None,
@@ -664,8 +670,10 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
                    workers: int = 1, max_scenes_per_worker: int | None = None, executor: str = "local",
                    address: str | None = None, shard: tuple[int, int] | None = None,
                    overrides: dict | None = None, device: str | None = None,
-                   gpus: list[int] | None = None, twins: str | None = None) -> dict:
-    """Render (or resume) a dataset; returns a summary with per-stage seconds per view.
+                   gpus: list[int] | None = None, twins: str | None = None,
+                   bop_dataset: str | Path | None = None, denoiser: str | None = None) -> dict:
+    """Render (or resume) a dataset; returns a summary with per-stage seconds per view. `bop_dataset`: a
+    BOP dataset whose objects (all of them targets, none of the recipe's) and camera replace the recipe's.
 
     Scenes are independent (seeded by recipe seed, split and scene id), so one worker, K workers,
     a Ray cluster or N shards of a job array all produce the same dataset.
@@ -696,6 +704,12 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         overrides["render.device"] = device
     if twins is not None:
         overrides["render.twins"] = twins
+    if denoiser is not None:
+        overrides["render.denoiser"] = denoiser
+    if bop_dataset is not None:  # its objects and camera, not the recipe's (library distractors name the recipe's library)
+        overrides.update({"objects.bop_dataset": str(Path(bop_dataset).resolve()), "objects.models_dir": None,
+                          "objects.targets": [], "objects.distractors.library": [], "render.intrinsics": None,
+                          "render.camera_json": None})
     recipe = load_recipe(recipe_path, overrides, RENDER_FLAGS)
     M = recipe.markers  # what reaches beyond the influence region, if markers are seen by more rays
     leak = (("markers.indirect", "the markers' bounced light and reflections reach") if M.indirect else
