@@ -528,7 +528,7 @@ def with_bop_dataset(recipe: Recipe, where: str) -> Recipe:
     """The recipe with its BOP dataset's parts filled in: models/ as the library, all of its objects as
     targets (when none are named), its camera.json as the camera (when the recipe sets none). Checked
     here, before anything renders, with the file and field named."""
-    import json
+    from .fileio import read_json
     root = recipe.objects.bop_dataset
     models, camera = root / "models", root / "camera.json"
     info = models / "models_info.json"
@@ -544,7 +544,7 @@ def with_bop_dataset(recipe: Recipe, where: str) -> Recipe:
     upd_o: dict = {"models_dir": models.resolve()}
     if not o.targets:
         try:
-            ids = sorted(int(k) for k in json.loads(info.read_text()))
+            ids = sorted(int(k) for k in read_json(info))
         except (ValueError, AttributeError, TypeError) as e:
             raise DatagenError(f"{info}: not a BOP models_info.json (object ids as keys): {e}") from None
         if not ids:

@@ -187,11 +187,11 @@ def iii_backend(render_dir: Path, out: Path, backend: str | None, mode: str | No
     """III's inpainting backend and mode, and a note. With none given, a III already in OUT, or else the
     render's rgb_inpaint/, made with another backend (fsr, the default before the learned remover) keeps
     it: a rerun without options reuses what it made instead of refusing it (driver.resolve_backend)."""
-    from .inpaint.driver import recorded_backend, resolve_backend
+    from .inpaint.driver import classical_backend, recorded_backend, resolve_backend
     m = out / "III" / "manifest.json"
-    o = ((read_json(m).get("options") or {}).get("inpaint") or {}) if m.is_file() else {}
-    if o.get("backend") not in (None, "learned", "lama"):
-        return resolve_backend((o["backend"], o["mode"]), backend, mode, str(out / "III"))
+    prev = classical_backend((read_json(m).get("options") or {}).get("inpaint")) if m.is_file() else None
+    if prev:
+        return resolve_backend(prev, backend, mode, str(out / "III"))
     return resolve_backend(recorded_backend(render_dir, "train_pbr", "rgb_inpaint"), backend, mode,
                            f"{render_dir / 'train_pbr'}/*/rgb_inpaint/")
 

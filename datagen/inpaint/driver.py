@@ -129,15 +129,19 @@ def check_inpaint_folders(dataset: Path, split: str, name: str) -> None:
                                f"choose another --name")
 
 
-def recorded_backend(dataset: Path, split: str, name: str) -> tuple[str, str] | None:
-    """The backend and mode inpaint.json records for `split/name`, where that folder was made with a
-    backend that takes no model or weights file (those a rerun cannot know without the file)."""
-    path = Path(dataset) / "inpaint.json"
-    r = (read_json(path) if path.is_file() else {}).get(f"{split}/{name}") or {}
-    o = r.get("options") or {}
+def classical_backend(options: dict | None) -> tuple[str, str] | None:
+    """The backend and mode recorded inpainting `options` name, where that backend takes no model or
+    weights file (those a rerun cannot know without the file)."""
+    o = options or {}
     if o.get("backend") in (None, "learned", "lama"):
         return None
     return o["backend"], o.get("mode", DEFAULT_MODE)
+
+
+def recorded_backend(dataset: Path, split: str, name: str) -> tuple[str, str] | None:
+    """`classical_backend` of what inpaint.json records for `split/name`."""
+    path = Path(dataset) / "inpaint.json"
+    return classical_backend(((read_json(path) if path.is_file() else {}).get(f"{split}/{name}") or {}).get("options"))
 
 
 def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str | None,
