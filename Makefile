@@ -17,7 +17,7 @@ render: $(STAMP)
 	$(BIN)/datagen render $(RECIPE) --out $(OUT)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 bench: $(STAMP)
 	test -d $(OUT)/train_pbr || $(BIN)/datagen render $(RECIPE) --out $(OUT)
@@ -31,7 +31,7 @@ bench-pose: $(STAMP)
 # The learned remover's default model (datagen/inpaint/weights/remover.pt, shipped): two renders of the
 # tea box among distractors with seeds of their own (`make render` uses 0): default.yaml at 8 samples
 # without its denoiser (seed 100, 8 scenes) and remover.yaml with OIDN and 3-8 random markers (seed 200,
-# 4 scenes): 60 views, 120 twin pairs; then seeded training on one CPU thread (README, "The learned remover").
+# 4 scenes): 60 views, 120 twin pairs; then seeded training on one CPU thread (docs/removal.md).
 REMOVER_RENDER      ?= output/remover_render
 REMOVER_RENDER_OIDN ?= output/remover_render_oidn
 REMOVER_STEPS       ?= 6000

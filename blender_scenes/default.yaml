@@ -33,7 +33,7 @@ cameras:
 render:
   resolution: [640, 480]
   intrinsics: {fx: 610.0, fy: 610.0, cx: 322.5, cy: 237.0}
-  # Clean as a photograph (README, "Image noise and the denoiser"): 8 samples denoised by OIDN with its
+  # Clean as a photograph (docs/render.md, "Clean by default"): 8 samples denoised by OIDN with its
   # guides as rendered (fast prefilter) measure a wavelet noise sigma of 0.7-0.8 (LM-O's real photographs
   # 0.7-1.5) and 42-43 dB against a 128-sample render, where 16 samples without a denoiser measured 4.3 and
   # 33.7 dB; the accurate prefilter adds ~1 dB for 5x the denoising time on 2 cores (31.5 s a view against

@@ -1,5 +1,5 @@
 # The paper's teabox set: 800 physics-settled scenes x 25 views = 20,000 images at 640x480.
-# Paper scale: render on a GPU or a cluster (see README, "Rendering at scale").
+# Paper scale: render on a GPU or a cluster (see docs/render.md, "Rendering at scale").
 name: teabox
 scenes: 800
 objects:

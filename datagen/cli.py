@@ -14,6 +14,29 @@ SEED = int_in(0, MAX_SEED, " (a 32-bit seed)")
 IMAGES = int_in(1, 10**9, " images")
 
 
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Every option's default in --help (unless its help already says it), the example kept as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if "default" in text or d is None or d is False or d == argparse.SUPPRESS or d == [None] \
+                or not action.option_strings:
+            return text
+        shown = ",".join(map(str, d)) if isinstance(d, list) else d
+        return f"{text} (default: {shown})"
+
+
+def _command(sub, name: str, help: str, example: str, func) -> argparse.ArgumentParser:
+    c = sub.add_parser(name, help=help, description=help, formatter_class=_Help, epilog=f"example:\n  {example}")
+    c.set_defaults(func=func)
+    return c
+
+
+def _progress(c) -> None:
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def _resolution(s: str) -> tuple[int, int]:
     try:
         w, h = s.lower().split("x")
@@ -53,289 +76,7 @@ def cmd_render(a) -> int:
     return 0
 
 
-def _size_in(lo: int, hi: int, option: str):
-    """An argparse type: WxH with each side in lo..hi px."""
-    def parse(s: str) -> tuple[int, int]:
-        try:
-            w, h = (int(v) for v in s.lower().split("x"))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{option} must look like 320x240, got '{s}'") from None
-        if not (lo <= w <= hi and lo <= h <= hi):
-            raise argparse.ArgumentTypeError(f"{option} needs each side in {lo}..{hi} px, got {s}")
-        return w, h
-    return parse
-
-
-def cmd_sheet_materials(a) -> int:
-    from . import appearance
-    from .guard import check_own_files, check_out, record_own_files
-    from .render.sheet import render_sheet
-    out = check_out(a.out, "--out")
-    names = [f"{label}.png" for label in [*appearance.FAMILIES, *(Path(p).stem for p in appearance.hdri_files(None))]]
-    names.append("materials_sheet.png")
-    check_own_files(out, names, "sheet-materials")  # a user's files of these names are never replaced
-    res = render_sheet(out, a.size, a.samples, a.seed, a.threads)
-    record_own_files(out, [Path(p).name for p in [*res["tiles"].values(), res["sheet"]]], "sheet-materials")
-    print(f"{len(res['tiles'])} tiles in {out}; sheet: {res['sheet']}")
-    return 0
-
-
-def cmd_image_stats(a) -> int:
-    from .fileio import write_bytes_atomic, write_json_atomic
-    from .guard import check_out
-    from .imstats import summarise, table
-    sets = {}
-    for item in a.sets:
-        name, sep, source = item.partition("=")
-        if not sep or not name or not source:
-            raise DatagenError(f"image-stats: '{item}' is not NAME=SOURCE (e.g. realistic=output/default, "
-                               f"photos=skimage)")
-        if name in sets:
-            raise DatagenError(f"image-stats: the set name '{name}' is given twice; give each set its own name")
-        sets[name] = source
-    res = summarise(sets, a.n, a.short_side)
-    text = table(res)
-    if a.out:
-        out = check_out(a.out, "--out", tuple(v for v in sets.values() if v != "skimage"))
-        out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "image_stats.json", res)
-        write_bytes_atomic(out / "image_stats.md", (text + "\n").encode())
-    print(text)
-    return 0
-
-
-def cmd_objects(a) -> int:
-    from .objects import build_shipped_library
-    out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
-    print(f"objects written to {out}")
-    return 0
-
-
-def _int_list(lo: int, hi: int, what: str):
-    """An argparse type: comma-separated integers like 4,8, each in lo..hi, at most 64 of them."""
-    def parse(s: str) -> list[int]:
-        try:
-            vals = [int(x) for x in s.split(",") if x.strip()]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected comma-separated integers like 4,8, got '{s}'") from None
-        bad = [v for v in vals if not lo <= v <= hi]
-        if bad or not 1 <= len(vals) <= 64:
-            raise argparse.ArgumentTypeError(f"expected 1 to 64 {what}, each in {lo}..{hi}, got '{s}'")
-        return vals
-    return parse
-
-
-def cmd_masks(a) -> int:
-    from .markers.stage import make_masks
-    rec = make_masks(a.dataset, a.split, a.variant, a.dilations, a.element, a.markers, a.depth_tol_rel,
-                     progress=not a.no_progress, depth=a.depth)
-    print(f"masks: {rec['images']} images, {rec['markers']} markers -> {', '.join(rec['folders'])} "
-          f"({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
-          f"{Path(a.dataset) / 'masks.json'})")
-    return 0
-
-
-def cmd_inpaint(a) -> int:
-    from .inpaint.driver import inpaint_dataset
-    rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
-                          progress=not a.no_progress, remover=a.remover, workers=a.workers)
-    if rec.get("note"):
-        print(f"note: {rec['note']}", file=sys.stderr)
-    print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
-          f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
-          f"{Path(a.dataset) / 'inpaint.json'})")
-    if rec["images_made"]:
-        ms = rec["seconds_per_image"]
-        print(f"inpaint: {rec['images_made'] / rec['seconds']:.1f} images per second end to end; per image "
-              + ", ".join(f"{k} {1000 * v:.1f} ms" for k, v in ms.items()))
-    if a.report:
-        _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [rec["backend"]], a.max_images,
-                  a.lama_weights, a.device, a.remover)
-    return 0
-
-
-def _fidelity(dataset, out, split, variant, backends, max_images, lama_weights, device, remover=None):
-    from .inpaint.fidelity import fidelity_report
-    rep = fidelity_report(dataset, out, split, variant, backends, max_images, lama_weights, device,
-                          remover=remover)
-    print((Path(out) / "fidelity.md").read_text())
-    print(f"report: {Path(out) / 'fidelity.json'}, {Path(out) / 'fidelity.md'}, {Path(out) / 'fidelity_sheet.png'}")
-    return rep
-
-
-def cmd_fidelity(a) -> int:
-    from .inpaint.learned import DEFAULT_MODEL
-    backends = a.backends or ["telea", "ns", "biharmonic", "fsr"] + (["learned"] if a.remover or DEFAULT_MODEL.is_file()
-                                                                     else [])
-    _fidelity(a.dataset, a.out, a.split, a.variant, backends, a.max_images, a.lama_weights, a.device, a.remover)
-    return 0
-
-
-def cmd_train_remover(a) -> int:
-    from .inpaint.remover_train import train_remover
-    n = train_remover(a.dataset, a.out, a.steps, a.batch, a.crop, a.lr, a.seed, a.device, a.split, a.variants,
-                      a.reach, a.threads, progress=not a.no_progress, widths=a.widths)
-    print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {', '.join(a.dataset)}, {n['steps']} steps "
-          f"on {n['device']} in {n['seconds']:.0f} s; PSNR on 64 check crops (support): raw "
-          f"{n['check_crops_psnr_raw']:.2f} dB -> {n['check_crops_psnr_model']:.2f} dB -> {a.out}")
-    return 0
-
-
-def cmd_bench_pose(a) -> int:
-    from .pose.bench import run_pose_bench
-    run_pose_bench(a.dataset, a.out, a.epochs, a.regress_epochs, a.seed, a.device, progress=not a.no_progress)
-    print((Path(a.out) / "bench_pose.md").read_text())
-    return 0
-
-
-def cmd_bench(a) -> int:
-    from .bench import run_bench
-    run_bench(Path(a.dataset), Path(a.out), quick=a.quick)
-    print((Path(a.out) / "bench.md").read_text())
-    return 0
-
-
-def _float_list(s: str) -> list[float]:
-    try:
-        return [float(x) for x in s.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers like 0,2.5,5, got '{s}'") from None
-
-
-def cmd_validate(a) -> int:
-    from .bop.validate import validate
-    if not Path(a.dataset).is_dir():
-        raise DatagenError(f"{a.dataset}: dataset folder not found")
-    rep = validate(a.dataset, a.split)
-    for p in rep.problems[: a.max_problems]:
-        print(p)
-    if len(rep.problems) > a.max_problems:
-        print(f"... and {len(rep.problems) - a.max_problems} more")
-    c = rep.checked
-    print(f"{'OK' if rep.ok else 'INVALID'}: {a.dataset}: {len(rep.problems)} problem(s) in {c['splits']} split(s), "
-          f"{c['scenes']} scene(s), {c['images']} image(s), {c['instances']} instance(s), {c['models']} model(s)")
-    return 0 if rep.ok else 1
-
-
-def cmd_export(a) -> int:
-    from .export.layout import export_dataset
-    m = export_dataset(a.dataset, a.out, a.trainer, a.name, a.fps_count, a.jpg_quality, progress=not a.no_progress)
-    d = m["disk"]
-    print(f"exported {a.dataset} for {m['trainer']} as '{m['name']}' -> {a.out} "
-          f"(objects {m['objects']}; {d['new_bytes'] / 1e6:.1f} MB new, {d['apparent_bytes'] / 1e6:.1f} MB as copies)")
-    print(f"next: {Path(a.out) / 'TRAINING.md'}")
-    return 0
-
-
-def cmd_variants(a) -> int:
-    from .variants import build_variants
-    s = build_variants(a.render_dir, a.out, a.mix, a.inpaint_backend, a.inpaint_mode, a.seed,
-                       a.variants, progress=not a.no_progress)
-    if s.get("note"):
-        print(f"note: {s['note']}", file=sys.stderr)
-    for v, m in s["variants"].items():
-        print(f"{v:>3}: {m['description']}: {m['counts']['images']} images -> {Path(a.out) / v}")
-    d = s["disk"]
-    print(f"disk: {d['all_variants_new_bytes'] / 1e6:.1f} MB new for all variants (as copies they would take "
-          f"{d['all_variants_as_copies'] / 1e6:.1f} MB; one variant {d['one_variant_copy'] / 1e6:.1f} MB)")
-    return 0
-
-
-def cmd_perturb(a) -> int:
-    from .perturb import PAPER_GRID, perturb_dataset, perturb_grid
-    if a.grid or len(a.sigma_r) > 1 or len(a.sigma_t) > 1:
-        sr = PAPER_GRID["sigma_r"] if a.grid and a.sigma_r == [None] else a.sigma_r
-        st = PAPER_GRID["sigma_t"] if a.grid and a.sigma_t == [None] else a.sigma_t
-        recs = perturb_grid(a.dataset, a.out, sr, st, a.seed, a.model)
-    else:
-        if a.sigma_r == [None] or a.sigma_t == [None]:
-            raise DatagenError("give --sigma-r and --sigma-t (or --grid for the paper's grid)")
-        recs = [perturb_dataset(a.dataset, a.out, a.sigma_r[0], a.sigma_t[0], a.seed, a.model)]
-    for r in recs:
-        print(f"sigma_R {r['sigma_r_deg']:g} deg, sigma_t {r['sigma_t_mm']:g} mm ({r['model']}): {r['instances']} "
-              f"instances, mean angle {r['measured']['mean_angle_deg']:.2f} deg, dt std "
-              f"{[round(x, 2) for x in r['measured']['dt_std_mm']]} mm")
-    return 0
-
-
-def cmd_train(a) -> int:
-    from .pose.train import train
-    rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress,
-                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema)
-    print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
-          f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
-    return 0
-
-
-def cmd_predict(a) -> int:
-    from .pose.train import predict
-    n = predict(a.run, a.dataset, a.out, a.split, a.device, a.baseline, solver=a.solver,
-                tta=False if a.no_tta else None)
-    print(f"{n} poses -> {a.out}")
-    return 0
-
-
-def cmd_evaluate(a) -> int:
-    from .pose.evaluate import evaluate_files, markdown
-    res = evaluate_files(a.dataset, a.split, a.results, Path(a.out) if a.out else None, a.symmetric)
-    print(markdown(res, f"Evaluation of {a.results}"))
-    return 0
-
-
-def cmd_bop_toolkit(a) -> int:
-    from .bop.toolkit import run_toolkit
-    return run_toolkit(a.dataset, a.toolkit, a.name, a.script, a.args, a.python)
-
-
-def cmd_study(a) -> int:
-    from .study import run_study
-    external = []
-    for spec in a.external or []:
-        head, sep, csv = spec.partition("=")
-        label, sep2, variant = head.partition(":")
-        if not (sep and sep2 and label and variant and csv):
-            raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
-        external.append((label, variant, csv))
-    res = run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
-                    estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs,
-                    real_tests=a.real_test, removers=a.compare_remover)
-    if a.prepare_only:  # no report: the datasets are the result
-        for name, path in res["datasets"].items():
-            print(f"{name}: {path}")
-        return 0
-    print((Path(a.out) / "report.md").read_text())
-    print(f"report: {Path(a.out) / 'report.md'}")
-    return 0
-
-
-class _Help(argparse.RawDescriptionHelpFormatter):
-    """Every option's default in --help (unless its help already says it), the example kept as written."""
-
-    def _get_help_string(self, action):
-        text = action.help or ""
-        d = action.default
-        if "default" in text or d is None or d is False or d == argparse.SUPPRESS or d == [None] \
-                or not action.option_strings:
-            return text
-        shown = ",".join(map(str, d)) if isinstance(d, list) else d
-        return f"{text} (default: {shown})"
-
-
-def _command(sub, name: str, help: str, example: str, func) -> argparse.ArgumentParser:
-    c = sub.add_parser(name, help=help, description=help, formatter_class=_Help, epilog=f"example:\n  {example}")
-    c.set_defaults(func=func)
-    return c
-
-
-def _progress(c) -> None:
-    c.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="datagen", description=__doc__)
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="cmd", required=True)
-
+def _add_render(sub) -> None:
     r = _command(sub, "render", "render twin marker/markerless BOP scenes with Blender",
                  "datagen render blender_scenes/default.yaml --out output/default", cmd_render)
     r.add_argument("recipe", help="recipe YAML (blender_scenes/*.yaml)")
@@ -367,6 +108,119 @@ def build_parser() -> argparse.ArgumentParser:
                    "(objects.bop_dataset; e.g. with blender_scenes/bop_pbr.yaml)")
     _progress(r)
 
+
+def _size_in(lo: int, hi: int, option: str):
+    """An argparse type: WxH with each side in lo..hi px."""
+    def parse(s: str) -> tuple[int, int]:
+        try:
+            w, h = (int(v) for v in s.lower().split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{option} must look like 320x240, got '{s}'") from None
+        if not (lo <= w <= hi and lo <= h <= hi):
+            raise argparse.ArgumentTypeError(f"{option} needs each side in {lo}..{hi} px, got {s}")
+        return w, h
+    return parse
+
+
+def cmd_sheet_materials(a) -> int:
+    from . import appearance
+    from .guard import check_own_files, check_out, record_own_files
+    from .render.sheet import render_sheet
+    out = check_out(a.out, "--out")
+    names = [f"{label}.png" for label in [*appearance.FAMILIES, *(Path(p).stem for p in appearance.hdri_files(None))]]
+    names.append("materials_sheet.png")
+    check_own_files(out, names, "sheet-materials")  # a user's files of these names are never replaced
+    res = render_sheet(out, a.size, a.samples, a.seed, a.threads)
+    record_own_files(out, [Path(p).name for p in [*res["tiles"].values(), res["sheet"]]], "sheet-materials")
+    print(f"{len(res['tiles'])} tiles in {out}; sheet: {res['sheet']}")
+    return 0
+
+
+def _add_sheet_materials(sub) -> None:
+    sm = _command(sub, "sheet-materials", "render every material family and bundled HDRI into a labelled sheet",
+                  "datagen sheet-materials --out output/materials --size 320x240", cmd_sheet_materials)
+    sm.add_argument("--out", required=True, help="folder for the tiles and materials_sheet.png")
+    sm.add_argument("--size", type=_size_in(16, 2048, "--size"), default=(160, 120),
+                    help="WxH of each tile, each side 16..2048 px (the sheet is 4 tiles wide)")
+    sm.add_argument("--samples", type=int_in(1, 65_536, " (Cycles' limit)"), default=16, help="Cycles samples per tile")
+    sm.add_argument("--seed", type=SEED, default=0, help="seed of the families' parameters and of Cycles")
+    sm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0, help="CPU threads (0: all cores)")
+
+
+def cmd_image_stats(a) -> int:
+    from .fileio import write_bytes_atomic, write_json_atomic
+    from .guard import check_out
+    from .imstats import summarise, table
+    sets = {}
+    for item in a.sets:
+        name, sep, source = item.partition("=")
+        if not sep or not name or not source:
+            raise DatagenError(f"image-stats: '{item}' is not NAME=SOURCE (e.g. realistic=output/default, "
+                               f"photos=skimage)")
+        if name in sets:
+            raise DatagenError(f"image-stats: the set name '{name}' is given twice; give each set its own name")
+        sets[name] = source
+    res = summarise(sets, a.n, a.short_side)
+    text = table(res)
+    if a.out:
+        out = check_out(a.out, "--out", tuple(v for v in sets.values() if v != "skimage"))
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "image_stats.json", res)
+        write_bytes_atomic(out / "image_stats.md", (text + "\n").encode())
+    print(text)
+    return 0
+
+
+def _add_image_stats(sub) -> None:
+    st = _command(sub, "image-stats", "saturation, colourfulness, power-spectrum slope, peak and step, and noise sigma "
+                  "of image sets",
+                  "datagen image-stats realistic=output/default photos=skimage --short-side 480", cmd_image_stats)
+    st.add_argument("sets", nargs="+", help="NAME=SOURCE: a dataset (its markerless rgb/), a folder of images, "
+                    "or 'skimage' (its six bundled colour photographs)")
+    st.add_argument("--n", type=int_in(1, 100_000), default=50, help="images per set (the first, in order)")
+    st.add_argument("--short-side", type=int_in(64, 8192, " px (the spectrum's band needs 64)"), default=None,
+                    help="resize every image to this short side first (compare sets at one scale)")
+    st.add_argument("--out", default=None, help="folder for image_stats.json and image_stats.md")
+
+
+def cmd_objects(a) -> int:
+    from .objects import build_shipped_library
+    out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
+    print(f"objects written to {out}")
+    return 0
+
+
+def _add_objects(sub) -> None:
+    o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
+                 "datagen objects --out objects", cmd_objects)
+    o.add_argument("--out", default="objects", help="folder holding models/")
+
+
+def _int_list(lo: int, hi: int, what: str):
+    """An argparse type: comma-separated integers like 4,8, each in lo..hi, at most 64 of them."""
+    def parse(s: str) -> list[int]:
+        try:
+            vals = [int(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated integers like 4,8, got '{s}'") from None
+        bad = [v for v in vals if not lo <= v <= hi]
+        if bad or not 1 <= len(vals) <= 64:
+            raise argparse.ArgumentTypeError(f"expected 1 to 64 {what}, each in {lo}..{hi}, got '{s}'")
+        return vals
+    return parse
+
+
+def cmd_masks(a) -> int:
+    from .markers.stage import make_masks
+    rec = make_masks(a.dataset, a.split, a.variant, a.dilations, a.element, a.markers, a.depth_tol_rel,
+                     progress=not a.no_progress, depth=a.depth)
+    print(f"masks: {rec['images']} images, {rec['markers']} markers -> {', '.join(rec['folders'])} "
+          f"({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
+          f"{Path(a.dataset) / 'masks.json'})")
+    return 0
+
+
+def _add_masks(sub) -> None:
     m = _command(sub, "masks", "marker masks M0/M4/M8 from known 3D marker positions and depth",
                  "datagen masks output/default --variant marker --dilations 4,8", cmd_masks)
     m.add_argument("dataset", help="BOP dataset root")
@@ -375,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--dilations", type=_int_list(0, 100, "dilation counts"), default=[4, 8],
                    help="dilation counts (one pixel each)")
     m.add_argument("--element", default="cross", help="structuring element: cross (4-neighbour), square, disk")
-    m.add_argument("--markers", type=Path, help="markers file for datasets not rendered by datagen (README)")
+    m.add_argument("--markers", type=Path, help="markers file for datasets not rendered by datagen (docs/markers-and-masks.md)")
     m.add_argument("--depth-tol-rel", type=float_in(0, 100, " marker radii"), default=0.5,
                    help="visibility tolerance in marker radii (plus depth_scale)")
     m.add_argument("--depth", default="exact", choices=["exact", "sensor"],
@@ -383,6 +237,27 @@ def build_parser() -> argparse.ArgumentParser:
                         "(depth_sensor_<variant>/, a render with sensor.depth: kinect_azure or stereo), as on a real capture")
     _progress(m)
 
+
+def cmd_inpaint(a) -> int:
+    from .inpaint.driver import inpaint_dataset
+    rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
+                          progress=not a.no_progress, remover=a.remover, workers=a.workers)
+    if rec.get("note"):
+        print(f"note: {rec['note']}", file=sys.stderr)
+    print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
+          f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
+          f"{Path(a.dataset) / 'inpaint.json'})")
+    if rec["images_made"]:
+        ms = rec["seconds_per_image"]
+        print(f"inpaint: {rec['images_made'] / rec['seconds']:.1f} images per second end to end; per image "
+              + ", ".join(f"{k} {1000 * v:.1f} ms" for k, v in ms.items()))
+    if a.report:
+        _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [rec["backend"]], a.max_images,
+                  a.lama_weights, a.device, a.remover)
+    return 0
+
+
+def _add_inpaint(sub) -> None:
     from .inpaint.backends import BACKENDS
     from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     from .inpaint.passes import MODES
@@ -408,6 +283,25 @@ def build_parser() -> argparse.ArgumentParser:
                    "each (0: one per core); the images are the same")
     _progress(i)
 
+
+def _fidelity(dataset, out, split, variant, backends, max_images, lama_weights, device, remover=None):
+    from .inpaint.fidelity import fidelity_report
+    rep = fidelity_report(dataset, out, split, variant, backends, max_images, lama_weights, device,
+                          remover=remover)
+    print((Path(out) / "fidelity.md").read_text())
+    print(f"report: {Path(out) / 'fidelity.json'}, {Path(out) / 'fidelity.md'}, {Path(out) / 'fidelity_sheet.png'}")
+    return rep
+
+
+def cmd_fidelity(a) -> int:
+    from .inpaint.learned import DEFAULT_MODEL
+    backends = a.backends or ["telea", "ns", "biharmonic", "fsr"] + (["learned"] if a.remover or DEFAULT_MODEL.is_file()
+                                                                     else [])
+    _fidelity(a.dataset, a.out, a.split, a.variant, backends, a.max_images, a.lama_weights, a.device, a.remover)
+    return 0
+
+
+def _add_fidelity(sub) -> None:
     f = _command(sub, "fidelity", "inpainting fidelity against the markerless twin",
                  "datagen fidelity output/default --out output/fidelity --backends telea,fsr", cmd_fidelity)
     f.add_argument("dataset", help="a datagen render with masks")
@@ -421,6 +315,18 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--remover", help="model file for backend learned (default: the shipped model)")
     f.add_argument("--device", default="auto", help="torch device for lama and learned")
 
+
+def cmd_train_remover(a) -> int:
+    from .inpaint.remover_train import train_remover
+    n = train_remover(a.dataset, a.out, a.steps, a.batch, a.crop, a.lr, a.seed, a.device, a.split, a.variants,
+                      a.reach, a.threads, progress=not a.no_progress, widths=a.widths)
+    print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {', '.join(a.dataset)}, {n['steps']} steps "
+          f"on {n['device']} in {n['seconds']:.0f} s; PSNR on 64 check crops (support): raw "
+          f"{n['check_crops_psnr_raw']:.2f} dB -> {n['check_crops_psnr_model']:.2f} dB -> {a.out}")
+    return 0
+
+
+def _add_train_remover(sub) -> None:
     tm = _command(sub, "train-remover", "train the learned marker remover on a render's twin pairs",
                   "datagen train-remover output/default --out remover.pt", cmd_train_remover)
     tm.add_argument("dataset", nargs="+", help="datagen renders (rgb/ and its marker twins); several recipes or "
@@ -443,6 +349,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the U-Net's four level widths, e.g. 32,48,64,96 (default: 24,32,48,64)")
     _progress(tm)
 
+
+def cmd_bench_pose(a) -> int:
+    from .pose.bench import run_pose_bench
+    run_pose_bench(a.dataset, a.out, a.epochs, a.regress_epochs, a.seed, a.device, progress=not a.no_progress)
+    print((Path(a.out) / "bench_pose.md").read_text())
+    return 0
+
+
+def _add_bench_pose(sub) -> None:
     bp = _command(sub, "bench-pose", "accuracy of the built-in estimators (gdr, regress, mean pose) on one variant",
                   "datagen bench-pose study/variants/I --out output/bench_pose --epochs 40", cmd_bench_pose)
     bp.add_argument("dataset", help="a BOP dataset with train_pbr/ and test/ (e.g. a study's variant I)")
@@ -453,18 +368,63 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--device", default="auto", help="auto, cpu, cuda")
     _progress(bp)
 
+
+def cmd_bench(a) -> int:
+    from .bench import run_bench
+    run_bench(Path(a.dataset), Path(a.out), quick=a.quick)
+    print((Path(a.out) / "bench.md").read_text())
+    return 0
+
+
+def _add_bench(sub) -> None:
     b = _command(sub, "bench", "per-stage speed on a rendered dataset (JSON + markdown)",
                  "datagen bench output/default --out output/bench --quick", cmd_bench)
     b.add_argument("dataset", nargs="?", default="output/default", help="a rendered dataset")
     b.add_argument("--out", default="output/bench", help="report folder")
     b.add_argument("--quick", action="store_true", help="skip the measurements that render")
 
+
+def _float_list(s: str) -> list[float]:
+    try:
+        return [float(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers like 0,2.5,5, got '{s}'") from None
+
+
+def cmd_validate(a) -> int:
+    from .bop.validate import validate
+    if not Path(a.dataset).is_dir():
+        raise DatagenError(f"{a.dataset}: dataset folder not found")
+    rep = validate(a.dataset, a.split)
+    for p in rep.problems[: a.max_problems]:
+        print(p)
+    if len(rep.problems) > a.max_problems:
+        print(f"... and {len(rep.problems) - a.max_problems} more")
+    c = rep.checked
+    print(f"{'OK' if rep.ok else 'INVALID'}: {a.dataset}: {len(rep.problems)} problem(s) in {c['splits']} split(s), "
+          f"{c['scenes']} scene(s), {c['images']} image(s), {c['instances']} instance(s), {c['models']} model(s)")
+    return 0 if rep.ok else 1
+
+
+def _add_validate(sub) -> None:
     va = _command(sub, "validate", "check any BOP dataset; exit 1 with a report of every problem",
                   "datagen validate output/default --split train_pbr", cmd_validate)
     va.add_argument("dataset", help="BOP dataset root")
     va.add_argument("--split", action="append", help="split(s) to check (default: all)")
     va.add_argument("--max-problems", type=int_in(0, MAX_IDS, " lines"), default=200, help="problems printed")
 
+
+def cmd_export(a) -> int:
+    from .export.layout import export_dataset
+    m = export_dataset(a.dataset, a.out, a.trainer, a.name, a.fps_count, a.jpg_quality, progress=not a.no_progress)
+    d = m["disk"]
+    print(f"exported {a.dataset} for {m['trainer']} as '{m['name']}' -> {a.out} "
+          f"(objects {m['objects']}; {d['new_bytes'] / 1e6:.1f} MB new, {d['apparent_bytes'] / 1e6:.1f} MB as copies)")
+    print(f"next: {Path(a.out) / 'TRAINING.md'}")
+    return 0
+
+
+def _add_export(sub) -> None:
     ex = _command(sub, "export", "a dataset laid out for GDR-Net, GDRNPP or ZebraPose, with their targets",
                   "datagen export study/variants/III --for gdrnpp --out export/dgiii", cmd_export)
     ex.add_argument("dataset", help="a datagen dataset (render, variant or perturbed)")
@@ -475,6 +435,22 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--jpg-quality", type=int, default=95, help="JPEG quality of the re-encoded training rgb")
     _progress(ex)
 
+
+def cmd_variants(a) -> int:
+    from .variants import build_variants
+    s = build_variants(a.render_dir, a.out, a.mix, a.inpaint_backend, a.inpaint_mode, a.seed,
+                       a.variants, progress=not a.no_progress)
+    if s.get("note"):
+        print(f"note: {s['note']}", file=sys.stderr)
+    for v, m in s["variants"].items():
+        print(f"{v:>3}: {m['description']}: {m['counts']['images']} images -> {Path(a.out) / v}")
+    d = s["disk"]
+    print(f"disk: {d['all_variants_new_bytes'] / 1e6:.1f} MB new for all variants (as copies they would take "
+          f"{d['all_variants_as_copies'] / 1e6:.1f} MB; one variant {d['one_variant_copy'] / 1e6:.1f} MB)")
+    return 0
+
+
+def _add_variants(sub) -> None:
     vr = _command(sub, "variants", "training variants I-V as BOP datasets",
                   "datagen variants output/default --out output/variants --mix 0.5", cmd_variants)
     vr.add_argument("render_dir", help="a datagen render (train_pbr/, optional test/) or a `datagen capture`")
@@ -488,6 +464,25 @@ def build_parser() -> argparse.ArgumentParser:
                     "`datagen capture` gives II,III)")
     _progress(vr)
 
+
+def cmd_perturb(a) -> int:
+    from .perturb import PAPER_GRID, perturb_dataset, perturb_grid
+    if a.grid or len(a.sigma_r) > 1 or len(a.sigma_t) > 1:
+        sr = PAPER_GRID["sigma_r"] if a.grid and a.sigma_r == [None] else a.sigma_r
+        st = PAPER_GRID["sigma_t"] if a.grid and a.sigma_t == [None] else a.sigma_t
+        recs = perturb_grid(a.dataset, a.out, sr, st, a.seed, a.model)
+    else:
+        if a.sigma_r == [None] or a.sigma_t == [None]:
+            raise DatagenError("give --sigma-r and --sigma-t (or --grid for the paper's grid)")
+        recs = [perturb_dataset(a.dataset, a.out, a.sigma_r[0], a.sigma_t[0], a.seed, a.model)]
+    for r in recs:
+        print(f"sigma_R {r['sigma_r_deg']:g} deg, sigma_t {r['sigma_t_mm']:g} mm ({r['model']}): {r['instances']} "
+              f"instances, mean angle {r['measured']['mean_angle_deg']:.2f} deg, dt std "
+              f"{[round(x, 2) for x in r['measured']['dt_std_mm']]} mm")
+    return 0
+
+
+def _add_perturb(sub) -> None:
     pe = _command(sub, "perturb", "Gaussian label noise (one dataset, or a sigma_R x sigma_t grid)",
                   "datagen perturb output/variants/I --out output/noise --grid", cmd_perturb)
     pe.add_argument("dataset", help="a BOP dataset (e.g. variant I)")
@@ -498,6 +493,17 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--seed", type=int, default=0, help="noise seed")
     pe.add_argument("--model", default="axis", help="axis, euler or annotation")
 
+
+def cmd_train(a) -> int:
+    from .pose.train import train
+    rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress,
+                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema)
+    print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
+          f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
+    return 0
+
+
+def _add_train(sub) -> None:
     tr = _command(sub, "train", "train the compact RGB pose estimator on a BOP dataset",
                   "datagen train output/variants/I --out runs/I --epochs 150", cmd_train)
     tr.add_argument("dataset", help="a BOP dataset with train_pbr/")
@@ -510,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="learning rate")
     tr.add_argument("--ema", type=float_in(0, 1, " (a fraction of the run's steps)"), default=0.0,
                     help="model.pt is the moving average of the weights over this last fraction of the optimiser "
-                         "steps; 0: the last weights (the README has what the average measured)")
+                         "steps; 0: the last weights (docs/pose-and-study.md has what the average measured)")
     tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
     tr.add_argument("--estimator", default="gdr", choices=["gdr", "regress"],
                     help="gdr: dense coordinates + mask, then PnP (GDR-Net family); regress: direct pose regression")
@@ -518,6 +524,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "variants with the same labels (default RUN/coords)")
     _progress(tr)
 
+
+def cmd_predict(a) -> int:
+    from .pose.train import predict
+    n = predict(a.run, a.dataset, a.out, a.split, a.device, a.baseline, solver=a.solver,
+                tta=False if a.no_tta else None)
+    print(f"{n} poses -> {a.out}")
+    return 0
+
+
+def _add_predict(sub) -> None:
     pr = _command(sub, "predict", "poses for a split's targets as a BOP results CSV",
                   "datagen predict runs/I --dataset output/variants/I --split test --out results/I.csv", cmd_predict)
     pr.add_argument("run", help="a finished `datagen train` run folder")
@@ -528,10 +544,19 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--baseline", choices=["mean"], help="mean: the training set's mean pose (a floor)")
     pr.add_argument("--solver", choices=["ransac", "head", "hybrid"],
                     help="gdr runs: pose from the maps by RANSAC-PnP, the learned Patch-PnP head, or PnP rotation "
-                         "with the head's translation (default: the measured best, see README)")
+                         "with the head's translation (default: the measured best, see docs/pose-and-study.md)")
     pr.add_argument("--no-tta", action="store_true",
                     help="gdr runs: one crop per box (default: the head's pose averaged over 9 shifted/scaled crops)")
 
+
+def cmd_evaluate(a) -> int:
+    from .pose.evaluate import evaluate_files, markdown
+    res = evaluate_files(a.dataset, a.split, a.results, Path(a.out) if a.out else None, a.symmetric)
+    print(markdown(res, f"Evaluation of {a.results}"))
+    return 0
+
+
+def _add_evaluate(sub) -> None:
     ev = _command(sub, "evaluate", "ADD / ADD-S / ADD-(S) / AUC of a BOP results CSV",
                   "datagen evaluate --dataset output/variants/I --split test --results results/I.csv", cmd_evaluate)
     ev.add_argument("--dataset", required=True, help="BOP dataset with the ground truth")
@@ -541,6 +566,69 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--symmetric", type=int_in(0, MAX_IDS - 1, " (an obj_id)"), action="append",
                     help="treat this obj_id as symmetric (override)")
 
+
+def cmd_real_test(a) -> int:
+    from .pose.realcompare import parse_runs, run_real_test
+    s = run_real_test(parse_runs(a.run), a.real, a.out, a.device, floor=not a.no_floor)
+    print((Path(a.out) / "real_test.md").read_text())
+    print(f"{s['instances']} instances of {s['images']} real images -> {Path(a.out) / 'real_test.json'}")
+    return 0
+
+
+def _add_real_test(sub) -> None:
+    rt = _command(sub, "real-test", "trained runs side by side on a real BOP test split: per-object ADD-(S) and AUCs, "
+                  "the mean-pose floor, paired CIs",
+                  "datagen real-test --real /data/lmo:test --run realistic=runs/realistic --run randomised=runs/randomised "
+                  "--out output/real_lmo", cmd_real_test)
+    rt.add_argument("--real", required=True, metavar="DIR[:SPLIT]", help="a real BOP dataset (models/, the split with "
+                    "rgb/, scene_gt.json, scene_camera.json, scene_gt_info.json; no depth needed); SPLIT defaults to test")
+    rt.add_argument("--run", action="append", required=True, metavar="LABEL=RUN",
+                    help="a finished `datagen train` run; repeat for other training sets (the same label again: "
+                         "another seed of that training set)")
+    rt.add_argument("--out", required=True, help="folder for view/, results/, real_test.json and real_test.md")
+    rt.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    rt.add_argument("--no-floor", action="store_true", help="leave out the first run's training mean pose")
+
+
+def cmd_bop_toolkit(a) -> int:
+    from .bop.toolkit import run_toolkit
+    return run_toolkit(a.dataset, a.toolkit, a.name, a.script, a.args, a.python)
+
+
+def _add_bop_toolkit(sub) -> None:
+    bt = _command(sub, "bop-toolkit", "run a BOP toolkit script, unchanged, on a datagen dataset registered by name",
+                  "datagen bop-toolkit output/variants/I --toolkit ~/bop_toolkit --name dgi check_results_bop19.py "
+                  "--result_filenames=datagenposeS0_dgi-test.csv", cmd_bop_toolkit)
+    bt.add_argument("dataset", help="BOP dataset root (render, variant, export)")
+    bt.add_argument("--toolkit", required=True, help="folder of a bop_toolkit checkout")
+    bt.add_argument("--name", required=True, help="the dataset's name for the toolkit (as in METHOD_NAME-test.csv)")
+    bt.add_argument("--python", help="Python that has the toolkit's requirements (default: this one)")
+    bt.add_argument("script", help="a script path, or a name in TOOLKIT/scripts")
+    bt.add_argument("args", nargs=argparse.REMAINDER, help="the script's own arguments")
+
+
+def cmd_study(a) -> int:
+    from .study import run_study
+    external = []
+    for spec in a.external or []:
+        head, sep, csv = spec.partition("=")
+        label, sep2, variant = head.partition(":")
+        if not (sep and sep2 and label and variant and csv):
+            raise DatagenError(f"--external '{spec}': write TRAINER:VARIANT=RESULTS.csv, e.g. gdrnet:III=gdrn_III-test.csv")
+        external.append((label, variant, csv))
+    res = run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
+                    estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs,
+                    real_tests=a.real_test, removers=a.compare_remover)
+    if a.prepare_only:  # no report: the datasets are the result
+        for name, path in res["datasets"].items():
+            print(f"{name}: {path}")
+        return 0
+    print((Path(a.out) / "report.md").read_text())
+    print(f"report: {Path(a.out) / 'report.md'}")
+    return 0
+
+
+def _add_study(sub) -> None:
     st = _command(sub, "study", "the whole marker study: render, variants, noise, train, evaluate, report",
                   "datagen study blender_scenes/default.yaml --out study --scale small", cmd_study)
     st.add_argument("recipe", help="recipe YAML")
@@ -568,41 +656,34 @@ def build_parser() -> argparse.ArgumentParser:
                     help="an external trainer's BOP results CSV on the markerless test split, reported beside ours")
     _progress(st)
 
-    bt = _command(sub, "bop-toolkit", "run a BOP toolkit script, unchanged, on a datagen dataset registered by name",
-                  "datagen bop-toolkit output/variants/I --toolkit ~/bop_toolkit --name dgi check_results_bop19.py "
-                  "--result_filenames=datagenposeS0_dgi-test.csv", cmd_bop_toolkit)
-    bt.add_argument("dataset", help="BOP dataset root (render, variant, export)")
-    bt.add_argument("--toolkit", required=True, help="folder of a bop_toolkit checkout")
-    bt.add_argument("--name", required=True, help="the dataset's name for the toolkit (as in METHOD_NAME-test.csv)")
-    bt.add_argument("--python", help="Python that has the toolkit's requirements (default: this one)")
-    bt.add_argument("script", help="a script path, or a name in TOOLKIT/scripts")
-    bt.add_argument("args", nargs=argparse.REMAINDER, help="the script's own arguments")
 
+def build_parser() -> argparse.ArgumentParser:
+    """Every command's options sit with the command (`_add_<command>` beside `cmd_<command>`)."""
+    p = argparse.ArgumentParser(prog="datagen", description=__doc__)
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    _add_render(sub)
+    _add_masks(sub)
+    _add_inpaint(sub)
+    _add_fidelity(sub)
+    _add_train_remover(sub)
+    _add_bench_pose(sub)
+    _add_bench(sub)
+    _add_validate(sub)
+    _add_export(sub)
+    _add_variants(sub)
+    _add_perturb(sub)
+    _add_train(sub)
+    _add_predict(sub)
+    _add_evaluate(sub)
+    _add_study(sub)
+    _add_real_test(sub)
+    _add_bop_toolkit(sub)
     from .capture import add_parser as add_capture
     add_capture(sub, _command)
-
-    sm = _command(sub, "sheet-materials", "render every material family and bundled HDRI into a labelled sheet",
-                  "datagen sheet-materials --out output/materials --size 320x240", cmd_sheet_materials)
-    sm.add_argument("--out", required=True, help="folder for the tiles and materials_sheet.png")
-    sm.add_argument("--size", type=_size_in(16, 2048, "--size"), default=(160, 120),
-                    help="WxH of each tile, each side 16..2048 px (the sheet is 4 tiles wide)")
-    sm.add_argument("--samples", type=int_in(1, 65_536, " (Cycles' limit)"), default=16, help="Cycles samples per tile")
-    sm.add_argument("--seed", type=SEED, default=0, help="seed of the families' parameters and of Cycles")
-    sm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0, help="CPU threads (0: all cores)")
-
-    st = _command(sub, "image-stats", "saturation, colourfulness, power-spectrum slope, peak and step, and noise sigma "
-                  "of image sets",
-                  "datagen image-stats realistic=output/default photos=skimage --short-side 480", cmd_image_stats)
-    st.add_argument("sets", nargs="+", help="NAME=SOURCE: a dataset (its markerless rgb/), a folder of images, "
-                    "or 'skimage' (its six bundled colour photographs)")
-    st.add_argument("--n", type=int_in(1, 100_000), default=50, help="images per set (the first, in order)")
-    st.add_argument("--short-side", type=int_in(64, 8192, " px (the spectrum's band needs 64)"), default=None,
-                    help="resize every image to this short side first (compare sets at one scale)")
-    st.add_argument("--out", default=None, help="folder for image_stats.json and image_stats.md")
-
-    o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
-                 "datagen objects --out objects", cmd_objects)
-    o.add_argument("--out", default="objects", help="folder holding models/")
+    _add_sheet_materials(sub)
+    _add_image_stats(sub)
+    _add_objects(sub)
     return p
 
 

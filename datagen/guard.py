@@ -223,25 +223,31 @@ def clean_stale(root: Path, patterns: tuple[str, ...], lock_file: Path | None = 
     return removed
 
 
-def fingerprint(*paths: Path) -> str:
+def fingerprint(*paths: Path, part=None) -> str:
     """Identity of input files (name, size, mtime), cheap enough to check on every rerun. Folders are
-    walked; hidden names (records, locks, temporaries) are skipped; a missing path counts as such."""
+    walked; hidden names (records, locks, temporaries) are skipped; a missing path counts as such.
+    `part` (default `fingerprint_part`) gives each path's share: a dataset handle passes its cached one."""
     h = hashlib.sha256()
     for p in paths:
-        p = Path(p)
-        if p.is_dir():
-            files = sorted(q.relative_to(p) for q in p.rglob("*") if q.is_file()
-                           and not any(s.startswith(".") for s in q.relative_to(p).parts))
-        else:
-            files = [Path()]
-        h.update(f"[{p.name}]\n".encode())
-        for rel in files:
-            try:
-                st = (p / rel).stat()
-                h.update(f"{rel}|{st.st_size}|{st.st_mtime_ns}\n".encode())
-            except FileNotFoundError:
-                h.update(f"{rel}|missing\n".encode())
+        h.update((part or fingerprint_part)(Path(p)))
     return h.hexdigest()[:20]
+
+
+def fingerprint_part(p: Path) -> bytes:
+    """What one path adds to a fingerprint: its name, then each file's relative path, size and mtime."""
+    if p.is_dir():
+        files = sorted(q.relative_to(p) for q in p.rglob("*") if q.is_file()
+                       and not any(s.startswith(".") for s in q.relative_to(p).parts))
+    else:
+        files = [Path()]
+    out = [f"[{p.name}]\n"]
+    for rel in files:
+        try:
+            st = (p / rel).stat()
+            out.append(f"{rel}|{st.st_size}|{st.st_mtime_ns}\n")
+        except FileNotFoundError:
+            out.append(f"{rel}|missing\n")
+    return "".join(out).encode()
 
 
 def record_path(folder: Path) -> Path:
@@ -266,12 +272,19 @@ def publish_dir(tmp: Path, final: Path, record: dict) -> None:
     write_json_atomic(record_path(final), {**record, "output": fingerprint(final)})
 
 
+def current_record(folder: Path, stage: str, options: dict, inputs: str | None = None) -> dict | None:
+    """The folder's record when the folder is this stage's output, made with `options` (and these inputs),
+    unchanged since; None otherwise. A caller that also needs what the record says reads it once."""
+    r = read_record(folder)
+    ok = (r is not None and r.get("stage") == stage and r.get("options") == options
+          and (inputs is None or r.get("inputs") == inputs) and Path(folder).is_dir()
+          and r.get("output") == fingerprint(folder))
+    return r if ok else None
+
+
 def is_current(folder: Path, stage: str, options: dict, inputs: str | None = None) -> bool:
     """The folder is this stage's output, made with `options` (and these inputs), unchanged since."""
-    r = read_record(folder)
-    return (r is not None and r.get("stage") == stage and r.get("options") == options
-            and (inputs is None or r.get("inputs") == inputs) and Path(folder).is_dir()
-            and r.get("output") == fingerprint(folder))
+    return current_record(folder, stage, options, inputs) is not None
 
 
 def replace_dir(tmp: Path, final: Path) -> None:
@@ -340,5 +353,5 @@ def content_changes(root: Path) -> list[tuple[Path, str]]:
             if hashlib.file_digest(f, "sha256").hexdigest() != digest:
                 out.append((p, f"content differs from what `datagen {stage}` wrote (sha256 in {rec_path}): it was "
                                f"changed in place, perhaps through a hardlink another dataset shares; rebuild it "
-                               f"(README: 'Editing a dataset')"))
+                               f"(docs/validate-and-reruns.md: 'Editing a dataset')"))
     return out

@@ -100,7 +100,7 @@ class ObjectsCfg(Strict):
     bop_dataset: Optional[Path] = Field(None, description=(
         "a BOP dataset folder (models/ with models_info.json, camera.json): its models are the library, "
         "every one of its objects a target unless targets are given, and its camera.json the camera unless "
-        "render.intrinsics or render.camera_json is set (README, 'Training data for a BOP dataset')"))
+        "render.intrinsics or render.camera_json is set (docs/render.md, 'Training data for a BOP dataset')"))
     models_dir: Optional[Path] = Field(None, description="BOP models folder; default: the shipped objects/models")
     targets: list[TargetSpec] = Field(default_factory=list, max_length=1000, description=(
         "objects labelled in every scene (at least one; with bop_dataset, default: all of its objects)"))
@@ -288,7 +288,7 @@ class RenderCfg(Strict):
     denoise_prefilter: Literal["fast", "accurate"] = Field("fast", description=(
         "how the denoiser treats its albedo and normal guides: fast takes them as rendered (first-hit "
         "passes, already clean at 8 samples), accurate denoises them first (two more OIDN passes: about 5x "
-        "the time on a CPU); see README, 'Image noise and the denoiser'"))
+        "the time on a CPU); see docs/render.md, 'Image noise and the denoiser'"))
     max_bounces: int = Field(2, ge=0, le=1024)  # Cycles' own limit
     light_tree: bool = Field(False, description="Cycles light tree; slower for rooms with two lights")
     threads: int = Field(0, ge=0, le=1024, description="0: all cores")
@@ -298,7 +298,7 @@ class RenderCfg(Strict):
     twins: Literal["influence", "full"] = Field("influence", description=(
         "influence: render each marker twin only inside the pixels its markers can change (silhouette, "
         "shadows from every light, surfaces within 12 marker radii) and composite it onto the markerless "
-        "render; full: render every twin in full (see README, `make bench`)"))
+        "render; full: render every twin in full (see docs/render.md, 'Influence twins: cost and bound')"))
     seed: int = Field(0, ge=0, le=MAX_SEED)
     device: Literal["auto", "cpu", "cuda", "optix", "hip", "oneapi", "metal"] = Field("auto", description=(
         "Cycles device: auto takes OptiX, then CUDA, HIP, oneAPI, Metal, then the CPU; a run option, "
@@ -341,7 +341,7 @@ class MarkersCfg(Strict):
         "markers seen by diffuse and glossy rays too (their reflections, bounced light and indirect "
         "occlusion, ~1/255 near a 6 mm marker) and shadowing bounced light; off, a marker changes only its "
         "silhouette and the shadows and neighbourhood the camera sees, so influence twins equal full twins "
-        "(see README)"))
+        "(see docs/render.md, twins)"))
     bounce_shadows: bool = Field(False, description=(
         "markers seen by shadow rays of every path vertex, not only the camera's hits: the light that "
         "surfaces in their shadows bounce on is shadowed too, and single paths of it land anywhere in the "

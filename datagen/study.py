@@ -31,7 +31,7 @@ from .variants import VARIANTS, build_variants, iii_backend
 # 256x192 and 4 samples, so the 800 views over the first 200 add ~25 min and shrink the seeds x
 # instances part of the CI's variance 5-fold); 180 gdr epochs (~22 min per model, two at a time: ~11
 # min each): I-IV with 3 seeds, V and the noise grid (thinned to the paper's thresholds) with one,
-# 15 models in ~2.8 h (~5 h on a slower machine: README)
+# 15 models in ~2.8 h (~5 h on a slower machine: docs/pose-and-study.md, 'Step costs')
 _SMALL = dict(scenes=100, views=5, test_scenes=500, test_views=2, resolution=(256, 192), samples=4, epochs=180,
               seeds=3, grid="thresholds", one_seed=("V",))
 SCALES = {
@@ -40,7 +40,7 @@ SCALES = {
     "small": _SMALL,
     # one CPU night on 2 cores (~8 h): small's data (so a small study folder grows into it, its render,
     # variants and models reused) with 5 seeds of every variant I-V. The small study's power figures put
-    # most of an ordering's variance in the seeds (README: 75-94 % on ADD-(S) at 1000 instances x 3
+    # most of an ordering's variance in the seeds (docs/pose-and-study.md: 75-94 % on ADD-(S) at 1000 instances x 3
     # seeds), so seeds, not test views, buy decisions; V gets them too, for II < V < IV.
     "medium": dict(_SMALL, seeds=5, one_seed=()),
     "paper": dict(scenes=None, views=None, test_scenes=500, test_views=2, resolution=None, samples=None, epochs=40,

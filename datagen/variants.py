@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .bop.reader import list_scenes
+from .bop.dataset import BopDataset, open_dataset
 from .bop.validate import require_valid
 from .bop.writer import targets_file, test_targets, write_models_eval
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
-from .guard import check_out, clean_stale, fingerprint, options_diff, output_lock, write_content_record
+from .guard import check_out, clean_stale, options_diff, output_lock, write_content_record
 from .links import disk_usage, link_or_copy, link_tree
 
 SOURCES = {"I": ("rgb", "depth"), "II": ("rgb_marker", "depth_marker"), "III": ("rgb_inpaint", "depth_marker"),
@@ -82,7 +82,8 @@ def _sources(v: str, sd: Path, from_ii: set[int], capture: bool = False) -> tupl
     return SOURCES["II" if int(sd.name) in from_ii else "IV"] if v == "V" else SOURCES[v]
 
 
-def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[int], capture: bool = False) -> str:
+def _variant_inputs(src: BopDataset, train: list[Path], tests: list[Path], v: str, from_ii: set[int],
+                    capture: bool = False) -> str:
     """Identity of every source file a variant links (name, size, mtime), checked on each rerun."""
     paths = []
     for sd in train:
@@ -91,7 +92,7 @@ def _variant_inputs(train: list[Path], tests: list[Path], v: str, from_ii: set[i
     for sd in tests:
         paths += [sd / "rgb", sd / "depth", sd / "rgb_marker", sd / "depth_marker",
                   *(sd / d for d in SHARED_DIRS), *(sd / f for f in SHARED)]
-    return fingerprint(*paths)
+    return src.fingerprint(*paths)
 
 
 def _iii_mask_options(render_dir: Path, capture: bool = False) -> dict:
@@ -108,45 +109,49 @@ def _iii_mask_options(render_dir: Path, capture: bool = False) -> dict:
     return mask_options("marker", "train_pbr", (4, 8), markers_file=markers)
 
 
-def _iii_options(render_dir: Path, backend: str, mode: str, capture: bool = False) -> dict:
+def _iii_options(src: BopDataset, backend: str, mode: str, masks: dict) -> dict:
     """The options III's inpainting runs with, known before anything is made, so a variant III built
-    otherwise is refused before the render is touched."""
+    otherwise is refused before the render is touched (`masks`: `_iii_mask_options`)."""
     from .inpaint.driver import REMOVER_MODE, inpaint_options
     remover = None
     if backend == "learned":  # variants take the shipped remover, as inpaint does without --remover
         from .inpaint.learned import DEFAULT_MODEL
         remover, mode = DEFAULT_MODEL, REMOVER_MODE
-    return inpaint_options(render_dir, "train_pbr", "marker", backend, mode, None, remover,
-                           mask_options=_iii_mask_options(render_dir, capture))
+    return inpaint_options(src, "train_pbr", "marker", backend, mode, None, remover, mask_options=masks)
 
 
-def _check_iii_folders(render_dir: Path, capture: bool = False) -> None:
+def _check_iii_folders(src: BopDataset, masks: dict) -> None:
     """The mask and inpainted folders III makes in the render may be made there (checked before any is)."""
     from .inpaint.driver import check_inpaint_folders
     from .markers.stage import check_mask_folders
-    check_mask_folders(render_dir, "train_pbr", "marker", _iii_mask_options(render_dir, capture)["dilations"])
-    check_inpaint_folders(render_dir, "train_pbr", "rgb_inpaint")
+    check_mask_folders(src, "train_pbr", "marker", masks["dilations"])
+    check_inpaint_folders(src, "train_pbr", "rgb_inpaint")
 
 
-def _inpaint_for_iii(render_dir: Path, backend: str, mode: str, progress: bool, capture: bool = False) -> dict:
+def _inpaint_for_iii(src: BopDataset, backend: str, mode: str, progress: bool, masks: dict,
+                     capture: bool = False) -> dict:
     """Masks and inpainting for III, each resumed or redone scene by scene as their records say, so III
-    is never built from a mix of old and new images. Masks made earlier keep their settings; a capture's
-    come from its markers_world.json."""
+    is never built from a mix of old and new images. Masks made earlier keep their settings (`masks`:
+    `_iii_mask_options`); a capture's come from its markers_world.json."""
     from .inpaint.driver import inpaint_dataset
     from .markers.stage import make_masks
-    o = _iii_mask_options(render_dir, capture)
-    markers = (render_dir / CAPTURE_MARKERS).resolve() if capture else None
-    make_masks(render_dir, "train_pbr", "marker", o["dilations"], o["element"], markers, o["depth_tol_rel"],
+    o = masks
+    markers = (src.root / CAPTURE_MARKERS).resolve() if capture else None
+    make_masks(src, "train_pbr", "marker", o["dilations"], o["element"], markers, o["depth_tol_rel"],
                progress=progress, depth=o.get("depth", "exact"))
-    return inpaint_dataset(render_dir, "train_pbr", "marker", backend, "rgb_inpaint", mode, progress=progress)
+    return inpaint_dataset(src, "train_pbr", "marker", backend, "rgb_inpaint", mode, progress=progress)
 
 
-def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, inpaint_backend: str | None = None,
-                   inpaint_mode: str | None = None, seed: int = 0, variants=None, progress: bool = True) -> dict:
+def build_variants(render_dir: str | Path | BopDataset, out: str | Path, mix: float = 0.5,
+                   inpaint_backend: str | None = None, inpaint_mode: str | None = None, seed: int = 0,
+                   variants=None, progress: bool = True) -> dict:
     """Build (or reuse) each variant (default: all a render or a capture gives). A variant already in OUT
     is reused only when it was built with the same options from unchanged inputs; otherwise the command
-    stops and says how to rebuild it."""
-    render_dir = Path(render_dir)
+    stops and says how to rebuild it. The walk: open the source (one BopDataset handle, `render_dir` or
+    opened on it), check it (`check_source`), plan every variant, then write; masks, inpainting and the
+    variant writers take the same handle, so each split is listed and each label file read once."""
+    src = open_dataset(render_dir)
+    render_dir = src.root
     if not 0.0 <= mix <= 1.0:
         raise DatagenError(f"--mix must be in [0, 1], got {mix}")
     out = check_out(out, "--out", inputs=(render_dir,))
@@ -161,26 +166,29 @@ def build_variants(render_dir: str | Path, out: str | Path, mix: float = 0.5, in
         raise DatagenError(f"{render_dir}: a capture (capture.json) holds the images as taken: it gives variants "
                            f"{list(CAPTURE_SOURCES)} (as captured, inpainted); {other} need a render's markerless "
                            f"twins and random-marker images: pass --variants II,III")
-    train = list_scenes(render_dir / "train_pbr")
-    if not train:
-        raise DatagenError(f"{render_dir / 'train_pbr'}: no scenes; render with `datagen render` first")
-    for sd in train:
-        for d in (("rgb",) if capture else ("rgb", "rgb_marker", "rgb_markeraug")):
-            if not (sd / d).is_dir():
-                raise DatagenError(f"{sd / d}: missing; variants need a datagen render with marker twins "
-                                   f"(rgb/, rgb_marker/, rgb_markeraug/) or a `datagen capture` (rgb/)")
-    test_dir = render_dir / "test"
-    for sd in list_scenes(test_dir) if test_dir.is_dir() else []:
-        for d in ("rgb", "rgb_marker"):
-            if not (sd / d).is_dir():
-                raise DatagenError(f"{sd / d}: missing; the test split gives every variant test/ (from rgb/) and "
-                                   f"test_marker/ (from rgb_marker/): render it with `datagen render --split test`")
-    splits = ["train_pbr"] + (["test"] if test_dir.is_dir() else [])
-    require_valid(render_dir, splits, why="; variants are built from it")
+    train, tests = check_source(src, capture)
     with output_lock(out):
-        summary = _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir,
-                                capture)
+        summary = _build_locked(src, out, mix, backend, mode, seed, variants, progress, train, tests, capture)
     return dict(summary, note=note) if note and "III" in variants else summary
+
+
+def check_source(src: BopDataset, capture: bool = False) -> tuple[list[Path], list[Path]]:
+    """The scenes of the render's train_pbr and (when it has one) test split, every folder the variants
+    link from checked and the splits validated, before anything is written. The handle keeps the
+    listings and the label files validation reads, for the stages after."""
+    train = src.scenes("train_pbr")
+    if not train:
+        raise DatagenError(f"{src.root / 'train_pbr'}: no scenes; render with `datagen render` first")
+    src.require_folders("train_pbr", ("rgb",) if capture else ("rgb", "rgb_marker", "rgb_markeraug"),
+                        "variants need a datagen render with marker twins (rgb/, rgb_marker/, rgb_markeraug/) or a "
+                        "`datagen capture` (rgb/)")
+    tests = src.require_folders("test", ("rgb", "rgb_marker"),
+                                "the test split gives every variant test/ (from rgb/) and test_marker/ (from "
+                                "rgb_marker/): render it with `datagen render --split test`"
+                                ) if src.has_split("test") else []
+    splits = ["train_pbr"] + (["test"] if src.has_split("test") else [])
+    require_valid(src.root, splits, why="; variants are built from it", dataset=src)
+    return train, tests
 
 
 def iii_backend(render_dir: Path, out: Path, backend: str | None, mode: str | None) -> tuple[str, str, str | None]:
@@ -196,13 +204,15 @@ def iii_backend(render_dir: Path, out: Path, backend: str | None, mode: str | No
                            f"{render_dir / 'train_pbr'}/*/rgb_inpaint/")
 
 
-def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress, train, test_dir, capture) -> dict:
+def _build_locked(src, out, mix, backend, mode, seed, variants, progress, train, tests, capture) -> dict:
+    render_dir = src.root
     clean_stale(out, (".*.tmp", *(f".{v}.tmp_*" for v in VARIANTS)))
     recipe = render_dir / "recipe.yaml"
     recipe_hash = hashlib.sha256(recipe.read_bytes()).hexdigest()[:16] if recipe.is_file() else None
-    iii = _iii_options(render_dir, backend, mode, capture) if "III" in variants else None
-    tests = list_scenes(test_dir) if test_dir.is_dir() else []
-    targets = test_targets(test_dir) if tests else None
+    # the masks III is made from, read once: masks.json does not change before make_masks runs
+    iii_masks = _iii_mask_options(render_dir, capture) if "III" in variants else None
+    iii = _iii_options(src, backend, mode, iii_masks) if "III" in variants else None
+    targets = test_targets(render_dir / "test", dataset=src) if tests else None
     ids = [int(sd.name) for sd in train]
     from_ii = mix_choice(ids, mix, seed)
     summary = {"variants": {}}
@@ -213,7 +223,7 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
                    "mix": mix if v == "V" else None, "seed": seed if v == "V" else None,
                    "inpaint": iii if v == "III" else None}
         if dst.exists():
-            inputs = _variant_inputs(train, tests, v, from_ii, capture)
+            inputs = _variant_inputs(src, train, tests, v, from_ii, capture)
             m = read_json(dst / "manifest.json") if (dst / "manifest.json").is_file() else {}
             if m.get("options") == options and m.get("inputs") == inputs:
                 summary["variants"][v] = m
@@ -225,11 +235,11 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
         plan[v] = options
     inpaint_rec = None
     if "III" in plan:
-        _check_iii_folders(render_dir, capture)
-        inpaint_rec = _inpaint_for_iii(render_dir, backend, mode, progress, capture)
+        _check_iii_folders(src, iii_masks)
+        inpaint_rec = _inpaint_for_iii(src, backend, mode, progress, iii_masks, capture)
         if inpaint_rec["options"] != iii:
             raise RuntimeError(f"III: inpainted with {inpaint_rec['options']}, planned {iii}")
-    plan = {v: (options, _variant_inputs(train, tests, v, from_ii, capture)) for v, options in plan.items()}
+    plan = {v: (options, _variant_inputs(src, train, tests, v, from_ii, capture)) for v, options in plan.items()}
     for v, (options, inputs) in plan.items():
         dst = out / v
         tmp = out / f".{v}.tmp_{os.getpid()}"
@@ -247,7 +257,7 @@ def _build_locked(render_dir, out, mix, backend, mode, seed, variants, progress,
             for sd in train:
                 rgb, depth = _sources(v, sd, from_ii, capture)
                 _link_scene(sd, tmp / "train_pbr" / sd.name, rgb, depth)
-                gt = read_json(sd / "scene_gt.json")
+                gt = src.gt(sd)
                 images += len(gt)
                 instances += sum(len(x) for x in gt.values())
             for sd in tests:

@@ -1,7 +1,7 @@
 """`datagen bop-toolkit`: the toolkit's scripts see a datagen dataset under a name of its own.
 
-The real toolkit is not a dependency (README: which of its scripts were run, and what they printed);
-here a stand-in `bop_toolkit_lib.dataset_params` with the toolkit's behaviour (a table of known
+The real toolkit is not a dependency (docs/export-and-trainers.md: which of its scripts were run, and
+what they printed); here a stand-in `bop_toolkit_lib.dataset_params` with the toolkit's behaviour (a table of known
 names, TUD-L's classic layout, ValueError for other names) checks what the registration answers.
 """
 from __future__ import annotations

@@ -211,7 +211,7 @@ def test_gdrnet_layout_reads_like_its_loaders(exports, src):
         assert os.stat(a).st_ino == os.stat(b).st_ino
         man = json.loads((ds / "export.json").read_text())
         assert man["disk"]["new_bytes"] < man["disk"]["apparent_bytes"]
-        # the generated ref module works where the README says to put it
+        # the generated ref module works where docs/export-and-trainers.md says to put it
         proj = ds.parent / f"proj_{trainer}"
         (proj / "ref").mkdir(parents=True)
         (proj / "datasets" / "BOP_DATASETS").mkdir(parents=True)
@@ -468,6 +468,17 @@ def test_zebrapose_config_and_patches_work_their_way(exports, tmp_path):
         assert must in md, must
 
 
+def test_trainer_files_are_python_with_every_template_placeholder_filled(exports):
+    """The files made from datagen/export/templates/ (see tests/test_templates.py) in real exports."""
+    for trainer, ds in exports.items():
+        files = [ds / "TRAINING.md", *(ds / trainer).iterdir()]
+        assert len(files) >= 5, files
+        left = [f"{p}: {ln}" for p in files for ln in p.read_text().splitlines() if "__DATAGEN_" in ln]
+        assert left == []
+        for p in (ds / trainer).glob("*.py"):
+            ast.parse(p.read_text(), filename=str(p))
+
+
 def test_export_renumbers_objects_contiguously(src, tmp_path):
     """Object ids 3 and 7 in the source become 1 and 2, models, textures and labels renamed with them."""
     d = tmp_path / "ids37"
@@ -487,7 +498,7 @@ def test_export_renumbers_objects_contiguously(src, tmp_path):
     for f in d.glob("*/*/scene_gt.json"):
         gt = json.loads(f.read_text())
         f.write_text(json.dumps({k: [dict(g, obj_id=remap[g["obj_id"]]) for g in v] for k, v in gt.items()}))
-        (f.parent / ".content.datagen.json").unlink()  # an edited copy is the user's (README: Editing a dataset)
+        (f.parent / ".content.datagen.json").unlink()  # an edited copy is the user's (docs/validate-and-reruns.md)
     t = d / "test_targets_bop19.json"
     t.write_text(json.dumps([dict(x, obj_id=remap[x["obj_id"]]) for x in json.loads(t.read_text())]))
     (d / "models" / "names.json").unlink(missing_ok=True)

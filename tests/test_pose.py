@@ -303,7 +303,7 @@ def test_tiny_study_end_to_end(tmp_path):
 
 
 def test_medium_scale_is_the_small_study_with_more_seeds():
-    """The README's promise: `--scale medium` on a small study's folder reuses its render, variants and
+    """docs/pose-and-study.md's promise: `--scale medium` on a small study's folder reuses its render, variants and
     models (same data settings) and trains only the seeds it lacks, V's included."""
     from datagen.study import SCALES
     small, medium = ({k: v for k, v in SCALES[s].items() if k not in ("seeds", "one_seed")} for s in ("small", "medium"))

@@ -152,7 +152,7 @@ def test_bad_model_files_exit_2_naming_the_file(tiny_dataset_320, tiny_remover, 
 
 
 def test_learned_backend_on_a_real_style_capture(tiny_dataset_320, tiny_remover, tmp_path):
-    """A capture laid out as the README's real-capture section: rgb/ holds the marker images, a
+    """A capture laid out as docs/capture.md's 'Real captures laid out as BOP': rgb/ holds the marker images, a
     motion-capture markers file gives the positions; masks then the learned backend, end to end."""
     real, world = real_style(tiny_dataset_320, tmp_path)
     mfile = tmp_path / "mocap.json"

@@ -335,7 +335,7 @@ def test_a_non_finite_pose_or_loss_stops_training(ds, tmp_path):
     assert not (tmp_path / "run" / "model.pt").exists()
     gt["0"][0]["cam_t_m2c"][2] = 500.0
     gt_file.write_text(json.dumps(gt))
-    (gt_file.parent / ".content.datagen.json").unlink()  # an edited copy is the user's (README: Editing a dataset)
+    (gt_file.parent / ".content.datagen.json").unlink()  # an edited copy is the user's (docs/validate-and-reruns.md)
     with pytest.raises(DatagenError, match="the loss is (nan|inf)"):
         train(ds, tmp_path / "run2", epochs=20, lr=1e30, device="cpu", progress=False)
     assert not (tmp_path / "run2" / "model.pt").exists()
@@ -343,8 +343,8 @@ def test_a_non_finite_pose_or_loss_stops_training(ds, tmp_path):
 
 # ----------------------------------------------------------------------------- Ctrl-C
 
-# README: Ctrl-C ends any command, with its workers and trainings, within 3 s. Measured on 2 cores shared with
-# 4 other engineers (load average 15-22), 4-5 runs each: render 0.16-0.30 s, render --workers 2 0.27-0.50 s,
+# docs/validate-and-reruns.md: Ctrl-C ends any command, with its workers and trainings, within 3 s. Measured on 2
+# cores shared with 4 other engineers (load average 15-22), 4-5 runs each: render 0.16-0.30 s, render --workers 2 0.27-0.50 s,
 # train 0.11-0.24 s, study training (--jobs 2) 0.17-0.46 s. The slowest path, a main thread stuck in C outside
 # `interrupt.hard()`, is cut at interrupt.GRACE_S = 2 s; so 3 s holds with a margin on any machine, while
 # waiting for a scene or an epoch to finish (what Ctrl-C did before: 15-118 s) fails it.

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -20,6 +21,9 @@ from ..guard import content_changes
 from ..ply import PLY_MAX_BYTES, mesh_problem
 from .reader import find_image, list_splits
 from .writer import targets_file
+
+if TYPE_CHECKING:
+    from .dataset import BopDataset
 
 PLY_TYPES = {"char", "uchar", "short", "ushort", "int", "uint", "float", "double"}
 MASK_NAME = re.compile(r"^(\d{6})_(\d{6})\.png$")
@@ -202,13 +206,19 @@ def check_content(root: Path, rep: Report) -> None:
         rep.add(path, msg)
 
 
-def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb") -> None:
+def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb",
+                dataset: BopDataset | None = None) -> None:
+    """`dataset`: a BopDataset handle, given what was parsed here so later stages need not read it again."""
     W, H = cam.get("width"), cam.get("height")
     check_content(sd, rep)
     noise = _load_json(sd / NOISE_FILE, rep) if (sd / NOISE_FILE).is_file() else None
     gt = _load_json(sd / "scene_gt.json", rep)
     cams = _load_json(sd / "scene_camera.json", rep)
     info = _load_json(sd / "scene_gt_info.json", rep)
+    if dataset is not None:
+        for name, parsed in (("scene_gt.json", gt), ("scene_camera.json", cams), ("scene_gt_info.json", info)):
+            if parsed is not None:
+                dataset.known(sd / name, parsed)
     if not isinstance(gt, dict) or not isinstance(cams, dict):
         return
     for f, d in (("scene_gt.json", gt), ("scene_camera.json", cams), ("scene_gt_info.json", info or {})):
@@ -320,7 +330,9 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
                     rep.add(p, f"unexpected mask file ({why})")
 
 
-def validate(root: str | Path, splits: list[str] | None = None) -> Report:
+def validate(root: str | Path, splits: list[str] | None = None, dataset: BopDataset | None = None) -> Report:
+    """`dataset`: the BopDataset handle of root a command has open: its scene listing is used, and it keeps
+    the label files read here (a stage that validates its input first then reads none of them again)."""
     root = Path(root)
     rep = Report()
     check_content(root, rep)
@@ -339,9 +351,11 @@ def validate(root: str | Path, splits: list[str] | None = None) -> Report:
             rep.add(sdir, "split folder missing")
             continue
         rep.checked["splits"] += 1
-        for sd in sorted(p for p in sdir.iterdir() if p.is_dir() and p.name.isdigit()):
+        scenes = dataset.scenes(split) if dataset is not None else \
+            sorted(p for p in sdir.iterdir() if p.is_dir() and p.name.isdigit())
+        for sd in scenes:
             rep.checked["scenes"] += 1
-            check_scene(sd, cam, models, rep)
+            check_scene(sd, cam, models, rep, dataset=dataset)
         if split.startswith("test"):
             tfile = targets_file(root, split)
             targets = _load_json(tfile, rep)
@@ -368,9 +382,11 @@ def mixed_sizes(root: Path, sizes: dict[tuple[int, int], list[Path]], cam: dict)
             f"otherwise resample every image to one size and scale cam_K in scene_camera.json to match")
 
 
-def require_valid(root: str | Path, splits: list[str] | None = None, why: str = "") -> None:
-    """Refuse to build on a dataset that does not validate, naming the first problems."""
-    rep = validate(root, splits)
+def require_valid(root: str | Path, splits: list[str] | None = None, why: str = "",
+                  dataset: BopDataset | None = None) -> None:
+    """Refuse to build on a dataset that does not validate, naming the first problems (`dataset`: as for
+    `validate`)."""
+    rep = validate(root, splits, dataset)
     if not rep.ok:
         shown = "\n  ".join(rep.problems[:8])
         more = f"\n  ... and {len(rep.problems) - 8} more" if len(rep.problems) > 8 else ""

@@ -5,9 +5,9 @@ import os
 import shutil
 from pathlib import Path
 
-from ..fileio import read_json, write_json_atomic
+from ..fileio import write_json_atomic
 from ..links import link_or_copy
-from .reader import list_scenes
+from .dataset import BopDataset, open_dataset
 from ..geometry import Intrinsics
 from ..objects import ObjectLibrary
 
@@ -58,11 +58,14 @@ def write_models_eval(models_dir: Path) -> Path:
     return eval_dir
 
 
-def test_targets(split_dir: Path, min_visib: float = 0.1) -> list[dict]:
-    """BOP19 targets: per image and object, the instances with visib_fract >= 0.1."""
+def test_targets(split_dir: Path, min_visib: float = 0.1, dataset: BopDataset | None = None) -> list[dict]:
+    """BOP19 targets: per image and object, the instances with visib_fract >= 0.1. `dataset`: the
+    BopDataset handle split_dir's dataset is open in (its scenes and labels, read once)."""
+    split_dir = Path(split_dir)
+    ds = dataset if dataset is not None else open_dataset(split_dir.parent)
     out = []
-    for sd in list_scenes(split_dir):
-        gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
+    for sd in ds.scenes(split_dir.name):
+        gt, info = ds.gt(sd), ds.gt_info(sd)
         for k in sorted(gt, key=int):
             counts: dict[int, int] = {}
             for inst, inf in zip(gt[k], info[k]):

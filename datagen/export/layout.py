@@ -1,6 +1,6 @@
 """Write a dataset folder laid out for GDR-Net, GDRNPP or ZebraPose, with their training targets.
 
-What each trainer reads (from their loaders; see ../shared/DESIGN.md and README "External trainers"):
+What each trainer reads (from their loaders; see ../shared/DESIGN.md and docs/export-and-trainers.md):
 - all: BOP files, object ids contiguous from 1, `models/` and `models_eval/` (mm), `camera.json`,
   test splits with png rgb, full GT, masks, `test_targets_bop19.json` at the root;
 - GDR-Net / GDRNPP: train rgb as `.jpg` (their PBR loaders hard-code it),

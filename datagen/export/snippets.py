@@ -10,14 +10,86 @@ again, last applied first).
 The dataset modules reuse the trainers' own PBR / BOP-test loaders (their classes hard-code
 `ref.lm_full` / `ref.ycbv` / `ref.lmo_full`, so the subclasses point that name at our `ref` module
 while the base code runs) and set the scene list, which the PBR loaders otherwise fix to 0..49.
+
+The Python files the trainers run are templates in `templates/` beside this module (`gdrn_ref.py`,
+`gdrn_dataset.py`, `gdrnpp_config.py`, `gdrnet_config.py`, `zebrapose_info.py`, `zebrapose_info_patch.py`):
+their code as it is written into the export, with the export's values as `__DATAGEN_<NAME>__` placeholders
+that `fill` replaces (see there). Open them to read or lint what a trainer gets.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib.resources
 import json
+import re
 from pathlib import Path
 
 from ..fileio import read_json, write_bytes_atomic
+
+PLACEHOLDER = "__DATAGEN_"  # what every placeholder starts with; none is left in a filled template
+# a placeholder line (`# __DATAGEN_X__` alone on its line, a comment wherever it stands), or a placeholder
+# anywhere else (a name such as `width = __DATAGEN_WIDTH__`, or a token inside a string or a comment)
+_PLACEHOLDERS = re.compile(r"^[ \t]*# __DATAGEN_(?P<line>[A-Z0-9]+(?:_[A-Z0-9]+)*)__\n"
+                           r"|__DATAGEN_(?P<inline>[A-Z0-9]+(?:_[A-Z0-9]+)*)__", re.MULTILINE)
+
+
+@functools.cache
+def template(name: str) -> str:
+    """The text of `templates/NAME` (package data of datagen.export)."""
+    return (importlib.resources.files(__package__) / "templates" / name).read_text(encoding="utf-8")
+
+
+def template_names() -> list[str]:
+    """Every template file shipped beside this module."""
+    return sorted(p.name for p in (importlib.resources.files(__package__) / "templates").iterdir()
+                  if p.name.endswith(".py"))
+
+
+def placeholders(text: str) -> dict[str, str]:
+    """The placeholders of a template: NAME -> "line" or "inline"."""
+    out: dict[str, str] = {}
+    for m in _PLACEHOLDERS.finditer(text):
+        kind = "line" if m["line"] else "inline"
+        key = m["line"] or m["inline"]
+        if out.setdefault(key, kind) != kind:
+            raise ValueError(f"placeholder __DATAGEN_{key}__ is used both as a line and inside a line")
+    return out
+
+
+def fill(text: str, **values: str | list[str]) -> str:
+    """`text` (a template) with its placeholders replaced, each keyword naming one without the
+    `__DATAGEN_`/`__` around it: `fill(t, NAME="dgtiny")` for `__DATAGEN_NAME__`.
+
+    A placeholder inside a line is replaced by its value, a str, as it stands (write `"__DATAGEN_NAME__"`
+    for a string, `__DATAGEN_WIDTH__` for a Python expression); a placeholder line, `# __DATAGEN_X__` alone
+    on its line, is replaced with the lines of its value, a list of str (each written as it stands, with a
+    newline; an empty list drops the line). Raises ValueError for a placeholder of the template that has no
+    value, a value for a placeholder it does not have, a value of the wrong kind, or a value that holds a
+    placeholder itself: nothing `__DATAGEN_` is left in what it returns."""
+    kinds = placeholders(text)
+    missing, unknown = sorted(set(kinds) - set(values)), sorted(set(values) - set(kinds))
+    if missing or unknown:
+        raise ValueError(f"template placeholders without a value: {missing or 'none'}; "
+                         f"values for no placeholder of the template: {unknown or 'none'}")
+    for key, v in values.items():
+        if kinds[key] == "line" and not (isinstance(v, list) and all(isinstance(ln, str) for ln in v)):
+            raise ValueError(f"__DATAGEN_{key}__ is a placeholder line: its value must be a list of lines")
+        if kinds[key] == "inline" and not isinstance(v, str):
+            raise ValueError(f"__DATAGEN_{key}__ stands inside a line: its value must be a str, got {type(v).__name__}")
+        if PLACEHOLDER in "".join(v):
+            raise ValueError(f"the value of __DATAGEN_{key}__ holds a placeholder: {v!r}")
+
+    def sub(m: re.Match) -> str:
+        if m["line"]:
+            return "".join(ln + "\n" for ln in values[m["line"]])
+        return values[m["inline"]]
+    out = _PLACEHOLDERS.sub(sub, text)
+    if PLACEHOLDER in out:  # spelt otherwise than NAME in capitals, digits and single underscores
+        bad = next(ln for ln in out.splitlines() if PLACEHOLDER in ln)
+        raise ValueError(f"template holds a malformed placeholder: {bad.strip()!r}")
+    return out
+
 
 # base classes per trainer: (module, class, the ref name the class hard-codes)
 BASES = {
@@ -102,64 +174,12 @@ def ref_module(root: Path, name: str, names: dict[int, str], scene_ids: dict, ca
     znear, zfar = facts["depth"]
     K = [[cam["fx"], 0.0, cam["cx"]], [0.0, cam["fy"], cam["cy"]], [0.0, 0.0, 1.0]]
     scenes = {f"{s}_scenes": v for s, v in scene_ids.items()}
-    scene_lines = "\n".join(f"{k} = {v}" for k, v in scenes.items())
     tex_list = ", ".join(f'osp.join(model_dir, "obj_{i:06d}.png")' if tex[i] else "None" for i in ids)
-    return f'''"""GDR-Net / GDRNPP reference data of the datagen dataset '{name}' (generated by `datagen export`).
-
-ref/{name}.py of a GDR-Net / GDRNPP checkout: `git apply EXPORT/<trainer>/{name}.patch` adds it (this file is
-the same text, to read). The dataset module {name}_datagen imports it, so ref/__init__.py stays as it is.
-"""
-import json
-import os.path as osp
-import pickle
-
-import numpy as np
-
-cur_dir = osp.abspath(osp.dirname(__file__))
-root_dir = osp.normpath(osp.join(cur_dir, ".."))
-output_dir = osp.join(root_dir, "output")
-data_root = osp.join(root_dir, "datasets")
-bop_root = osp.join(data_root, "BOP_DATASETS/")
-
-dataset_root = osp.join(bop_root, "{name}")
-train_pbr_dir = osp.join(dataset_root, "train_pbr")
-train_dir = train_pbr_dir
-test_dir = osp.join(dataset_root, "test")
-model_dir = osp.join(dataset_root, "models")
-model_eval_dir = osp.join(dataset_root, "models_eval")
-vertex_scale = 0.001
-{scene_lines}
-
-id2obj = {({i: names[i] for i in ids})!r}
-objects = [id2obj[i] for i in sorted(id2obj)]
-obj_num = len(id2obj)
-obj2id = {{name: obj_id for obj_id, name in id2obj.items()}}
-sym_obj_ids = {sym}
-model_paths = [osp.join(model_dir, "obj_{{:06d}}.ply".format(i)) for i in sorted(id2obj)]
-texture_paths = [{tex_list}]
-model_colors = [((i * 37) % 255, (i * 91) % 255, (i * 173) % 255) for i in sorted(id2obj)]
-diameters = np.array({diam}) / 1000.0
-
-width = {int(cam["width"])}
-height = {int(cam["height"])}
-zNear = {znear}
-zFar = {zfar}
-center = (height / 2, width / 2)
-camera_matrix = np.array({K}, dtype=np.float32)
-depth_factor = {1000.0 / float(cam["depth_scale"])!r}
-
-
-def get_models_info():
-    """models_info.json, keyed by str(obj_id)."""
-    with open(osp.join(model_dir, "models_info.json")) as f:
-        return json.load(f)
-
-
-def get_fps_points():
-    """fps_points.pkl: {{str(obj_id): {{"fps{{N}}_and_center": (N+1, 3) metres}}}}."""
-    with open(osp.join(model_dir, "fps_points.pkl"), "rb") as f:
-        return pickle.load(f)
-'''
+    return fill(template("gdrn_ref.py"), NAME=name, SCENE_LISTS=[f"{k} = {v}" for k, v in scenes.items()] or [""],
+                ID2OBJ=repr({i: names[i] for i in ids}), SYM_OBJ_IDS=str(sym), TEXTURE_PATHS=tex_list,
+                DIAMETERS=str(diam), WIDTH=str(int(cam["width"])), HEIGHT=str(int(cam["height"])),
+                ZNEAR=str(znear), ZFAR=str(zfar), CAMERA_MATRIX=str(K),
+                DEPTH_FACTOR=repr(1000.0 / float(cam["depth_scale"])))
 
 
 def dataset_module(trainer: str, name: str, scene_ids: dict, cam: dict) -> str:
@@ -185,99 +205,11 @@ def dataset_module(trainer: str, name: str, scene_ids: dict, cam: dict) -> str:
         ref_key="{name}"),''')
     splits = "\n".join(entries)
     key = hashlib.sha256(splits.encode()).hexdigest()[:12]  # the scenes and settings these dicts are made of
-    return f'''"""{trainer}: registers the datagen dataset '{name}' (generated by `datagen export`).
-
-core/gdrn_modeling/datasets/{name}_datagen.py: `git apply EXPORT/{trainer}/{name}.patch` adds it, and the import
-of it and "{name}_datagen" in _DSET_MOD_NAMES to {TRAINERS[trainer]["factory"]} (this file is the same
-text, to read). Splits: {", ".join(f"{name}_{s}" for s in train_splits) or "none"} (training),
-{", ".join(f"{name}_bop_{s}" for s in test_splits) or "none"} (BOP test, markerless test first).
-The dataset dicts are cached in the dataset folder (BOP_DATASETS/{name}/.cache/{key}/), not in the
-trainer's .cache/: their cache files are keyed by name and path, which a re-export under the same name
-keeps; the folder key is a hash of the splits below.
-"""
-import contextlib
-import os.path as osp
-
-import ref
-from detectron2.data import DatasetCatalog, MetadataCatalog
-from ref import {name} as _ref_{name}  # noqa: F401  (makes ref.{name} exist; ref/__init__.py is unchanged)
-
-from . import {pbr_mod} as _base_pbr
-from . import {test_mod} as _base_test
-
-_ROOT = osp.join(_base_pbr.DATASETS_ROOT, "BOP_DATASETS", "{name}")
-_CACHE = osp.join(_ROOT, ".cache", "{key}")  # a module of another export of this name caches elsewhere
-
-
-class _Ref:
-    """The base module's `ref` with the dataset it hard-codes replaced by ours."""
-
-    def __init__(self, alias):
-        self._alias = alias
-
-    def __getattr__(self, key):
-        return getattr(ref, "{name}" if key == self._alias else key)
-
-
-@contextlib.contextmanager
-def _ours(module, alias):
-    old = module.ref
-    module.ref = _Ref(alias)
-    try:
-        yield
-    finally:
-        module.ref = old
-
-
-class PBRDataset(_base_pbr.{pbr_cls}):
-    def __init__(self, data_cfg):
-        with _ours(_base_pbr, "{pbr_alias}"):
-            super().__init__(data_cfg)
-        self.scenes = ["{{:06d}}".format(i) for i in data_cfg["scene_ids"]]
-
-    def __call__(self):
-        with _ours(_base_pbr, "{pbr_alias}"):
-            return super().__call__()
-
-    @property
-    def models(self):
-        with _ours(_base_pbr, "{pbr_alias}"):
-            return _base_pbr.{pbr_cls}.__dict__["models"].__get__(self, type(self))
-
-
-class TestDataset(_base_test.{test_cls}):
-    def __init__(self, data_cfg):
-        with _ours(_base_test, "{test_alias}"):
-            super().__init__(data_cfg)
-
-    def __call__(self):
-        with _ours(_base_test, "{test_alias}"):
-            return super().__call__()
-
-    @property
-    def models(self):
-        with _ours(_base_test, "{test_alias}"):
-            return _base_test.{test_cls}.__dict__["models"].__get__(self, type(self))
-
-
-SPLITS = {{
-{splits}
-}}
-
-
-def register_with_name_cfg(name, data_cfg=None):
-    used_cfg = SPLITS[name] if name in SPLITS else data_cfg
-    assert used_cfg is not None, f"dataset name {{name}} is not registered"
-    cls = TestDataset if "ann_file" in used_cfg else PBRDataset
-    DatasetCatalog.register(name, cls(used_cfg))
-    MetadataCatalog.get(name).set(
-        ref_key=used_cfg["ref_key"], objs=used_cfg["objs"], eval_error_types=["ad", "rete", "proj"],
-        evaluator_type="bop", **_base_pbr.get_lm_metadata(obj_names=used_cfg["objs"], ref_key=used_cfg["ref_key"]))
-
-
-def get_available_datasets():
-    return list(SPLITS.keys())
-'''
+    return fill(template("gdrn_dataset.py"), TRAINER=trainer, NAME=name, FACTORY=TRAINERS[trainer]["factory"],
+                TRAIN_SPLITS=", ".join(f"{name}_{s}" for s in train_splits) or "none",
+                TEST_SPLITS=", ".join(f"{name}_bop_{s}" for s in test_splits) or "none",
+                CACHE_KEY=key, PBR_MODULE=pbr_mod, PBR_CLASS=pbr_cls, PBR_ALIAS=pbr_alias, TEST_MODULE=test_mod,
+                TEST_CLASS=test_cls, TEST_ALIAS=test_alias, SPLITS=splits.split("\n"))
 
 
 def _test_splits(scene_ids: dict) -> list[str]:
@@ -309,65 +241,16 @@ def config_module(trainer: str, name: str, names: dict[int, str], scene_ids: dic
     sym = [names[i] for i in facts["sym"]]
     split, split_type = _split_and_type(first)
     targets = "test_targets_bop19.json" if first == "test" else f"{first}_targets_bop19.json"
-    regions = f"  # fps{fps_count}_and_center in models/fps_points.pkl"
     w, h = facts["im_size"]
-    sizes = [f"    {k}={v!r}," for k, v in input_sizes(facts["im_size"]).items()]
-    if trainer == "gdrnpp":
-        model = ["    # their loader overrides the box mode with XYZ_ONLINE=False and then reads bbox_obj (x, y, w, h)",
-                 "    # as corners: the AMODAL_CLIP crops of their lmo config miss the object; with VISIB the box is",
-                 "    # the exported xyz_crop's (the full silhouette clipped to the image), what AMODAL_CLIP means",
-                 '    BBOX_TYPE="VISIB",',
-                 "    POSE_NET=dict(",
-                 "        XYZ_ONLINE=False,  # read the exported train_pbr/xyz_crop/ (no online rendering; their EGL",
-                 "        # renderer must still be built: main_gdrn.py imports it, see TRAINING.md)",
-                 f"        NUM_CLASSES={len(names)},",
-                 f"        GEO_HEAD=dict(NUM_REGIONS={fps_count}),{regions}",
-                 "    ),"]
-        more_data = []
-        more_val = ["    SAVE_BOP_CSV_ONLY=False,  # True: write the BOP CSV only"]
-    else:
-        model = [f"    CDPN=dict(ROT_HEAD=dict(NUM_CLASSES={len(names)}, NUM_REGIONS={fps_count})),{regions}"]
-        more_data = ["    TRAIN2=(),  # the lmo config mixes in a second training set",
-                     "    TRAIN2_RATIO=0.0,"]
-        more_val = []
+    sizes = {k: repr(v) for k, v in input_sizes(facts["im_size"]).items()}
     others = [f"{name}_bop_{s}" for s in tests[1:]]
     note = [f"    # other test splits: {', '.join(others)} (set VAL.SPLIT_TYPE and VAL.TARGETS_FILENAME with them)"] \
         if others else []
-    lines = [
-        f'"""{t["title"]} config for the datagen dataset \'{name}\' (added by {name}.patch; generated by '
-        "`datagen export`).",
-        "",
-        "It extends their lmo config; only the image sizes, the dataset names, the class count, the regions and the",
-        "BOP names change.",
-        f"Objects (class index = obj_id - 1): {', '.join(f'{i} {names[i]}' for i in sorted(names))}.",
-        '"""',
-        f'_base_ = ["{t["config_base"]}"]',
-        "",
-        f'OUTPUT_DIR = "output/gdrn/{name}/{name}"',
-        f"INPUT = dict(  # this export's {w}x{h} images at their own size (lmo: 640x480): the xyz_crop boxes are "
-        "in its pixels",
-        *sizes,
-        ")",
-        "DATASETS = dict(",
-        f"    TRAIN={_tup(train)},", *more_data,
-        f"    TEST={_tup(test)},", *note,
-        f"    DET_FILES_TEST={_tup(dets)},  # oracle boxes from the ground truth",
-        f"    SYM_OBJS={json.dumps(sym)},",
-        ")",
-        "MODEL = dict(",
-        "    LOAD_DETS_TEST=True,", *model,
-        ")",
-        "VAL = dict(",
-        f'    DATASET_NAME="{name}",',
-        f'    SPLIT="{split}",',
-        f'    SPLIT_TYPE="{split_type}",',
-        f'    TARGETS_FILENAME="{targets}",',
-        "    USE_BOP=True,  # write the BOP CSV and run their BOP toolkit on it",
-        f'    ERROR_TYPES="{EVAL_ERRORS}",  # no vsd: it needs their renderer built',
-        '    RENDERER_TYPE="python",', *more_val,
-        ")",
-    ]
-    return "\n".join(lines) + "\n"
+    return fill(template(f"{trainer}_config.py"), TITLE=t["title"], NAME=name, CONFIG_BASE=t["config_base"],
+                OBJECTS=", ".join(f"{i} {names[i]}" for i in sorted(names)), WIDTH=str(w), HEIGHT=str(h), **sizes,
+                TRAIN=_tup(train), TEST=_tup(test), OTHER_TESTS=note, DET_FILES_TEST=_tup(dets),
+                SYM_OBJS=json.dumps(sym), NUM_CLASSES=str(len(names)), NUM_REGIONS=str(fps_count), SPLIT=split,
+                SPLIT_TYPE=split_type, TARGETS_FILENAME=targets, ERROR_TYPES=EVAL_ERRORS)
 
 
 def _split_entries(name: str, scene_ids: dict, cam: dict, facts: dict) -> list[str]:
@@ -498,11 +381,8 @@ def zebrapose_facts(root: Path, names: dict[int, str], scene_ids: dict, facts: d
 def zebrapose_info(name: str, names: dict[int, str], facts: dict) -> str:
     ids = sorted(names)
     sym = sorted(names[i] for i in facts["sym"])
-    return f'''# ZebraPose: zebrapose/tools_for_BOP/common_dataset_info.py entries for '{name}' (generated by
-# `datagen export`). `zebrapose/{name}.patch` adds them (and has get_obj_info() accept '{name}'): see TRAINING.md.
-{name}_obj_name_obj_id = {json.dumps({names[i]: i for i in ids})}
-{name}_symmetry_obj = {json.dumps(sym) if sym else "[]"}
-'''
+    return fill(template("zebrapose_info.py"), NAME=name, OBJ_NAME_OBJ_ID=json.dumps({names[i]: i for i in ids}),
+                SYMMETRY_OBJ=json.dumps(sym) if sym else "[]")
 
 
 def zebrapose_config(name: str, zf: dict, test_split: str | None = "test") -> str:
@@ -588,10 +468,11 @@ def zebrapose_patch(name: str, names: dict[int, str], zf: dict) -> str:
     ids = sorted(names)
     sym = json.dumps(zf["sym"]).replace('"', "'")
     objs = ", ".join(f"'{names[i]}': {i}" for i in ids)
-    new = ["", "", f"##### {name} (generated by `datagen export`)", f"{name}_obj_name_obj_id = {{{objs}}}",
-           f"{name}_symmetry_obj = {sym}", f"_get_obj_info_before_{name} = get_obj_info", "", "",
-           "def get_obj_info(dataset_name):", f"    if dataset_name != '{name}':",
-           f"        return _get_obj_info_before_{name}(dataset_name)", _ZP_INFO_LAST]
+    # two empty lines after their last line, then the template, which ends with their last line again
+    new = ["", ""] + fill(template("zebrapose_info_patch.py"), NAME=name, OBJ_NAME_OBJ_ID=f"{{{objs}}}",
+                          SYMMETRY_OBJ=sym).splitlines()
+    if new[-1] != _ZP_INFO_LAST:
+        raise ValueError(f"templates/zebrapose_info_patch.py must end with their last line {_ZP_INFO_LAST!r}")
     f = "zebrapose/tools_for_BOP/common_dataset_info.py"
     text = (f"diff --git a/{f} b/{f}\n--- a/{f}\n+++ b/{f}\n@@ -{_ZP_INFO_LINE} +{_ZP_INFO_LINE},{len(new) + 1} @@\n"
             f"-{_ZP_INFO_LAST}\n\\ No newline at end of file\n+{_ZP_INFO_LAST}\n"

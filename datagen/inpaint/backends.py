@@ -4,6 +4,7 @@ removers behind a second one: `remover.remove(image_rgb_uint8, MarkerMasks) -> i
 A hole backend fills one hole at a time, so the driver runs it in passes (M4, then M8). A remover
 (an object with a `remove` method, e.g. the learned backend) sees M0, M4 and M8 together and removes
 the markers in one go, including what they do outside the masks (shadows, reflections).
+`MarkerMasks` and `mask_crops` live in `holes.py`, below this module and `learned.py`.
 
 Diffusion backends (Telea, Navier-Stokes, biharmonic) and the patch-based FSR work on crops
 around each hole (with context), which is where nearly all their cost would otherwise go. LaMa
@@ -13,7 +14,6 @@ downloaded.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -21,20 +21,10 @@ import cv2
 import numpy as np
 
 from ..errors import DatagenError
+from .holes import MarkerMasks as MarkerMasks  # re-exported: passes.py, fidelity.py, tests
+from .holes import mask_crops
 
 Backend = Callable[[np.ndarray, np.ndarray], np.ndarray]
-
-
-@dataclass(frozen=True)
-class MarkerMasks:
-    """What a remover gets besides the image: the projected markers M0 and the dilations M4, M8 (bool),
-    and where known the markerless scene's visible objects as a label map (`regions`, 0: none) and the
-    targets' model albedo near the markers (`albedo`: sRGB map and where it is known, `albedo.albedo_map`)."""
-    m0: np.ndarray
-    m4: np.ndarray
-    m8: np.ndarray
-    regions: np.ndarray | None = None
-    albedo: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def read_regions(scene_dir: Path, im: int, instances: int) -> np.ndarray | None:
@@ -58,30 +48,6 @@ def read_regions(scene_dir: Path, im: int, instances: int) -> np.ndarray | None:
 
 def is_remover(backend) -> bool:
     return callable(getattr(backend, "remove", None))
-
-
-def mask_crops(hole: np.ndarray, margin: int):
-    """Boxes (y0, y1, x0, x1) around connected parts of the hole, merged when they overlap."""
-    n, _, st, _ = cv2.connectedComponentsWithStats(hole.astype(np.uint8), connectivity=8)
-    H, W = hole.shape
-    boxes = []
-    for i in range(1, n):
-        x, y, w, h = st[i, :4]
-        boxes.append([max(0, y - margin), min(H, y + h + margin), max(0, x - margin), min(W, x + w + margin)])
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(boxes)):
-            for j in range(i + 1, len(boxes)):
-                a, b = boxes[i], boxes[j]
-                if a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]:
-                    boxes[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
-                    boxes.pop(j)
-                    merged = True
-                    break
-            if merged:
-                break
-    return boxes
 
 
 def per_crop(fn: Callable[[np.ndarray, np.ndarray], np.ndarray], margin: int = 24) -> Backend:

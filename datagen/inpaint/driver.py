@@ -13,17 +13,18 @@ import sys
 import time
 from pathlib import Path
 
-from ..bop.reader import camera_K, find_image, list_scenes
+from ..bop.dataset import BopDataset, image_folder, mask_folders, open_dataset
+from ..bop.reader import camera_K, find_image
 from ..errors import DatagenError
 from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
 from ..guard import BOP_NAMES, check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
-from ..markers.stage import image_folder, load_masks_record, mask_folders, scene_masks_current
+from ..markers.stage import load_masks_record, scene_masks_current
 from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import get_backend, is_remover, read_regions
 from .passes import MODES, REMOVER_MODE, run_passes
 
 # The learned remover with its shipped model: closest to the markerless twin of all backends, and the
-# only one that beat leaving the markers in on every measurement (README, "Marker removal": tiny at
+# only one that beat leaving the markers in on every measurement (docs/removal.md, "Why learned is the default": tiny at
 # 320x240 inside M8, raw 18.9 dB, fsr/feather 22.7, learned 24.9; the issue's run of the same recipe had
 # fsr/feather below raw). The classical backends' second pass is the feathered one, which beats the
 # paper's; a remover runs its own ('joint') mode.
@@ -55,22 +56,25 @@ STAGE = "inpaint"
 INPUT_FOLDERS = ("rgb", "rgb_marker*", "depth*", "mask*", "scene*", *BOP_NAMES)
 
 
-def plan_inpaint(dataset: Path, split: str, variant: str, with_m0: bool = False):
-    """Every image with its mask files (M4, M8, and M0 when `with_m0`: a remover's input), checked."""
-    rec = load_masks_record(dataset, split, variant)
+def plan_inpaint(dataset: Path | BopDataset, split: str, variant: str, with_m0: bool = False,
+                 masks: dict | None = None):
+    """Every image with its mask files (M4, M8, and M0 when `with_m0`: a remover's input), checked.
+    `masks`: the masks.json entry the caller has just read under the dataset's lock (else read here)."""
+    ds = open_dataset(dataset)
+    dataset = ds.root
+    rec = masks if masks is not None else load_masks_record(dataset, split, variant)
     if "options" not in rec:
         raise DatagenError(f"{Path(dataset) / 'masks.json'}: the masks of {split}/{variant} were made by an older "
                            f"datagen; rerun `datagen masks {dataset} --variant {variant}`")
     f4, f8 = mask_pair(rec)
     f0 = rec["folders"][0]  # mask_<variant>_proj
     jobs = []
-    for sd in list_scenes(Path(dataset) / split):
+    for sd in ds.scenes(split):
         for f in (f0, f4, f8) if with_m0 else (f4, f8):
             if not scene_masks_current(sd, [f], rec["options"]):
                 raise DatagenError(f"{sd / f}: not the masks `datagen masks` made with the settings masks.json "
                                    f"records (interrupted, or changed since); rerun `datagen masks` to remake them")
-        ids = sorted(int(k) for k in read_json(sd / "scene_gt.json"))
-        for im in ids:
+        for im in ds.image_ids(sd):
             img = find_image(sd, image_folder(sd, variant), im)
             if img is None:
                 raise DatagenError(f"{sd / image_folder(sd, variant)}: image {im:06d} missing")
@@ -82,25 +86,26 @@ def plan_inpaint(dataset: Path, split: str, variant: str, with_m0: bool = False)
     return rec, jobs
 
 
-def _inputs(sd: Path, options: dict) -> str:
+def _inputs(ds: BopDataset, sd: Path, options: dict) -> str:
     """The identity of the scene's input images and of the mask folders (rewritten masks change it), and
     of the object masks a remover reads (`mask_visib/`, where the scene has them) and, for the albedo
     prior, of the models and the labels it casts them with."""
     regions = [sd / "mask_visib"] if options.get("regions") and (sd / "mask_visib").is_dir() else []
     if options.get("albedo"):
         regions += [sd.parent.parent / "models", sd / "scene_gt.json", sd / "scene_camera.json"]
-    return fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]), *regions)
+    return ds.fingerprint(sd / image_folder(sd, options["variant"]), *(sd / f for f in options["masks"]), *regions)
 
 
-def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode: str,
+def inpaint_options(dataset: Path | BopDataset, split: str, variant: str, backend: str, mode: str,
                     lama_weights: str | None, remover: str | Path | None = None,
                     mask_options: dict | None = None) -> dict:
     """The options an inpainted folder is made with (compared on every rerun). `remover`: the learned
     backend's model file (its path and content are part of the options); removers record mode 'joint'
-    and read M0 too. `mask_options`: those of masks still to be made (default: the masks masks.json
-    records)."""
-    rec = mask_options or load_masks_record(dataset, split, variant).get("options")
-    scenes = list_scenes(Path(dataset) / split)
+    and read M0 too. `mask_options`: those of masks still to be made, or of the masks just planned
+    (default: the masks masks.json records)."""
+    ds = open_dataset(dataset)
+    rec = mask_options or load_masks_record(ds.root, split, variant).get("options")
+    scenes = ds.scenes(split)
     opts = {"split": split, "variant": variant, "backend": backend, "mode": mode,
             "image_folder": image_folder(scenes[0], variant) if scenes else f"rgb_{variant}",
             "masks": list(mask_pair(rec)), "mask_options": rec,
@@ -117,11 +122,12 @@ def inpaint_options(dataset: Path, split: str, variant: str, backend: str, mode:
     return opts
 
 
-def check_inpaint_folders(dataset: Path, split: str, name: str) -> None:
+def check_inpaint_folders(dataset: Path | BopDataset, split: str, name: str) -> None:
     """Never overwrite a folder this stage did not write: refused before anything is written."""
-    path = Path(dataset) / "inpaint.json"
+    ds = open_dataset(dataset)
+    path = ds.root / "inpaint.json"
     made_here = path.is_file() and f"{split}/{name}" in read_json(path)
-    for sd in list_scenes(Path(dataset) / split):
+    for sd in ds.scenes(split):
         p = sd / name
         r = read_record(p) if p.exists() else None
         if p.exists() and not ((r or {}).get("stage") == STAGE or (r is None and made_here)):
@@ -152,7 +158,7 @@ def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str
     if backend is None and prev is not None and prev[0] != DEFAULT_BACKEND:
         b, m = prev[0], mode or prev[1]
         return b, m, (f"{where}: made with {b} ({m}), kept: a run that names no backend keeps the one a folder was "
-                      f"made with; the default is now {DEFAULT_BACKEND} (README, \"Marker removal\"); pass --backend "
+                      f"made with; the default is now {DEFAULT_BACKEND} (docs/removal.md, \"The default backend\"); pass --backend "
                       f"{DEFAULT_BACKEND} to redo it with the default")
     backend = backend or DEFAULT_BACKEND
     if backend == "learned":
@@ -167,7 +173,7 @@ def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str
     return backend, mode or DEFAULT_MODE, None
 
 
-def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str = "marker",
+def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", variant: str = "marker",
                     backend: str | None = None, name: str = "rgb_inpaint", mode: str | None = None,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True,
                     remover: str | Path | None = None, workers: int = 1) -> dict:
@@ -177,15 +183,16 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
     was made with (resolve_backend); the record's 'note' says when that happened. The learned backend
     uses `remover` (default: the shipped model).
     `workers` > 1 inpaints that many scenes at once in spawned processes of one thread each (0: one per
-    core); every image is removed alone, so the output is the same byte for byte."""
-    dataset = Path(dataset)
+    core); every image is removed alone, so the output is the same byte for byte. `dataset`: a folder, or
+    the BopDataset handle a caller has open on it (its scenes and labels)."""
+    ds = open_dataset(dataset)
+    dataset = ds.root
     check_name(split, "--split")
     check_name(variant, "--variant")
     check_name(name, "--name", reserved=INPUT_FOLDERS)
     if mode is not None and mode not in (*MODES, REMOVER_MODE):
         raise DatagenError(f"--mode must be one of {list(MODES)}, got '{mode}'")
-    if not dataset.is_dir():
-        raise DatagenError(f"{dataset}: dataset folder not found")
+    ds.check_root()
     backend, mode, note = resolve_backend(recorded_backend(dataset, split, name), backend, mode,
                                           f"{dataset / split}/*/{name}/")
     fn = get_backend(backend, lama_weights=lama_weights, remover=remover, device=device)
@@ -195,11 +202,12 @@ def inpaint_dataset(dataset: str | Path, split: str = "train_pbr", variant: str 
         raise DatagenError(f"--workers must be 0 (one per core) or more, got {workers}")
     workers = workers or (os.cpu_count() or 1)
     with output_lock(dataset):  # masks.json read under the lock: no other writer is changing it
+        masks = None
         if is_remover(fn):
             masks = load_masks_record(dataset, split, variant)
             fn.check_masks(masks["dilations"], masks["element"], dataset / "masks.json")
-        rec = _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress,
-                              remover if is_remover(fn) else None, device, workers)
+        rec = _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, progress,
+                              remover if is_remover(fn) else None, device, workers, masks)
     return dict(rec, note=note) if note else rec
 
 
@@ -225,17 +233,20 @@ def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mod
 PARTS = ("read", "prior", "remove", "write")  # where an inpainted image's time goes
 
 
-def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models) -> dict:
+def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models,
+                   ds: BopDataset | None = None) -> dict:
     """One scene's images into a temporary folder, published whole as `sd/name`; returns the seconds
-    spent on each of PARTS (reading images, masks and labels; the albedo prior; removal; writing)."""
+    spent on each of PARTS (reading images, masks and labels; the albedo prior; removal; writing).
+    `ds`: the handle the labels come from (a worker process opens its own)."""
+    ds = ds if ds is not None else open_dataset(sd.parent.parent)
     tmp = sd / f".{name}.tmp_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     sec = dict.fromkeys(PARTS, 0.0)
     try:
         t0 = time.perf_counter()
-        gt = read_json(sd / "scene_gt.json") if options.get("regions") else {}
-        cams = read_json(sd / "scene_camera.json") if options.get("albedo") else {}
+        gt = ds.gt(sd) if options.get("regions") else {}
+        cams = ds.camera(sd) if options.get("albedo") else {}
         sec["read"] += time.perf_counter() - t0
         for _, im, img_p, m4_p, m8_p, m0_p in sj:
             t0 = time.perf_counter()
@@ -268,19 +279,20 @@ def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn
     return sec
 
 
-def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, fn, progress, remover, device,
-                    workers) -> dict:
+def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, progress, remover, device,
+                    workers, masks=None) -> dict:
+    dataset = ds.root
     clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
-    rec, jobs = plan_inpaint(dataset, split, variant, with_m0=remover is not None)
-    options = inpaint_options(dataset, split, variant, backend, mode, lama_weights, remover)
+    rec, jobs = plan_inpaint(ds, split, variant, with_m0=remover is not None, masks=masks)
+    options = inpaint_options(ds, split, variant, backend, mode, lama_weights, remover, mask_options=rec["options"])
     path = dataset / "inpaint.json"
     existing = read_json(path) if path.is_file() else {}
     key = f"{split}/{name}"
     by_scene: dict[Path, list] = {}
     for j in jobs:
         by_scene.setdefault(j[0], []).append(j)
-    check_inpaint_folders(dataset, split, name)
+    check_inpaint_folders(ds, split, name)
     # sizes checked before any output exists
     for sd, im, img_p, m4_p, m8_p, m0_p in jobs:
         w, h = image_size(img_p)
@@ -295,14 +307,14 @@ def _inpaint_locked(dataset, split, variant, backend, name, mode, lama_weights, 
     t0 = time.perf_counter()
     made = 0
     parts = dict.fromkeys(PARTS, 0.0)
-    todo = [(sd, sj, _inputs(sd, options)) for sd, sj in by_scene.items()]
+    todo = [(sd, sj, _inputs(ds, sd, options)) for sd, sj in by_scene.items()]
     todo = [(sd, sj, inputs) for sd, sj, inputs in todo if not is_current(sd / name, STAGE, options, inputs)]
     bar = tqdm(total=len(by_scene), initial=len(by_scene) - len(todo), desc=f"inpaint {backend}", unit="scene",
                disable=not progress, file=sys.stderr)
     if workers <= 1 or len(todo) <= 1:
         models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
         for sd, sj, inputs in todo:
-            for k, v in _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models).items():
+            for k, v in _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models, ds).items():
                 parts[k] += v
             made += 1
             bar.update()

@@ -30,7 +30,7 @@ from torch import nn
 from ..errors import DatagenError
 from ..markers.masks import dilate
 from .albedo import RING, albedo_guess
-from .backends import MarkerMasks, mask_crops
+from .holes import MarkerMasks, mask_crops
 
 FORMAT = "datagen-remover"
 VERSION = 3

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-REACH_RADII = 4.0  # the neighbourhood: surface points within this many marker radii of a centre (README)
+REACH_RADII = 4.0  # the neighbourhood: surface points within this many marker radii of a centre (docs/render.md, twins)
 SLACK_RADII = 4.0  # a pixel's footprint counts up to this many marker radii
 PAD_PX = 3  # pixels around the region: the pixel filter (1.5 px), depth edges and grazing surfaces
 
@@ -130,8 +130,8 @@ def influence_region(depth_mm: np.ndarray, K: np.ndarray, centers: np.ndarray, r
     return mask
 
 
-RENDER_OVERHEAD = 0.01  # one border render's fixed cost, as a share of a full frame's (README: measured)
-COVER_MARGIN_PX = 2  # borders keep this much more around the region: where single light paths land (README)
+RENDER_OVERHEAD = 0.01  # one border render's fixed cost, as a share of a full frame's (docs/render.md: measured)
+COVER_MARGIN_PX = 2  # borders keep this much more around the region: where single light paths land (docs/render.md)
 
 
 def _area(b) -> int:

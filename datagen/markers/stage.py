@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..bop.reader import camera_K, check_dataset_camera, find_image, label_pose, list_scenes, read_depth_mm
+from ..bop.dataset import DEPTHS, BopDataset, depth_folder, image_folder, mask_folders, open_dataset
+from ..bop.reader import camera_K, check_dataset_camera, find_image, label_pose, read_depth_mm
 from ..errors import DatagenError
 from ..fileio import image_size, read_json, write_image_atomic, write_json_atomic
-from ..guard import check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
+from ..guard import (check_name, clean_stale, current_record, fingerprint, is_current, output_lock, publish_dir,
+                     read_record)
 from .positions import load_marker_file
 from .masks import ELEMENTS, dilate, project_markers
 
@@ -34,47 +36,32 @@ class ImageJob:
     radii: np.ndarray     # (M,)
 
 
-def mask_folders(variant: str, dilations: list[int]) -> list[str]:
-    return [f"mask_{variant}_proj"] + [f"mask_{variant}_d{n}" for n in dilations]
+# image_folder, depth_folder, mask_folders and DEPTHS live with the dataset handle (bop/dataset.py) and
+# are imported here too, where the other stages have always found them
 
 
-def image_folder(scene_dir: Path, variant: str) -> str:
-    """The images that carry the markers: our twin folder, or plain rgb/ for a user's capture."""
-    return f"rgb_{variant}" if (scene_dir / f"rgb_{variant}").is_dir() else "rgb"
-
-
-DEPTHS = ("exact", "sensor")
-
-
-def depth_folder(scene_dir: Path, variant: str, depth: str = "exact") -> str:
-    """The depth the visibility test reads: the twin's exact depth (or plain depth/ for a user's capture),
-    or with `depth` "sensor" the depth sensor's (`sensor.depth` of the render), as a real capture has."""
-    if depth == "sensor":
-        return f"depth_sensor_{variant}"
-    return f"depth_{variant}" if (scene_dir / f"depth_{variant}").is_dir() else "depth"
-
-
-def plan_masks(dataset: Path, split: str, variant: str, markers_file: Path | None,
+def plan_masks(dataset: Path | BopDataset, split: str, variant: str, markers_file: Path | None,
                depth: str = "exact") -> list[ImageJob]:
     """Read and check every input; raise a DatagenError naming the file before anything is written."""
-    dataset = Path(dataset)
+    ds = open_dataset(dataset)
+    dataset = ds.root
     check_dataset_camera(dataset)
     mf = load_marker_file(markers_file) if markers_file else None
-    scenes = list_scenes(dataset / split)
+    scenes = ds.scenes(split)
     if not scenes:
         raise DatagenError(f"{dataset / split}: no scene folders")
     jobs: list[ImageJob] = []
     seen_images, seen_objects, seen_scenes = set(), set(), set()
     for sd in scenes:
-        gt_file, cam_file = sd / "scene_gt.json", sd / "scene_camera.json"
-        gt, cams = read_json(gt_file), read_json(cam_file)
+        cam_file = sd / "scene_camera.json"
+        gt, cams = ds.gt(sd), ds.camera(sd)
         smarkers = None
         if mf is None:
             mfile = sd / "scene_markers.json"
             if not mfile.is_file():
                 raise DatagenError(f"{mfile}: not found; datasets not rendered by datagen need --markers FILE "
-                                   f"(see README, 'Marker masks')")
-            smarkers = read_json(mfile)
+                                   f"(see docs/markers-and-masks.md)")
+            smarkers = ds.markers(sd)
         for im_key in sorted(gt, key=int):
             im_id = int(im_key)
             K, depth_scale = camera_K(cams, im_key, cam_file)
@@ -140,9 +127,9 @@ def _file_markers(mf, mfile, sd, im_key, gts, cam, cam_file, seen_objects, seen_
 STAGE = "masks"
 
 
-def _scene_inputs(sd: Path, sjobs: list[ImageJob], markers_file: Path | None) -> str:
+def _scene_inputs(ds: BopDataset, sd: Path, sjobs: list[ImageJob], markers_file: Path | None) -> str:
     files = [sd / "scene_gt.json", sd / "scene_camera.json"] + ([] if markers_file else [sd / "scene_markers.json"])
-    return fingerprint(*files, *sorted({j.depth_path.parent for j in sjobs}))
+    return ds.fingerprint(*files, *sorted({j.depth_path.parent for j in sjobs}))
 
 
 def scene_masks_current(sd: Path, folders: list[str], options: dict, inputs: str | None = None) -> bool:
@@ -172,22 +159,24 @@ def mask_options(variant: str, split: str, dilations, element: str = "cross", de
     return options
 
 
-def check_mask_folders(dataset: Path, split: str, variant: str, dilations) -> None:
+def check_mask_folders(dataset: Path | BopDataset, split: str, variant: str, dilations) -> None:
     """Refuse (before anything is written) when a mask folder to be made exists and is not this stage's."""
-    path = Path(dataset) / "masks.json"
+    ds = open_dataset(dataset)
+    path = ds.root / "masks.json"
     made_here = path.is_file() and f"{split}/{variant}" in read_json(path)
-    for sd in list_scenes(Path(dataset) / split):
+    for sd in ds.scenes(split):
         for f in mask_folders(variant, sorted({int(d) for d in dilations})):
             if not _replaceable(sd, f, made_here):
                 raise DatagenError(f"{sd / f}: exists and was not written by `datagen masks`; it is never "
                                    f"overwritten: move it away, or use another --variant")
 
 
-def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
+def make_masks(dataset: Path | BopDataset, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
                element: str = "cross", markers_file: Path | None = None, depth_tol_rel: float = 0.5,
                progress: bool = True, depth: str = "exact") -> dict:
     """Masks for every image; scenes already made with the same options and inputs are kept (resume),
-    scenes made with other options are rebuilt; the settings go to masks.json when all are done."""
+    scenes made with other options are rebuilt; the settings go to masks.json when all are done.
+    `dataset`: a folder, or the BopDataset handle a caller has open on it (its scenes and labels)."""
     check_name(variant, "--variant")
     check_name(split, "--split")
     if element not in ELEMENTS:
@@ -199,19 +188,19 @@ def make_masks(dataset: Path, split: str = "train_pbr", variant: str = "marker",
         raise DatagenError(f"--depth-tol-rel must be a finite number >= 0, got {depth_tol_rel}")
     if depth not in DEPTHS:
         raise DatagenError(f"--depth must be one of {list(DEPTHS)}, got '{depth}'")
-    dataset = Path(dataset)
-    if not dataset.is_dir():
-        raise DatagenError(f"{dataset}: dataset folder not found")
-    with output_lock(dataset):
-        return _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress,
+    ds = open_dataset(dataset)
+    ds.check_root()
+    with output_lock(ds.root):
+        return _make_masks_locked(ds, split, variant, dilations, element, markers_file, depth_tol_rel, progress,
                                   depth)
 
 
-def _make_masks_locked(dataset, split, variant, dilations, element, markers_file, depth_tol_rel, progress,
+def _make_masks_locked(ds, split, variant, dilations, element, markers_file, depth_tol_rel, progress,
                        depth="exact") -> dict:
+    dataset = ds.root
     clean_stale(dataset, (".*.tmp", f"{split}/*/.mask_{variant}_*.tmp_*", f"{split}/*/.mask_{variant}_*.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
-    jobs = plan_masks(dataset, split, variant, markers_file, depth)
+    jobs = plan_masks(ds, split, variant, markers_file, depth)
     # sizes: image, depth must agree (checked before writing anything)
     for j in jobs:
         (iw, ih), (dw, dh) = image_size(j.image_path), image_size(j.depth_path)
@@ -227,7 +216,7 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
     key = f"{split}/{variant}"
     existing = read_json(path) if path.is_file() else {}
     old = existing.get(key) or {}
-    check_mask_folders(dataset, split, variant, dilations)
+    check_mask_folders(ds, split, variant, dilations)
     if old.get("options") != options or not old.get("complete"):
         # the dataset-level record says "incomplete" until every scene is made with these options
         existing[key] = {"options": options, "complete": False, "folders": folders}
@@ -236,12 +225,13 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
     made = 0
     for sd, sjobs in tqdm(by_scene.items(), desc=f"masks {variant}", unit="scene", disable=not progress,
                           file=sys.stderr):
-        inputs = _scene_inputs(sd, sjobs, markers_file)
-        if not scene_masks_current(sd, folders, options, inputs):
-            _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, options, inputs)
+        inputs = _scene_inputs(ds, sd, sjobs, markers_file)
+        px = _current_px(sd, folders, options, inputs)
+        if px is None:
+            px = _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, options, inputs)
             made += 1
         for f in folders:
-            stats["mask_px"][f] += read_record(sd / f)["px"]
+            stats["mask_px"][f] += px[f]
         stats["images"] += len(sjobs)
         stats["markers"] += sum(len(j.centers) for j in sjobs)
     record = {"variant": variant, "split": split, "dilations": dilations, "element": element,
@@ -254,8 +244,21 @@ def _make_masks_locked(dataset, split, variant, dilations, element, markers_file
     return record
 
 
-def _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, options, inputs) -> None:
-    """One scene's mask folders: written to temporary folders, each with its record, then moved into place."""
+def _current_px(sd: Path, folders: list[str], options: dict, inputs: str) -> dict | None:
+    """The mask pixel counts of each folder when every mask folder of the scene is current (its record
+    read once, for both), else None (the scene is to be made)."""
+    px = {}
+    for f in folders:
+        r = current_record(sd / f, STAGE, options, inputs)
+        if r is None:
+            return None
+        px[f] = r["px"]
+    return px
+
+
+def _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, options, inputs) -> dict:
+    """One scene's mask folders: written to temporary folders, each with its record, then moved into place;
+    returns each folder's mask pixel count (as its record says)."""
     tmp = {f: sd / f".{f}.tmp_{os.getpid()}" for f in folders}
     px = {f: 0 for f in folders}
     for p in tmp.values():
@@ -274,6 +277,7 @@ def _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, op
     finally:
         for p in tmp.values():
             shutil.rmtree(p, ignore_errors=True)
+    return px
 
 
 def load_masks_record(dataset: Path, split: str, variant: str) -> dict:

@@ -26,7 +26,7 @@ CROP, MAP = 64, 32
 REGIONS = 64  # GDR-Net's surface regions (a classification target beside the coordinates)
 SOLVERS = ("ransac", "head", "hybrid")
 DEFAULT_TTA = True
-DEFAULT_SOLVER = "head"  # measured best on the small study (README, bench-pose)
+DEFAULT_SOLVER = "head"  # measured best on the small study (docs/pose-and-study.md, bench-pose)
 
 
 def _conv(cin, cout, stride=1):

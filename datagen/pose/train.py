@@ -8,7 +8,7 @@ loader workers); a checkpoint is written after every epoch and a rerun resumes f
 starts from another run's weights (fine-tuning, as the paper did on 200 real images).
 `--ema F` writes an exponential moving average of the weights over the last fraction F of the
 optimiser steps as model.pt. Off by default: with the cosine schedule annealing to zero, measured
-over 3 seeds it neither lowered the spread between seeds nor raised the mean (README).
+over 3 seeds it neither lowered the spread between seeds nor raised the mean (docs/pose-and-study.md).
 Pose loss (the regression net and the gdr Patch-PnP head): a point-matching loss on the allocentric
 rotation (mean distance of 256 model points, in diameters, minimised over the object's symmetries:
 symmetry-aware) plus L1 on the centre offset and relative depth. gdr adds L1 on the coordinates
@@ -46,14 +46,17 @@ CROP = 64
 ESTIMATORS = ("gdr", "regress")
 MAX_EPOCHS = 10_000  # the paper trains for hundreds; 10k epochs of even 100 images is days of CPU
 MAX_BATCH = 4096  # 64x64 crops: 4096 of them fill a large GPU
-DEFAULT_EMA = 0.0  # the average's span as a fraction of the run's steps; 0: the last weights (README: measured)
+DEFAULT_EMA = 0.0  # the average's span as a fraction of the run's steps; 0: the last weights (docs/pose-and-study.md: measured)
 
 
 def dataset_fingerprint(dataset: Path) -> dict:
+    """The objects (ids and diameters) a run is tied to; the resolution, where a camera.json says it (a real
+    test split may have none: its images carry their own K in scene_camera.json)."""
     info = read_json(Path(dataset) / "models" / "models_info.json")
-    cam = read_json(Path(dataset) / "camera.json")
+    cfile = Path(dataset) / "camera.json"
+    cam = read_json(cfile) if cfile.is_file() else {}
     objs = {k: round(float(v["diameter"]), 3) for k, v in sorted(info.items(), key=lambda kv: int(kv[0]))}
-    return {"objects": objs, "resolution": [cam["width"], cam["height"]],
+    return {"objects": objs, "resolution": [cam["width"], cam["height"]] if cam else None,
             "hash": hashlib.sha256(json.dumps(objs, sort_keys=True).encode()).hexdigest()[:12]}
 
 

@@ -427,7 +427,7 @@ class BlenderScene:
         from a path's later vertices (Light Path: a shadow ray of depth 2 or more; Cycles counts a
         shadow ray one bounce past its vertex, so the camera's hits cast depth 1): a marker shadows what
         the camera sees, not the surfaces whose bounced light reaches other pixels, whose single paths
-        would land anywhere in the frame and leave no region exact (README, influence twins)."""
+        would land anywhere in the frame and leave no region exact (docs/render.md, twins)."""
         key = f"marker_{p['grey']:.4f}_{p['roughness']:.4f}_{p['specular']:.4f}_{'all' if every_shadow else 'cam'}"
         if key in bpy.data.materials:
             return bpy.data.materials[key]

@@ -716,7 +716,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
             ("markers.bounce_shadows", "light bounced off the markers' shadows reaches") if M.bounce_shadows else None)
     if leak and recipe.render.twins == "influence":
         log.warning("%s: true with render.twins: influence: %s beyond their influence region, so these twins "
-                    "differ from full twins at single pixels (README, `make bench`); use --twins full for exact "
+                    "differ from full twins at single pixels (docs/render.md, twins); use --twins full for exact "
                     "twins", *leak)
     intr = resolve_intrinsics(recipe, resolution)
     if resolution is not None:  # validated like the recipe itself, before anything is written
