@@ -257,6 +257,10 @@ class CamerasCfg(Strict):
     inplane_deg: Range = (-20.0, 20.0)
     lookat_jitter_mm: float = Field(40.0, ge=0, le=MAX_MM)
     min_visib_fract: float = Field(0.3, ge=0, le=1, description="the looked-at target must be at least this visible")
+    min_clearance_mm: float = Field(50.0, ge=0, le=MAX_MM, description=(
+        "every object's convex hull keeps at least this distance from the camera: a camera inside or against "
+        "an object (as a shell camera among a dense pile can be) sees no real image, and its labels put an "
+        "object at the lens; 0 turns the check off (renders from before this field had none)"))
     max_tries: int = Field(50, ge=1, le=10_000)
 
     _ranges = ranges(

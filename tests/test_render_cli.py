@@ -364,3 +364,66 @@ def test_memory_does_not_grow_with_the_scene_count(tmp_path):
     few, _ = _peak_until_first_scene(tmp_path / "few", 2)
     many, _ = _peak_until_first_scene(tmp_path / "many", 1_000_000)
     assert many - few < 100, (few, many)
+
+
+def _hull_clearance(ds) -> list[float]:
+    """Per view, the distance from the lens to the nearest target's convex hull (mm), from the labels."""
+    import json
+    import numpy as np
+    import trimesh
+    hulls = {}
+    out = []
+    for sd in sorted(p for p in (ds / "train_pbr").iterdir() if p.name.isdigit()):
+        for im, insts in json.loads((sd / "scene_gt.json").read_text()).items():
+            d = []
+            for g in insts:
+                o = g["obj_id"]
+                if o not in hulls:
+                    hulls[o] = trimesh.load(ds / "models" / f"obj_{o:06d}.ply", process=False).convex_hull
+                R, t = np.array(g["cam_R_m2c"]).reshape(3, 3), np.array(g["cam_t_m2c"])
+                lens = R.T @ -t  # the camera centre in the model frame
+                d.append(-float(hulls[o].nearest.signed_distance(lens[None])[0]))  # trimesh: inside positive
+            out.append(min(d))
+    return out
+
+
+def test_cameras_keep_their_clearance_from_every_object(tmp_path):
+    """Shell cameras 60-160 mm from a pile stand against (or inside) objects: with cameras.min_clearance_mm
+    no lens comes within 50 mm of a target's hull; with 0 (the rule before the field) some do, and a
+    camera that can never meet it is refused naming the field."""
+    def close(clearance):
+        def edit(d):
+            d["cameras"].update({"distance_mm": [60, 160], "min_visib_fract": 0.0, "max_tries": 200,
+                                 "min_clearance_mm": clearance})
+            d["scenes"], d["cameras"]["views_per_scene"] = 1, 6
+        return edit
+    got = {}
+    for c in (50.0, 0.0):
+        out = tmp_path / f"c{c:g}"
+        (tmp_path / f"r{c:g}").mkdir()
+        datagen("render", _recipe_variant(tmp_path / f"r{c:g}", close(c)), "--out", out, "--resolution", "80x60",
+                "--samples", "1", "--no-progress")
+        got[c] = _hull_clearance(out)
+    assert min(got[50.0]) >= 50.0 - 1e-6, got
+    assert min(got[0.0]) < 50.0, got  # the check is what keeps them off
+    def never(d):
+        d["cameras"].update({"distance_mm": [1, 5], "lookat_jitter_mm": 0, "max_tries": 5})
+        d["scenes"] = 1
+    (tmp_path / "never").mkdir()
+    p = datagen("render", _recipe_variant(tmp_path / "never", never), "--out", tmp_path / "n", *TINY_ARGS, check=False)
+    _assert_fails(p, "5 of the tries had an object within cameras.min_clearance_mm=50 of the lens", out=tmp_path / "n")
+
+
+def test_a_render_from_before_camera_clearance_resumes_only_without_it(tiny_dataset, tmp_path):
+    """A recipe.yaml from before `cameras.min_clearance_mm` kept no clearance: it resumes with the field at 0,
+    and resuming it under today's default is refused by the field's name."""
+    old = tmp_path / "old"
+    shutil.copytree(tiny_dataset, old)
+    body = yaml.safe_load((old / "recipe.yaml").read_text())
+    assert body["cameras"].pop("min_clearance_mm") == 50.0
+    (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+    _assert_fails(datagen("render", TINY, "--out", old, *TINY_ARGS, check=False), "cameras.min_clearance_mm")
+    def off(d):
+        d["cameras"]["min_clearance_mm"] = 0
+    (tmp_path / "off").mkdir()
+    datagen("render", _recipe_variant(tmp_path / "off", off), "--out", old, *TINY_ARGS)

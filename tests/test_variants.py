@@ -193,6 +193,19 @@ def test_validate_catches_translations_in_metres(broken):
     assert "look like metres" in _problems(broken)
 
 
+def test_an_object_beside_the_lens_is_no_label_in_metres(tiny_dataset, tmp_path):
+    """A label from LM-O's objects piled under shell cameras: an object 1.7 mm in front of the camera plane
+    but 400 mm to the side (out of view, labelled as BOP labels every target) is in mm, and validates."""
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    sd = scenes(ds)[0]
+    _edit_json(sd / "scene_gt.json", lambda d: d["0"][0].update(cam_t_m2c=[246.8384, 323.6116, 1.7261]))
+    rep = validate(ds)
+    assert not any("look like metres" in p for p in rep.problems), rep.problems
+    _edit_json(sd / "scene_gt.json", lambda d: d["0"][0].update(cam_t_m2c=[0.2468, 0.3236, 0.0017]))
+    assert any("look like metres" in p for p in validate(ds).problems)
+
+
 @pytest.mark.slow
 def test_validate_catches_a_wrong_depth_scale(broken):
     for sd in scenes(broken):

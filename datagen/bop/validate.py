@@ -183,7 +183,9 @@ def pose_problems(R: np.ndarray, t: np.ndarray, diam: float) -> list[str]:
     problem = rotation_problem(R)
     if problem:
         out.append(f"cam_R_m2c {problem}")
-    if 0 < t[2] < 10.0 or (np.linalg.norm(t) < 0.2 * diam and np.linalg.norm(t) > 0):
+    # in metres the whole vector is small; an object beside the lens (z near 0, x or y far out of view,
+    # as a shell camera among a dense pile meets one) is as near the camera plane as a mm label gets
+    if 0 < np.linalg.norm(t) < max(10.0, 0.2 * diam):
         out.append(f"cam_t_m2c {t.round(4).tolist()} is implausibly close for an object of diameter "
                    f"{diam:.0f} mm: translations look like metres (BOP uses mm)")
     return out

@@ -31,7 +31,7 @@ from ..geometry import Intrinsics, invert_pose, make_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir, write_content_record
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
 from ..markers.influence import PAD_PX, camera_lights, influence_region, region_boxes
-from ..markers.placement import Obstacle, sample_markers_on_host
+from ..markers.placement import Obstacle, sample_markers_on_host, sphere_is_free
 from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
@@ -148,8 +148,8 @@ def _migrate(old: dict) -> dict:
     `render.twins` rendered every twin in full (or in a box, `twin_margin_px`, which stays a difference),
     before `markers.indirect` every ray saw the markers, before `markers.bounce_shadows` markers seen by
     shadow rays shadowed every vertex's, before `render.denoise_prefilter` a denoiser's guides were
-    prefiltered accurately (without a denoiser the field changes nothing), and before `room.style` rooms
-    were randomised."""
+    prefiltered accurately (without a denoiser the field changes nothing), before `room.style` rooms
+    were randomised, and before `cameras.min_clearance_mm` a camera could stand against an object."""
     room = old.get("room")
     if isinstance(room, dict) and "style" not in room:  # before room.style every room was randomised
         old = {**old, "room": {**room, "style": "randomised"}}
@@ -159,6 +159,9 @@ def _migrate(old: dict) -> dict:
         old = {**old, "markers": m}
     if isinstance(m, dict) and "bounce_shadows" not in m:  # shadow rays of every vertex saw them
         old = {**old, "markers": {**m, "bounce_shadows": not m.get("indirect", False)}}
+    c = old.get("cameras")
+    if isinstance(c, dict) and "min_clearance_mm" not in c:  # cameras kept no distance from the objects
+        old = {**old, "cameras": {**c, "min_clearance_mm": 0.0}}
     r = old.get("render")
     if isinstance(r, dict) and "denoise_prefilter" not in r:  # denoised guides were prefiltered accurately
         r = {**r, "denoise_prefilter": "accurate" if r.get("denoiser", "none") != "none" else "fast"}
@@ -215,6 +218,7 @@ class SceneRenderer:
         T_world = {o.name: np.array(o.pose) for o in desc.objects if o.in_room}
         meshes = {o.name: o.mesh(self.library).trimesh() for o in desc.objects if o.in_room}
         obstacles_all = {n: Obstacle.from_mesh(meshes[n], T_world[n]) for n in meshes}
+        hulls = list(obstacles_all.values())
 
         mrng, crng = rngs["markers"], rngs["cameras"]
         Mcfg = R.markers
@@ -254,10 +258,13 @@ class SceneRenderer:
             # ---- camera: sample until the looked-at target is visible enough
             t0 = time.perf_counter()
             lab_time = 0.0
-            accepted = None
+            accepted, too_close = None, 0
             for attempt in range(C.max_tries):
                 look = targets[int(crng.integers(len(targets)))]
                 Twc = sample_camera(crng, C, T_world[look.name][:3, 3])
+                if C.min_clearance_mm > 0 and not sphere_is_free(Twc[:3, 3], 0.0, C.min_clearance_mm, hulls, -np.inf):
+                    too_close += 1  # the lens inside or against an object
+                    continue
                 Tcw = invert_pose(Twc)
                 pc = Tcw[:3, :3] @ T_world[look.name][:3, 3] + Tcw[:3, 3]
                 if pc[2] <= 0:
@@ -296,7 +303,8 @@ class SceneRenderer:
                 raise DatagenError(
                     f"scene {scene_id} view {im_id}: no camera met the constraints in cameras.max_tries="
                     f"{C.max_tries} tries (cameras.min_visib_fract={C.min_visib_fract}, cameras.distance_mm="
-                    f"{list(C.distance_mm)}, cameras.elevation_deg={list(C.elevation_deg)}); relax them")
+                    f"{list(C.distance_mm)}, cameras.elevation_deg={list(C.elevation_deg)}; {too_close} of the tries "
+                    f"had an object within cameras.min_clearance_mm={C.min_clearance_mm:g} of the lens); relax them")
             Twc, Tcw, depth, index, sil, poses_c, boxes, crossing, focus_mm = accepted
             pad = PAD_PX
             if cdraw is not None:
