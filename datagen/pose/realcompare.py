@@ -18,7 +18,7 @@ from ..fileio import read_json, write_bytes_atomic, write_json_atomic
 from ..guard import check_out, record_path
 from .evaluate import evaluate_files
 from .realtest import build_view, parse_spec
-from .stats import compare, verdict
+from .stats import compare, instance_values, verdict
 
 FLOOR = "mean pose"
 METRICS = {"add_s": "ADD-(S)", "auc_add_s": "AUC ADD-(S)", "auc_adds": "AUC ADD-S"}
@@ -45,14 +45,12 @@ def parse_runs(specs: list[str]) -> dict[str, list[Path]]:
 
 
 def _values(inst: list[dict], metric: str) -> np.ndarray:
-    """Per-instance value (percent) whose mean is the metric; `inst` sorted by key."""
-    from .metrics import AUC_MAX_M
+    """Per-instance value (percent) whose mean is the metric; `inst` sorted by key. AUC of ADD-S is the
+    study's AUC (stats.instance_values) on the ADD-S errors."""
     field = "adds" if metric == "auc_adds" else "add_s"
     err = np.array([np.inf if i[field] is None else i[field] for i in inst], float)
-    if metric == "add_s":
-        return 100.0 * (err < 0.1 * np.array([i["diameter"] for i in inst]))
-    T = AUC_MAX_M * 1000.0
-    return 100.0 * np.clip((T - err) / T, 0.0, None) * np.isfinite(err)
+    return instance_values(err, np.array([i["diameter"] for i in inst], float),
+                           "auc_add_s" if metric == "auc_adds" else metric)
 
 
 def _stale(csv: Path, *deps: Path) -> bool:
