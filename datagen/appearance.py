@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import DatagenError
 
-FAMILIES = ("wood", "concrete", "plaster", "tiles", "fabric", "metal", "plastic", "paper")
+FAMILIES = ("wood", "concrete", "plaster", "tiles", "fabric", "metal", "plastic", "paper", "printed")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".hdr")
 HDRI_SUFFIXES = (".exr", ".hdr")
 
@@ -46,6 +46,8 @@ PALETTES: dict[str, list[tuple[float, tuple, tuple, tuple]]] = {
                 (0.5, (0, 360), (0.0, 0.12), (0.1, 0.92))],
     "paper": [(0.5, (25, 38), (0.3, 0.5), (0.45, 0.68)),      # cardboard
               (0.5, (30, 60), (0.0, 0.1), (0.82, 0.96))],     # paper
+    "printed": [(0.7, (0, 360), (0.0, 0.06), (0.85, 0.97)),   # white stock (the inks are drawn apart)
+                (0.3, (25, 45), (0.2, 0.4), (0.5, 0.7))],     # kraft
 }
 
 
@@ -111,6 +113,13 @@ def sample_family(rng: np.random.Generator, family: str, on_room: bool) -> dict:
     elif family == "plastic":
         p.update(roughness=u(0.15, 0.6), bump=u(0.0, 0.05), scale_m=u(0.002, 0.01), specular=u(0.4, 0.6),
                  coat=float(rng.choice([0.0, 0.0, u(0.2, 0.8)])), color_b=_r(_shade(rng, c, 0.04)))
+    elif family == "printed":  # packaging, labels, a printed board: blocks of ink and lines of text
+        def ink():
+            return _r(srgb_to_linear(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.5, 0.95), rng.uniform(0.25, 0.9))))
+        p.update(roughness=u(0.25, 0.6), bump=u(0.0, 0.03), block_m=u(0.008, 0.05), ink_a=ink(), ink_b=ink(),
+                 coverage=u(0.3, 0.7), text_ink=_r(srgb_to_linear(np.full(3, u(0.03, 0.2)))),
+                 line_m=u(0.0015, 0.004), word_m=u(0.004, 0.012), specular=u(0.4, 0.6),
+                 coat=float(rng.choice([0.0, u(0.2, 0.7)])))
     elif family == "paper":
         p.update(roughness=u(0.8, 0.95), bump=u(0.02, 0.1), fibre_m=u(0.001, 0.004), specular=u(0.2, 0.4),
                  corrugated=bool(pal == 0 and rng.random() < 0.5), flute_m=u(0.004, 0.008),

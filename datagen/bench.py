@@ -303,7 +303,7 @@ def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int
     from .objects import ObjectLibrary
     from .procedural import primitive_mesh
     from .raycast import cast_scene
-    from .scene import scene_lights
+    from .scene import distractor_library, scene_lights
     recipe = load_recipe(dataset / ("recipe.yaml" if split == "train_pbr" else f"recipe_{split}.yaml"))
     library = ObjectLibrary(recipe.objects.models_dir)
     diff = {"mask": 0, "mask_visib": 0, "mask_marker": 0, "depth": 0}
@@ -325,7 +325,8 @@ def bench_raycast_labels(dataset: Path, split: str = "train_pbr", max_views: int
         objs = [o for o in world["objects"] if o["in_room"]]
         meshes = []
         for o in objs:
-            md = library.get(o["obj_id"]).mesh if o["obj_id"] is not None else \
+            lib = distractor_library(o["models_dir"]) if o.get("models_dir") else library
+            md = lib.get(o["obj_id"]).mesh if o["obj_id"] is not None else \
                 primitive_mesh(o["primitive"]["kind"], o["primitive"]["dims"])
             m = md.trimesh()
             m.apply_transform(np.asarray(o["pose"], float))

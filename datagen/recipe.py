@@ -72,9 +72,17 @@ class DistractorSpec(Strict):
     primitives: list[str] = Field(["box", "sphere", "cylinder", "cone", "torus", "capsule"], max_length=100)
     library: list[str | int] = Field(default_factory=list, max_length=100,
                                      description="library objects used as distractors")
+    models_dir: Optional[Path] = Field(None, description=(
+        "a second BOP models folder (obj_XXXXXX.ply + models_info.json), e.g. another dataset's objects "
+        "or the shipped objects/models: every one of its objects is a distractor candidate beside "
+        "`library` (relative to the recipe file)"))
+    retexture: float = Field(0.0, ge=0.0, le=1.0, description=(
+        "chance that a model distractor (library or models_dir) wears a random material of `families` "
+        "(realistic style) or a random pattern (randomised) instead of its own colours, so that a known "
+        "shape in an unknown dress is a distractor too"))
     size_mm: Range = (30.0, 120.0)
     families: list[str] = Field(["plastic", "metal", "wood", "paper", "fabric", "concrete"], description=(
-        "material families of the primitive distractors in the realistic style (room.style)"))
+        "material families of the primitive (and retextured) distractors in the realistic style (room.style)"))
 
     @field_validator("families")
     @classmethod
@@ -372,6 +380,11 @@ class RgbSensorCfg(Strict):
     noise field are shared by its three twins, so they still differ only near the markers.
     """
     model: Literal["ideal", "realistic"] = Field("ideal", description="ideal: the render as Cycles makes it")
+    auto_exposure: bool = Field(True, description=(
+        "average metering of each view's markerless image (after white balance), applied to its three twins: "
+        "its mean luminance is brought to exposure_target, as a camera's auto exposure does, before the "
+        "exposure error; off: the light as the scene's lamps and HDRI give it"))
+    exposure_target: float = Field(0.18, gt=0.0, le=1.0, description="the metered mean luminance, linear (0.18: middle grey)")
     exposure_ev: Range = Field((-0.5, 0.5), description="exposure error, stops (x 2^ev in linear light)")
     auto_white_balance: bool = Field(True, description=(
         "grey-world white balance of each view's markerless image, applied to its three twins (a real "
@@ -518,6 +531,11 @@ def load_recipe(path: str | Path, overrides: dict | None = None, flags: dict[str
             update={"bop_dataset": (base / recipe.objects.bop_dataset).resolve()})})
     if recipe.objects.models_dir and not recipe.objects.models_dir.is_absolute():
         upd["objects"] = recipe.objects.model_copy(update={"models_dir": (base / recipe.objects.models_dir).resolve()})
+    D = recipe.objects.distractors
+    if D.models_dir and not D.models_dir.is_absolute():
+        o = upd.get("objects", recipe.objects)
+        upd["objects"] = o.model_copy(update={"distractors": D.model_copy(
+            update={"models_dir": (base / D.models_dir).resolve()})})
     if recipe.room.texture_dir and not recipe.room.texture_dir.is_absolute():
         upd["room"] = recipe.room.model_copy(update={"texture_dir": (base / recipe.room.texture_dir).resolve()})
     if recipe.lights.hdri_dir and not recipe.lights.hdri_dir.is_absolute():

@@ -6,6 +6,7 @@ Units: millimetres, world frame z up with the floor at z = 0.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -60,6 +61,12 @@ class Material:
     maps: dict | None = None        # kind "pbr": map paths by role (appearance.pbr_maps)
 
 
+@functools.lru_cache(maxsize=8)
+def distractor_library(models_dir: str) -> ObjectLibrary:
+    """The library of objects.distractors.models_dir, opened once per process (its meshes cached)."""
+    return ObjectLibrary(models_dir)
+
+
 @dataclass
 class ObjectInstance:
     name: str
@@ -73,10 +80,12 @@ class ObjectInstance:
     angular_damping: float
     pose: list | None = None        # 4x4 world pose (mm) after physics
     in_room: bool = True
+    models_dir: str | None = None   # obj_id is of this folder (objects.distractors.models_dir), not the library
 
     def mesh(self, library: ObjectLibrary):
         if self.obj_id is not None:
-            return library.get(self.obj_id).mesh
+            lib = library if self.models_dir is None else distractor_library(self.models_dir)
+            return lib.get(self.obj_id).mesh
         return primitive_mesh(self.primitive["kind"], self.primitive["dims"])
 
 
@@ -223,35 +232,32 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
         keep = ro.choice(len(targets), size=int(ro.integers(lo, hi + 1)), replace=False)
         targets = [targets[i] for i in sorted(keep)]
     for oid in targets:
-        entries.append(("target", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))))
+        entries.append(("target", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8))), None))
     D = recipe.objects.distractors
     n_dis = int(ro.integers(D.count[0], D.count[1] + 1))
-    lib_ids = [library.resolve(x) for x in D.library]
+    pool: list[tuple[str | None, int]] = [(None, library.resolve(x)) for x in D.library]
+    if D.models_dir is not None:  # a second folder's objects, after the library's
+        pool += [(str(D.models_dir), oid) for oid in sorted(distractor_library(str(D.models_dir)).info)]
     for _ in range(n_dis):
-        if lib_ids and (not D.primitives or ro.random() < 0.5):
-            oid = lib_ids[int(ro.integers(len(lib_ids)))]
-            entries.append(("distractor", oid, None, Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))))
+        if pool and (not D.primitives or ro.random() < 0.5):
+            where, oid = pool[int(ro.integers(len(pool)))]
+            mat = Material(kind="texture", roughness=float(rm.uniform(0.35, 0.8)))
+            if D.retexture > 0 and rm.random() < D.retexture:  # drawn only when asked: old recipes draw as before
+                mat = _distractor_material(rm, D, real)
+            entries.append(("distractor", oid, None, mat, where))
         elif D.primitives:
             kind = str(ro.choice(D.primitives))
             dims = [uniform(ro, D.size_mm) for _ in range(3)]
-            if real:
-                fam = str(D.families[int(rm.integers(len(D.families)))])
-                mat = Material(kind="family", family=fam, params=appearance.sample_family(rm, fam, on_room=False))
-                entries.append(("distractor", None, {"kind": kind, "dims": [round(d, 3) for d in dims]}, mat))
-                continue
-            mat = Material(kind="pattern" if rm.random() < 0.5 else "flat",
-                           color_a=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
-                           color_b=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
-                           pattern=str(rm.choice(PATTERNS)), scale=float(rm.uniform(5, 40)),
-                           roughness=float(rm.uniform(0.1, 0.9)))
-            entries.append(("distractor", None, {"kind": kind, "dims": [round(d, 3) for d in dims]}, mat))
+            entries.append(("distractor", None, {"kind": kind, "dims": [round(d, 3) for d in dims]},
+                            _distractor_material(rm, D, real), None))
 
     # drop poses: random orientation, bounding spheres kept apart so nothing starts interpenetrating
     P = recipe.physics
     placed: list[tuple[np.ndarray, float]] = []
     counts = {"target": 0, "distractor": 0}
-    for role, oid, prim, mat in entries:
-        mesh = library.get(oid).mesh if oid is not None else primitive_mesh(prim["kind"], prim["dims"])
+    for role, oid, prim, mat, where in entries:
+        lib = library if where is None else distractor_library(where)
+        mesh = lib.get(oid).mesh if oid is not None else primitive_mesh(prim["kind"], prim["dims"])
         radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
         z_lo, z_hi = P.drop_height_mm
         for attempt in range(1000):
@@ -267,8 +273,21 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
             name=name, role=role, obj_id=oid, primitive=prim, material=mat,
             drop_pose=make_pose(_random_rotation(ro), c).tolist(),
             friction=uniform(rp, P.friction), linear_damping=uniform(rp, P.linear_damping),
-            angular_damping=uniform(rp, P.angular_damping)))
+            angular_damping=uniform(rp, P.angular_damping), models_dir=where))
     return desc
+
+
+def _distractor_material(rm, D, real: bool) -> Material:
+    """A distractor's dress: a material of D.families (realistic style) or a random pattern or flat
+    colour (randomised)."""
+    if real:
+        fam = str(D.families[int(rm.integers(len(D.families)))])
+        return Material(kind="family", family=fam, params=appearance.sample_family(rm, fam, on_room=False))
+    return Material(kind="pattern" if rm.random() < 0.5 else "flat",
+                    color_a=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
+                    color_b=tuple(rm.uniform(0.02, 0.95, 3).round(4)),
+                    pattern=str(rm.choice(PATTERNS)), scale=float(rm.uniform(5, 40)),
+                    roughness=float(rm.uniform(0.1, 0.9)))
 
 
 def sample_camera(rng: np.random.Generator, cfg, look_at: np.ndarray) -> np.ndarray:

@@ -144,9 +144,27 @@ def grey_world(linear: np.ndarray) -> tuple[float, float, float]:
     return (float(m[1] / m[0]), 1.0, float(m[1] / m[2]))
 
 
+def metered_ev(linear: np.ndarray, gains, target: float) -> float:
+    """A camera's average metering, in stops: the exposure that brings the view's mean luminance (Rec. 709
+    weights, after the white-balance `gains`) to `target` (0.18: middle grey). The brightest 1 % of the
+    pixels count at the 99th percentile, so a lamp or a sunlit patch in view does not darken the rest;
+    0 for a dark frame (nothing to meter)."""
+    x = np.asarray(linear, np.float32).reshape(-1, 3) * np.asarray(gains, np.float32)
+    lum = x @ np.asarray([0.2126, 0.7152, 0.0722], np.float32)
+    m = float(np.minimum(lum, np.percentile(lum, 99.0)).mean())
+    if not m > 1e-9:
+        return 0.0
+    return float(np.clip(np.log2(target / m), -10.0, 10.0))
+
+
 def balanced(d: CameraDraw, awb: tuple[float, float, float]) -> CameraDraw:
     """The draw with its white-balance error applied on top of the auto white balance's gains."""
     return replace(d, wb_gains=tuple(float(a * g) for a, g in zip(awb, d.wb_gains)))
+
+
+def metered(d: CameraDraw, ev: float) -> CameraDraw:
+    """The draw with its exposure error applied on top of the metered exposure."""
+    return replace(d, exposure_ev=float(ev + d.exposure_ev))
 
 
 def blur_kernel(length_px: float, angle_deg: float) -> np.ndarray | None:

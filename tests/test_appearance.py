@@ -124,16 +124,17 @@ def test_every_family_and_hdri_builds_and_renders(tmp_path):
     flat or magenta (Blender's colour for a missing texture), and the sheet of them all."""
     out = tmp_path / "sheet"
     p = datagen("sheet-materials", "--out", out, "--size", "80x60", "--samples", "4")
-    assert "16 tiles" in p.stdout
-    for name in list(appearance.FAMILIES) + ["city", "courtyard", "forest", "interior", "night", "studio",
-                                             "sunrise", "sunset"]:
+    names = list(appearance.FAMILIES) + ["city", "courtyard", "forest", "interior", "night", "studio", "sunrise",
+                                         "sunset"]
+    assert len(names) == 17 and f"{len(names)} tiles" in p.stdout
+    for name in names:
         img = cv2.imread(str(out / f"{name}.png")).astype(float)[..., ::-1]
         assert 15 < img.mean() < 240, (name, img.mean())
         assert img.std() > 3, name
         magenta = (img[..., 0] > 200) & (img[..., 2] > 200) & (img[..., 1] < 60)
         assert magenta.mean() < 0.01, name
     sheet = cv2.imread(str(out / "materials_sheet.png"))
-    assert sheet.shape == (4 * 60, 4 * 80, 3)
+    assert sheet.shape == (5 * 60, 4 * 80, 3)  # four to a row, the last row padded
 
 
 def _write_maps(folder, names: dict, color=(40, 60, 200)):
@@ -206,3 +207,50 @@ def test_bad_texture_folder_or_hdri_exits_2_naming_the_file(tmp_path):
         assert p.returncode == 2, p.stderr[-2000:]
         assert name in p.stderr and words in p.stderr and "Traceback" not in p.stderr, p.stderr
         assert not out.exists() or not any(out.iterdir())
+
+
+def test_distractors_of_a_second_folder_in_their_colours_or_dressed(tmp_path):
+    """objects.distractors.models_dir makes every object of that folder a distractor candidate, recorded
+    with the folder (its mesh is the folder's, not the library's object of the same id); retexture 0
+    keeps their own colours, 1 dresses every one in a drawn family of `families`, 0.5 both; a relative
+    folder is the recipe file's; a chance outside 0..1 is refused naming the field."""
+    import pytest
+    from datagen.errors import DatagenError
+    from datagen.scene import distractor_library
+    other = ROOT / "objects" / "models"
+
+    def kinds(retexture, fams=("printed",)):
+        r = load_recipe(TINY, {"objects.distractors.primitives": [], "objects.distractors.count": [3, 3],
+                               "objects.distractors.models_dir": str(other),
+                               "objects.distractors.retexture": retexture,
+                               "objects.distractors.families": list(fams)})
+        out = []
+        for s in range(6):
+            for o in sample_scene(r, LIB, s).objects:
+                if o.role != "distractor":
+                    continue
+                assert o.models_dir == str(other) and o.obj_id in distractor_library(str(other)).info
+                assert np.array_equal(o.mesh(LIB).vertices, distractor_library(str(other)).get(o.obj_id).mesh.vertices)
+                out.append(o.material.family if o.material.kind == "family" else o.material.kind)
+        return out
+    assert set(kinds(0.0)) == {"texture"}
+    assert set(kinds(1.0)) == {"printed"}
+    assert set(kinds(0.5, ("printed", "metal"))) == {"texture", "printed", "metal"}
+    rec = tmp_path / "r.yaml"
+    data = yaml.safe_load(TINY.read_text())
+    data["objects"]["distractors"]["models_dir"] = "more/models"
+    rec.write_text(yaml.safe_dump(data))
+    assert load_recipe(rec).objects.distractors.models_dir == (tmp_path / "more" / "models").resolve()
+    with pytest.raises(DatagenError, match="retexture"):
+        load_recipe(TINY, {"objects.distractors.retexture": 1.5})
+
+
+def test_printed_family_draws_inks_apart_from_its_stock():
+    """printed: pale stock (or kraft) as its base colour, two saturated inks and a dark text ink drawn
+    apart, coverage of the inks within 0.3-0.7, seeded like every family."""
+    rng = np.random.default_rng(3)
+    ps = [appearance.sample_family(rng, "printed", on_room=False) for _ in range(200)]
+    sat = lambda c: colorsys.rgb_to_hsv(*_linear_to_srgb(c))[1]
+    assert np.mean([sat(p["ink_a"]) for p in ps]) > 0.6 > np.mean([sat(p["color_a"]) for p in ps])
+    assert all(0.3 <= p["coverage"] <= 0.7 and max(p["text_ink"]) < 0.05 for p in ps)
+    assert appearance.sample_family(np.random.default_rng(3), "printed", on_room=False) == ps[0]

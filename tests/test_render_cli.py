@@ -1,6 +1,7 @@
 """Resuming, seeding and bad input for `datagen render` (real Blender runs)."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -9,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -171,21 +173,24 @@ def test_a_render_from_before_denoise_prefilter_resumes_as_it_was_made(tiny_data
                   "render.denoise_prefilter")
 
 
+def _teabox_as(models: Path, oid: int) -> dict:
+    """The shipped tea box's UV-textured PLY and texture written into `models` as object `oid`; returns
+    its models_info entry."""
+    models.mkdir(exist_ok=True)
+    src = ROOT / "objects" / "models"
+    ply = (src / "obj_000001.ply").read_bytes().replace(b"TextureFile obj_000001.png",
+                                                        f"TextureFile obj_{oid:06d}.png".encode())
+    (models / f"obj_{oid:06d}.ply").write_bytes(ply)
+    (models / f"obj_{oid:06d}.png").write_bytes((src / "obj_000001.png").read_bytes())
+    return json.loads((src / "models_info.json").read_text())["1"]
+
+
 def test_user_models_folder_and_texture_folder_render(tmp_path):
     """A YCB-V-style models folder (textured PLY, own ids, no markers.json) and a folder of room images."""
-    import json
-
     import cv2
-    import numpy as np
 
     models = tmp_path / "models"
-    models.mkdir()
-    src = ROOT / "objects" / "models"
-    ply = (src / "obj_000001.ply").read_bytes().replace(b"TextureFile obj_000001.png", b"TextureFile obj_000012.png")
-    (models / "obj_000012.ply").write_bytes(ply)
-    (models / "obj_000012.png").write_bytes((src / "obj_000001.png").read_bytes())
-    info = json.loads((src / "models_info.json").read_text())["1"]
-    (models / "models_info.json").write_text(json.dumps({"12": info}))
+    (models / "models_info.json").write_text(json.dumps({"12": _teabox_as(models, 12)}))
     textures = tmp_path / "textures"
     textures.mkdir()
     rng = np.random.default_rng(0)
@@ -427,3 +432,48 @@ def test_a_render_from_before_camera_clearance_resumes_only_without_it(tiny_data
         d["cameras"]["min_clearance_mm"] = 0
     (tmp_path / "off").mkdir()
     datagen("render", _recipe_variant(tmp_path / "off", off), "--out", old, *TINY_ARGS)
+
+
+def _distractor_folder(root: Path) -> Path:
+    """A second BOP models folder: the shipped tea box's UV-textured PLY as obj 5, and a vertex-coloured
+    binary PLY (a thick annulus trimesh makes) as obj 9."""
+    import trimesh
+    models = root / "other_models"
+    info = _teabox_as(models, 5)
+    ring = trimesh.creation.annulus(r_min=25.0, r_max=55.0, height=40.0, sections=48)
+    ring.visual.vertex_colors = np.tile([200, 40, 30, 255], (len(ring.vertices), 1)).astype(np.uint8)
+    (models / "obj_000009.ply").write_bytes(ring.export(file_type="ply", encoding="binary"))
+    lo, hi = ring.bounds
+    (models / "models_info.json").write_text(json.dumps({"5": info, "9": {
+        "diameter": float(np.linalg.norm(hi - lo)), "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
+        "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}}))
+    return models
+
+
+def test_distractors_from_another_models_folder_render_where_scene_world_says(tmp_path):
+    """objects.distractors.models_dir: another BOP folder's objects (UV-textured and vertex-coloured)
+    are distractors; with retexture some wear a drawn material (here the printed family) instead of
+    their colours. Rays cast at scene_world.json's meshes (the second folder's read from it) give
+    Cycles' depth and masks, so each distractor stands and occludes where its record says; a folder
+    without models_info.json is refused before anything is written."""
+    from datagen.bench import bench_raycast_labels
+    models = _distractor_folder(tmp_path)
+
+    def edit(d):
+        d["objects"]["distractors"] = {"count": [4, 4], "primitives": [], "models_dir": str(models),
+                                       "retexture": 0.5, "families": ["printed"]}
+        d["scenes"] = 1
+    out = tmp_path / "o"
+    datagen("render", _recipe_variant(tmp_path, edit), "--out", out, "--resolution", "160x120", "--no-progress")
+    world = json.loads((out / "train_pbr" / "000000" / "scene_world.json").read_text())
+    dis = [o for o in world["objects"] if o["role"] == "distractor"]
+    assert len(dis) == 4 and all(o["models_dir"] == str(models.resolve()) and o["obj_id"] in (5, 9) for o in dis)
+    assert {o["material"]["kind"] for o in dis} == {"texture", "family"}, [o["material"]["kind"] for o in dis]
+    assert all(o["material"]["family"] == "printed" for o in dis if o["material"]["kind"] == "family")
+    r = bench_raycast_labels(out, max_views=2)
+    d = r["pixels_differing"]
+    assert r["views"] == 2 and sum(d.values()) <= 1e-3 * r["pixels"], d
+    (models / "models_info.json").unlink()
+    bad = tmp_path / "bad"
+    p = datagen("render", _recipe_variant(tmp_path, edit), "--out", bad, "--no-progress", check=False)
+    _assert_fails(p, "models_info.json: not found", "objects.distractors.models_dir", out=bad)

@@ -235,11 +235,12 @@ def test_masks_against_the_sensor_depth(sensor_dataset):
 @pytest.fixture(scope="module")
 def camera_renders(tmp_path_factory):
     """The scene of `sensor_dataset` with the ideal camera, with a realistic camera whose every effect is
-    off (no auto white balance, exposure 0, gains 1, 10^7 electrons, no read noise, no streak), and with the full camera in
+    off (no auto white balance or exposure, exposure 0, gains 1, 10^7 electrons, no read noise, no streak), and with the full camera in
     full twins (the defocus reach of influence twins is checked against them)."""
     root = tmp_path_factory.mktemp("camera")
     null = {"model": "realistic", "exposure_ev": [0, 0], "white_balance": [1, 1], "full_well_e": [1e7, 1e7],
-            "read_noise_e": [0, 0], "motion_blur_px": [0, 0], "auto_white_balance": False}
+            "read_noise_e": [0, 0], "motion_blur_px": [0, 0], "auto_white_balance": False,
+            "auto_exposure": False}
     return {"ideal": _render(root, "ideal", {"depth": "kinect_azure"}),
             "null": _render(root, "null", {"depth": "kinect_azure", "rgb": null}),
             "full": _render(root, "full", {"depth": "kinect_azure", "rgb": CAMERA}, "--twins", "full")}
@@ -264,6 +265,8 @@ def test_camera_model_keeps_labels_and_its_null_is_cycles_own_image(sensor_datas
     for r in rec.values():  # the grey-world gains of the markerless twin, times the drawn white-balance error
         assert r["awb_gains"][1] == 1.0 and 0.25 < r["awb_gains"][0] < 4 and r["awb_gains"] != [1.0, 1.0, 1.0]
         assert r["wb_gains"][0] != r["awb_gains"][0]
+        # the metered exposure of the markerless twin, plus the drawn exposure error (|error| <= 0.5)
+        assert -10 < r["metered_ev"] < 10 and abs(r["exposure_ev"] - r["metered_ev"]) <= 0.5
     for d in ("rgb", "rgb_marker", "rgb_markeraug"):
         for p in sorted((ideal / d).iterdir()):
             a, b = _read(ideal, d, p.name), _read(null, d, p.name)
@@ -391,3 +394,41 @@ def test_grey_world_white_balance_undoes_a_colour_cast():
     d = balanced(_draw(wb_gains=(1.05, 1.0, 0.9)), g)
     assert np.allclose(d.wb_gains, (1.05 / 1.4, 1.0, 0.9 / 0.6))
     assert grey_world(np.zeros((4, 4, 3), np.float32)) == (1.0, 1.0, 1.0)
+
+
+def test_metering_brings_the_mean_to_middle_grey_whatever_a_lamp_in_view_does():
+    """A scene 2.5 stops under middle grey is metered +2.5 stops (with white-balance gains counted); a
+    lamp filling 0.5 % of the frame at 1000x does not darken it (the top 1 % counts at the 99th
+    percentile); a dark frame is left alone; the metered draw adds its own exposure error on top."""
+    from datagen.sensors import metered, metered_ev
+    rng = np.random.default_rng(1)
+    img = rng.uniform(0.5, 1.5, (60, 80, 1)).repeat(3, -1).astype(np.float32)
+    img *= np.float32(0.18 * 2 ** -2.5 / img[..., 0].mean())
+    assert metered_ev(img, (1.0, 1.0, 1.0), 0.18) == pytest.approx(2.5, abs=0.02)
+    assert metered_ev(img, (2.0, 2.0, 2.0), 0.18) == pytest.approx(1.5, abs=0.02)
+    lamp = img.copy()
+    lamp[:4, :6] = 1000.0 * img.max()  # 24 of 4800 pixels
+    assert metered_ev(lamp, (1.0, 1.0, 1.0), 0.18) == pytest.approx(2.5, abs=0.05)
+    assert metered_ev(np.zeros((4, 4, 3), np.float32), (1, 1, 1), 0.18) == 0.0
+    assert metered(_draw(exposure_ev=0.3), 2.5).exposure_ev == pytest.approx(2.8)
+
+
+def test_a_camera_render_from_before_auto_exposure_resumes_unmetered_only(sensor_dataset, tmp_path):
+    """A realistic-camera recipe.yaml from before `sensor.rgb.auto_exposure` metered nothing: it resumes
+    with metering off, and resuming it with today's default (metering on) is refused by the field's name."""
+    old = tmp_path / "old"
+    shutil.copytree(sensor_dataset, old)
+    body = yaml.safe_load((old / "recipe.yaml").read_text())
+    assert body["sensor"]["rgb"].pop("auto_exposure") is True and body["sensor"]["rgb"].pop("exposure_target") == 0.18
+    (old / "recipe.yaml").write_text(yaml.safe_dump(body, sort_keys=False))
+
+    def rerun(rgb):
+        data = yaml.safe_load(TINY.read_text())
+        data.update(scenes=1, sensor={"depth": "kinect_azure", "rgb": rgb})
+        rec = tmp_path / "r.yaml"
+        rec.write_text(yaml.safe_dump(data))
+        return datagen("render", rec, "--out", old, "--resolution", "160x120", "--no-progress", check=False)
+    p = rerun(CAMERA)
+    assert p.returncode == 2 and "sensor.rgb.auto_exposure" in p.stderr, p.stderr
+    p = rerun({**CAMERA, "auto_exposure": False})
+    assert p.returncode == 0, p.stderr

@@ -180,8 +180,34 @@ def _paper(nt, p, obj, uv):
     return col, p["roughness"], height
 
 
+def _printed(nt, p, obj, uv):
+    # blocks: each cell of a square-ish Voronoi is bare stock, ink a or ink b (a flat ramp over the cell's
+    # random value); lines of "text" (bands broken into words by noise) in a dark ink over all of them
+    cells = _node(nt, "ShaderNodeTexVoronoi", feature="F1", distance="CHEBYCHEV", Scale=1.0 / p["block_m"],
+                  Randomness=0.7)
+    nt.links.new(obj, cells.inputs["Vector"])
+    bw = nt.nodes.new("ShaderNodeRGBToBW")
+    nt.links.new(cells.outputs["Color"], bw.inputs["Color"])
+    r = nt.nodes.new("ShaderNodeValToRGB")
+    r.color_ramp.interpolation = "CONSTANT"
+    bare = 1.0 - p["coverage"]
+    r.color_ramp.elements[0].position, r.color_ramp.elements[0].color = 0.0, (*p["color_a"], 1)
+    r.color_ramp.elements[1].position, r.color_ramp.elements[1].color = bare, (*p["ink_a"], 1)
+    e = r.color_ramp.elements.new(bare + p["coverage"] / 2)
+    e.color = (*p["ink_b"], 1)
+    nt.links.new(bw.outputs["Val"], r.inputs["Fac"])
+    lines = _node(nt, "ShaderNodeTexWave", wave_type="BANDS", bands_direction="Z", wave_profile="SIN",
+                  Scale=0.32 / p["line_m"], Distortion=0.0, Detail=0.0)
+    nt.links.new(obj, lines.inputs["Vector"])
+    words = _noise(nt, obj, p["word_m"], detail=1.0, rough=0.5, scale=(1.0, 1.0, 4.0))
+    text = _math(nt, "MULTIPLY", _math(nt, "GREATER_THAN", lines.outputs["Factor"], 0.75),
+                 _math(nt, "GREATER_THAN", words, 0.55))
+    col = _mix_colour(nt, text, r.outputs["Color"], p["text_ink"])
+    return col, p["roughness"], text
+
+
 FAMILY_BUILDERS = {"wood": _wood, "concrete": _concrete, "plaster": _plaster, "tiles": _tiles, "fabric": _fabric,
-                   "metal": _metal, "plastic": _plastic, "paper": _paper}
+                   "metal": _metal, "plastic": _plastic, "paper": _paper, "printed": _printed}
 
 
 def build_family(mat: bpy.types.Material, m: Material) -> None:

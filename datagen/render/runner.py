@@ -36,7 +36,7 @@ from ..objects import ObjectLibrary
 from ..raycast import cast_object
 from ..recipe import Recipe, format_errors, load_recipe
 from ..scene import SPLITS, cycles_view_seed, sample_camera, sample_scene, scene_rngs, uniform
-from ..sensors import balanced, coc_px, compress, draw_camera, expose, grey_world, sensor_depth
+from ..sensors import balanced, coc_px, compress, draw_camera, expose, grey_world, metered, metered_ev, sensor_depth
 
 log = logging.getLogger("datagen.render")
 VARIANTS = ("marker", "markeraug")
@@ -149,7 +149,8 @@ def _migrate(old: dict) -> dict:
     before `markers.indirect` every ray saw the markers, before `markers.bounce_shadows` markers seen by
     shadow rays shadowed every vertex's, before `render.denoise_prefilter` a denoiser's guides were
     prefiltered accurately (without a denoiser the field changes nothing), before `room.style` rooms
-    were randomised, and before `cameras.min_clearance_mm` a camera could stand against an object."""
+    were randomised, and before `cameras.min_clearance_mm` a camera could stand against an object, and before
+    `sensor.rgb.auto_exposure` the realistic camera model metered nothing."""
     room = old.get("room")
     if isinstance(room, dict) and "style" not in room:  # before room.style every room was randomised
         old = {**old, "room": {**room, "style": "randomised"}}
@@ -159,6 +160,9 @@ def _migrate(old: dict) -> dict:
         old = {**old, "markers": m}
     if isinstance(m, dict) and "bounce_shadows" not in m:  # shadow rays of every vertex saw them
         old = {**old, "markers": {**m, "bounce_shadows": not m.get("indirect", False)}}
+    rgb = (old.get("sensor") or {}).get("rgb")
+    if isinstance(rgb, dict) and rgb.get("model") == "realistic" and "auto_exposure" not in rgb:
+        old = {**old, "sensor": {**old["sensor"], "rgb": {**rgb, "auto_exposure": False}}}  # no metering then
     c = old.get("cameras")
     if isinstance(c, dict) and "min_clearance_mm" not in c:  # cameras kept no distance from the objects
         old = {**old, "cameras": {**c, "min_clearance_mm": 0.0}}
@@ -364,6 +368,10 @@ class SceneRenderer:
                     awb = grey_world(plain_p["rgb"])
                     cdraw = balanced(cdraw, awb)
                     scene_sensor[str(im_id)].update(awb_gains=list(awb), wb_gains=list(cdraw.wb_gains))
+                if cdraw is not None and R.sensor.rgb.auto_exposure:  # metered likewise, after the balance
+                    ev = metered_ev(plain_p["rgb"], cdraw.wb_gains, R.sensor.rgb.exposure_target)
+                    cdraw = metered(cdraw, ev)
+                    scene_sensor[str(im_id)].update(metered_ev=ev, exposure_ev=cdraw.exposure_ev)
                 plain = finish(plain_p, cdraw)
             write_image_atomic(folder / "rgb" / name, plain, R.output.jpg_quality)
             variant_passes, variant_rgb = {}, {}
@@ -738,6 +746,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     target_ids = [library.resolve(t.object) for t in recipe.objects.targets]
     for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
         library.get(oid).mesh  # fail early on a missing or broken model file
+    _check_distractor_models(recipe, recipe_path)
     _check_appearance(recipe)
     _check_stereo(recipe, intr)
     from .devices import choose  # bpy: the device is checked before anything is written
@@ -749,6 +758,25 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
         return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
                               workers, max_scenes_per_worker, executor, address, dev, gpus)
+
+
+def _check_distractor_models(recipe: Recipe, recipe_path) -> None:
+    """Every model of objects.distractors.models_dir reads, before anything is written."""
+    from ..scene import distractor_library
+    where = recipe.objects.distractors.models_dir
+    if where is None:
+        return
+    fix = ("objects.distractors.models_dir must be a BOP models folder (obj_XXXXXX.ply + models_info.json), "
+           "e.g. another BOP dataset's models/")
+    if not where.is_dir():
+        raise DatagenError(f"{recipe_path}: objects.distractors.models_dir {where}: folder not found; {fix}")
+    if not (where / "models_info.json").is_file():
+        raise DatagenError(f"{where / 'models_info.json'}: not found; {fix}")
+    lib = distractor_library(str(where))
+    if not lib.info:
+        raise DatagenError(f"{where / 'models_info.json'}: lists no objects; {fix}")
+    for oid in sorted(lib.info):
+        lib.get(oid).mesh
 
 
 def _check_stereo(recipe: Recipe, intr: Intrinsics) -> None:
