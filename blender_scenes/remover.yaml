@@ -1,16 +1,16 @@
-# Training pairs for the learned marker remover's default model (`make remover` renders this beside
-# default.yaml). The tea box among distractors as in default.yaml, with two changes that teach the
-# remover more per render: the OIDN denoiser with its accurate prefilter (`make remover` renders
-# default.yaml without one, so the model sees both noisy and denoised images) and 3-8 random markers per
-# view. Units: mm and degrees.
+# Training pairs for the learned marker remover's default model, one of the five renders `make remover`
+# trains on (docs/removal.md, "Building the default model"): default.yaml's realistic rooms, lamps and
+# HDRI skies with two targets among the other shipped objects and primitives, denoised by OIDN with the
+# fast prefilter (the images `make render` makes) and 3-8 random markers per target. Units: mm and degrees.
 name: remover
-scenes: 4
+scenes: 3
 objects:
   targets:
     - {object: teabox, count: 1}
+    - {object: mug, count: 1}
   distractors:
     count: [4, 7]
-    library: [can, sugarbox, puddingbox, mug, woodblock]
+    library: [can, sugarbox, puddingbox, woodblock]
     primitives: [box, sphere, cylinder, cone, torus, capsule]
     size_mm: [30, 120]
 room:
@@ -33,7 +33,7 @@ render:
   samples: 8
   adaptive_threshold: 0
   denoiser: oidn
-  denoise_prefilter: accurate  # as the shipped model's training pairs were rendered
+  denoise_prefilter: fast
   max_bounces: 2
   light_tree: false
   seed: 200

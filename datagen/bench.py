@@ -142,11 +142,14 @@ def bench_remover_cores(dataset: Path, variant: str = "marker", backend: str = "
             "images_per_second": n / seconds if seconds else None, "resolution": parts[0]["resolution"]}
 
 
-def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned", workers=(1, 2)) -> dict:
+def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned", workers=(1, 2, None),
+                          repeat: int = 5) -> dict:
     """`datagen inpaint` as a user runs it, on a linked view of the dataset (its images and labels shared,
-    nothing of it written): masks first (untimed), then the wall time of the command per image and its
-    split by part (reading, the albedo prior, removal, writing), in one process and in `workers`
-    processes. The model's first image, which sets up torch's kernels, is inside these figures."""
+    nothing of it written), its scenes linked `repeat` times under new scene ids so the command's start-up
+    (torch, the model) weighs on it as on a dataset of that size: masks first (untimed), then the wall
+    time of the call per image and its split by part (reading, the albedo prior, removal, writing), in
+    each of `workers` processes (None: the command's default, `auto_workers`). The model's first image,
+    which sets up torch's kernels, is inside these figures."""
     import shutil
 
     from .inpaint.driver import inpaint_dataset
@@ -155,15 +158,20 @@ def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned", wo
     view = Path(out) / "inpaint_view"
     if view.exists():
         shutil.rmtree(view)
-    link_tree(dataset, view, skip=lambda rel: rel.parts[0] in ("inpaint.json", "masks.json")
-              or any(p.startswith(("rgb_inpaint", "mask_marker_proj", "mask_marker_d")) for p in rel.parts))
+    skip = lambda rel: rel.parts[0] in ("inpaint.json", "masks.json") or any(
+        p.startswith(("rgb_inpaint", "mask_marker_proj", "mask_marker_d")) for p in rel.parts)
+    link_tree(dataset, view, skip=lambda rel: rel.parts[0] == "train_pbr" or skip(rel))
+    src = list_scenes(Path(dataset) / "train_pbr")
+    for r in range(repeat):
+        for k, sd in enumerate(src):
+            link_tree(sd, view / "train_pbr" / f"{r * len(src) + k:06d}", skip=skip)
     make_masks(view, progress=False)
     res = {}
     for w in workers:
         t0 = time.perf_counter()
         rec = inpaint_dataset(view, backend=backend, name=f"rgb_bench_w{w}", progress=False, workers=w)
         wall = time.perf_counter() - t0
-        res[f"{w} worker{'s' if w > 1 else ''}"] = {
+        res[f"{rec['workers']} worker{'s' if rec['workers'] > 1 else ''}" + (" (default)" if w is None else "")] = {
             "images": rec["images_made"], "wall_seconds": wall, "images_per_second": rec["images_made"] / wall,
             "ms_per_image": {k: 1000 * v for k, v in rec["seconds_per_image"].items()}}
     first = next(iter(sorted(view.glob("train_pbr/*/rgb_marker/*"))), None)

@@ -184,7 +184,12 @@ def _add_image_stats(sub) -> None:
 
 
 def cmd_objects(a) -> int:
-    from .objects import build_shipped_library
+    from .objects import build_shipped_library, build_unseen_library
+    if a.unseen:
+        out = build_unseen_library(Path(a.out))
+        print(f"unseen objects written to {out}, their camera to {Path(a.out) / 'camera.json'} "
+              f"(datagen render blender_scenes/bop_pbr.yaml --bop-dataset {a.out})")
+        return 0
     out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
     print(f"objects written to {out}")
     return 0
@@ -194,6 +199,9 @@ def _add_objects(sub) -> None:
     o = _command(sub, "objects", "rebuild the shipped procedural objects (bit-identical)",
                  "datagen objects --out objects", cmd_objects)
     o.add_argument("--out", default="objects", help="folder holding models/")
+    o.add_argument("--unseen", action="store_true", help="instead, three objects no shipped recipe renders and "
+                   "their camera (fx != fy), a BOP dataset for --bop-dataset: the learned remover's held-out "
+                   "objects (docs/removal.md)")
 
 
 def _int_list(lo: int, hi: int, what: str):
@@ -244,12 +252,18 @@ def cmd_inpaint(a) -> int:
                           progress=not a.no_progress, remover=a.remover, workers=a.workers)
     if rec.get("note"):
         print(f"note: {rec['note']}", file=sys.stderr)
+    if rec.get("redone_because"):
+        print(f"note: {a.name}/ was made with other options ({', '.join(rec['redone_because'])}: e.g. a retrained "
+              f"remover model, which a newer datagen ships); {rec['scenes_made']} scene(s) redone with these",
+              file=sys.stderr)
     print(f"inpaint: {rec['images']} images with {rec['backend']} ({rec['mode']}) -> {rec['name']}/ in "
           f"{rec['seconds']:.1f} s ({rec['scenes_made']} scene(s) made, the others were up to date; settings in "
           f"{Path(a.dataset) / 'inpaint.json'})")
     if rec["images_made"]:
         ms = rec["seconds_per_image"]
-        print(f"inpaint: {rec['images_made'] / rec['seconds']:.1f} images per second end to end; per image "
+        print(f"inpaint: {rec['images_made'] / rec['wall_seconds']:.1f} images per second end to end "
+              f"({rec['wall_seconds']:.1f} s, loading the model and planning included; {rec['workers']} "
+              f"process{'es' if rec['workers'] > 1 else ''}); per image "
               + ", ".join(f"{k} {1000 * v:.1f} ms" for k, v in ms.items()))
     if a.report:
         _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [rec["backend"]], a.max_images,
@@ -279,8 +293,8 @@ def _add_inpaint(sub) -> None:
     i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report "
                    "(default: --backend)")
     i.add_argument("--max-images", type=IMAGES, help="images measured in the report (default: all)")
-    i.add_argument("--workers", type=int, default=1, help="scenes inpainted at once, one process and thread "
-                   "each (0: one per core); the images are the same")
+    i.add_argument("--workers", type=int, help="scenes inpainted at once, one process and thread each (0: one "
+                   "per core; default: one per core and per 100 images, at most one per scene); the images are the same")
     _progress(i)
 
 

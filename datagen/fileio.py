@@ -95,17 +95,23 @@ def read_json(path: str | os.PathLike, what: str = "", max_bytes: int = JSON_MAX
         raise DatagenError(f"{path}: unreadable ({e})") from None
 
 
-def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: int = 95) -> None:
-    """Write a PNG/JPEG (RGB order in, converted to OpenCV's BGR) through a temporary file."""
+def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: int = 95, png_level: int = 3) -> None:
+    """Write a PNG/JPEG (RGB order in, converted to OpenCV's BGR) through a temporary file. `png_level`:
+    zlib's level (1 encodes a 640x480 photo in 35 % less time than 3, 7 % larger)."""
     path = Path(path)
-    ext = path.suffix.lower()
+    write_bytes_atomic(path, encode_image(img, path.suffix, jpg_quality, png_level, where=path))
+
+
+def encode_image(img: np.ndarray, ext: str, jpg_quality: int = 95, png_level: int = 3, where="image") -> bytes:
+    """The bytes of a PNG/JPEG file of `img` (RGB order in, converted to OpenCV's BGR)."""
+    ext = ext.lower()
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    params = [cv2.IMWRITE_JPEG_QUALITY, jpg_quality] if ext in (".jpg", ".jpeg") else [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpg_quality] if ext in (".jpg", ".jpeg") else [cv2.IMWRITE_PNG_COMPRESSION, png_level]
     ok, buf = cv2.imencode(ext, img, params)
     if not ok:
-        raise DatagenError(f"{path}: could not encode image")
-    write_bytes_atomic(path, buf.tobytes())
+        raise DatagenError(f"{where}: could not encode image")
+    return buf.tobytes()
 
 
 # The largest image datagen decodes: 2^27 pixels, a 16K equirectangular HDRI (16384x8192), 400 MB as 8-bit

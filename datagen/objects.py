@@ -188,9 +188,6 @@ def fixed_marker_layout(tm: trimesh.Trimesh, radius: float, count: int, seed: in
 
 def build_shipped_library(out_dir: Path, marker_radius: float = 6.0) -> Path:
     """Generate the shipped objects into `out_dir` (a BOP models folder). Deterministic."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    info_all, names, markers = {}, {}, {}
     builders = {
         "teabox": lambda: procedural.carton(procedural.TEABOX, "teabox"),
         "can": lambda: (procedural.can_mesh(), None),
@@ -199,8 +196,36 @@ def build_shipped_library(out_dir: Path, marker_radius: float = 6.0) -> Path:
         "mug": lambda: (procedural.mug_mesh(), None),
         "woodblock": lambda: (procedural.wood_block_mesh(), None),
     }
-    for obj_id, name in enumerate(SHIPPED, start=1):
-        mesh, atlas = builders[name]()
+    return _write_library(out_dir, {name: builders[name] for name in SHIPPED}, marker_radius)
+
+
+# Objects no shipped recipe renders, so no shipped model trained on: the learned remover's held-out
+# measurement on objects it never saw (docs/removal.md), and a stand-in for a user's models folder.
+UNSEEN = ["cereal", "bottle", "book"]
+# The camera they are measured with: not the recipes' (fx != fy, principal point off centre).
+UNSEEN_CAMERA = {"fx": 598.0, "fy": 606.0, "cx": 330.5, "cy": 232.0, "width": 640, "height": 480, "depth_scale": 0.1}
+
+
+def build_unseen_library(out: Path, marker_radius: float = 6.0) -> Path:
+    """`out`/models (three new objects: a printed cereal carton, a vertex-coloured bottle, a printed book)
+    and `out`/camera.json: a BOP dataset for `datagen render --bop-dataset`. Deterministic."""
+    builders = {
+        "cereal": lambda: procedural.carton(procedural.CEREAL, "cereal"),
+        "bottle": lambda: (procedural.bottle_mesh(), None),
+        "book": lambda: procedural.carton(procedural.BOOK, "book"),
+    }
+    models = _write_library(Path(out) / "models", builders, marker_radius)
+    write_json_atomic(Path(out) / "camera.json", UNSEEN_CAMERA)
+    return models
+
+
+def _write_library(out_dir: Path, builders: dict, marker_radius: float) -> Path:
+    """models_info.json (symmetries computed), names.json and a fixed 4-marker layout per object."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    info_all, names, markers = {}, {}, {}
+    for obj_id, (name, build) in enumerate(builders.items(), start=1):
+        mesh, atlas = build()
         stem = f"obj_{obj_id:06d}"
         tex_name = None
         if atlas is not None:

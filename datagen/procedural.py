@@ -253,6 +253,25 @@ SUGARBOX = dict(size=(92.0, 176.0, 45.0), title="SUGAR", subtitle="PURE CANE",
                 palette=dict(bg=(235, 225, 120), ink=(30, 60, 140), accent=(200, 40, 40), light=(250, 250, 245)))
 PUDDINGBOX = dict(size=(110.0, 89.0, 35.0), title="PUDDING", subtitle="CHOCOLATE",
                   palette=dict(bg=(95, 55, 30), ink=(240, 210, 150), accent=(230, 120, 40), light=(250, 240, 225)))
+# Not shipped: the unseen objects (objects.build_unseen_library), other sizes, inks and words.
+CEREAL = dict(size=(195.0, 280.0, 68.0), title="OAT CRUNCH", subtitle="WHOLE GRAIN",
+              palette=dict(bg=(40, 120, 60), ink=(250, 245, 230), accent=(240, 150, 30), light=(250, 245, 200)))
+BOOK = dict(size=(150.0, 225.0, 28.0), title="FIELD NOTES", subtitle="VOLUME TWO",
+            palette=dict(bg=(25, 45, 90), ink=(235, 200, 90), accent=(200, 60, 50), light=(240, 235, 225)))
+
+
+def bottle_mesh() -> MeshData:
+    """A bottle: r 36 mm, h 210 mm, a shoulder and neck, green glass-like body, a white label band, red cap
+    (continuous symmetry about z)."""
+    green, white, red, dark = (40, 110, 70), (240, 240, 232), (200, 35, 40), (25, 70, 45)
+    eps = 0.05
+    pts = [((0, -105), dark), ((33, -105), dark), ((36, -101), green), ((36, -60), green),
+           ((36, -60 + eps), white), ((36, 10), white), ((36, 10 + eps), green), ((36, 40), green),
+           ((30, 62), green), ((14, 78), green), ((13, 88), green), ((13, 88 + eps), red), ((14, 90), red),
+           ((14, 104), red), ((12, 105), red), ((0, 105), red)]
+    prof = np.array([p for p, _ in pts])
+    cols = np.array([c for _, c in pts])
+    return with_smooth_normals(centre_on_bbox(lathe(prof, cols, sections=72)))
 
 
 def carton(spec: dict, name: str) -> tuple[MeshData, np.ndarray]:

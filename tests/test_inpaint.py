@@ -198,17 +198,31 @@ def test_distorted_camera_is_rejected(tiny_dataset_320, tmp_path):
     _assert_error(datagen("masks", real, "--markers", mfile, check=False), "lens distortion", "undistort")
 
 
-def test_default_backend_beats_raw_and_telea_8x_at_default_resolution(tmp_path):
-    """At 640x480 (the default recipe's resolution), where markers are 5-10 px in radius."""
+def test_default_backend_beats_raw_and_telea_8x_on_objects_it_never_saw(tmp_path):
+    """At 640x480 (the default recipe's resolution), where markers are 5-10 px in radius, on the objects
+    `datagen objects --unseen` makes (no shipped recipe renders them, so the shipped model never trained on
+    them), seen by their own camera (fx != fy)."""
+    import yaml
+
     from conftest import TINY
     from datagen.inpaint.driver import DEFAULT_BACKEND, resolve_backend
+    datagen("objects", "--unseen", "--out", tmp_path / "unseen")
+    recipe = yaml.safe_load(TINY.read_text())
+    recipe["objects"].pop("targets")
+    recipe["objects"]["bop_dataset"] = str(tmp_path / "unseen")
+    recipe["render"].pop("intrinsics")
+    recipe["render"].pop("resolution")
+    recipe["cameras"]["distance_mm"] = [500, 800]
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(recipe))
     out = tmp_path / "vga"
-    datagen("render", TINY, "--out", out, "--resolution", "640x480", "--scenes", "1", "--no-progress")
+    datagen("render", tmp_path / "r.yaml", "--out", out, "--scenes", "1", "--no-progress")
+    assert json.loads((out / "camera.json").read_text())["width"] == 640
     datagen("masks", out, "--no-progress")
     rep = fidelity_report(out, tmp_path / "fid", backends=("telea", "fsr", DEFAULT_BACKEND))
     s = rep["summary"]
     backend, mode, _ = resolve_backend(None, None, None, "")
     best = s[f"{backend}/{mode}"]
+    print({m: {r: round(v[r]["psnr"], 2) for r in ("m8", "influence")} for m, v in s.items()})
     for region in ("m8", "influence"):  # a default that does worse than leaving the markers in is a defect
         assert best[region]["psnr"] > s["raw"][region]["psnr"] + 1.0, region
         assert best[region]["psnr"] > s["telea/8x"][region]["psnr"], region

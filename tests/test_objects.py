@@ -22,6 +22,35 @@ def test_datagen_objects_rebuilds_the_shipped_files_bit_identically(tmp_path):
     assert _digest(tmp_path / "models") == _digest(DEFAULT_LIBRARY)
 
 
+def test_unseen_objects_are_a_bop_dataset_that_no_shipped_recipe_renders(tmp_path):
+    """`datagen objects --unseen`: the learned remover's held-out objects, rebuilt the same every time."""
+    import yaml
+
+    from datagen.recipe import load_recipe
+    datagen("objects", "--unseen", "--out", tmp_path / "a")
+    datagen("objects", "--unseen", "--out", tmp_path / "b")
+    assert _digest(tmp_path / "a" / "models") == _digest(tmp_path / "b" / "models")
+    lib = ObjectLibrary(tmp_path / "a" / "models")
+    names = json.loads((tmp_path / "a" / "models" / "names.json").read_text())
+    assert sorted(names) == ["book", "bottle", "cereal"]
+    shipped = set(json.loads((DEFAULT_LIBRARY / "names.json").read_text()))
+    for p in (Path(__file__).resolve().parent.parent / "blender_scenes").glob("*.yaml"):
+        objs = (yaml.safe_load(p.read_text()) or {}).get("objects") or {}
+        used = {t["object"] for t in objs.get("targets") or []} | set((objs.get("distractors") or {}).get("library") or [])
+        assert not used & set(names) and used <= shipped | {None}, (p.name, used)
+    for n in names:  # textured cartons, a vertex-coloured bottle; the models as BOP states them
+        m = lib.get(n)
+        assert (m.mesh.uv is not None) == (n != "bottle") and (m.mesh.colors is not None) == (n == "bottle")
+        v = m.mesh.vertices
+        assert m.info["size_z"] == pytest.approx(v[:, 2].max() - v[:, 2].min())
+    assert lib.get("bottle").info["symmetries_continuous"][0]["axis"] == [0, 0, 1]
+    r = load_recipe(Path(__file__).resolve().parent.parent / "blender_scenes" / "bop_pbr.yaml",
+                    {"objects.bop_dataset": str(tmp_path / "a")})
+    assert len(r.objects.targets) == 3 and r.render.camera_json == (tmp_path / "a" / "camera.json").resolve()
+    cam = json.loads(r.render.camera_json.read_text())
+    assert cam["fx"] != cam["fy"] and (cam["width"], cam["height"]) == (640, 480)
+
+
 def test_models_info_matches_meshes_and_symmetries():
     lib = ObjectLibrary()
     names = {n: lib.get(n) for n in ("teabox", "can", "sugarbox", "puddingbox", "mug", "woodblock")}

@@ -91,6 +91,8 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
     assert rec["mode"] == "joint" and rec["masks"] == ["mask_marker_proj", "mask_marker_d4", "mask_marker_d8"]
     assert rec["options"]["regions"] == "mask_visib"  # version 2 and 3 models read the object masks
     assert rec["options"]["albedo"] == "models"  # and version 3 the models (the albedo prior)
+    # a tiny render has few images: one process (auto_workers), and the wall time holds the model's loading
+    assert rec["workers"] == 1 and rec["wall_seconds"] >= rec["seconds"] > 0
     changed_near = 0
     for sd in scenes(ds):
         for p in sorted((sd / "rgb_learned").iterdir()):
@@ -103,7 +105,13 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
     assert changed_near > 0
     again = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned",
                     "--device", "cpu", "--no-progress")
-    assert "0 scene(s) made" in again.stdout
+    assert "0 scene(s) made" in again.stdout and "note" not in again.stderr
+    other = tmp_path / "retrained.pt"  # another model file (as a newer datagen's shipped one): redone, and said
+    shutil.copy(tiny_remover, other)
+    redo = datagen("inpaint", ds, "--backend", "learned", "--remover", other, "--name", "rgb_learned",
+                   "--device", "cpu", "--no-progress")
+    assert f"{len(scenes(ds))} scene(s) made" in redo.stdout
+    assert "made with other options (remover" in redo.stderr and "redone" in redo.stderr, redo.stderr
     # two worker processes, one scene each: the same bytes as one process
     assert len(scenes(ds)) >= 2
     par = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned2",
@@ -116,6 +124,39 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
             assert (sd / "rgb_learned2" / n).read_bytes() == (sd / "rgb_learned" / n).read_bytes(), (sd, n)
     bad = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--workers", "-1", check=False)
     _assert_exit_2(bad, "--workers")
+
+
+def test_auto_workers_start_a_process_per_core_only_where_enough_images_pay_for_it(monkeypatch):
+    from datagen.inpaint import driver
+    monkeypatch.setattr(driver.os, "cpu_count", lambda: 2)
+    per = driver.IMAGES_PER_WORKER
+    assert driver.auto_workers(scenes=4, images=20) == 1  # make render's 20 views: one process
+    assert driver.auto_workers(scenes=4, images=2 * per) == 2
+    assert driver.auto_workers(scenes=1, images=10 * per) == 1  # one scene is one process's job
+    assert driver.auto_workers(scenes=50, images=10 * per) == 2  # no more than the cores
+    assert driver.auto_workers(scenes=0, images=0) == 1
+
+
+def test_a_failed_write_publishes_nothing(tiny_dataset_320, tiny_remover, tmp_path, monkeypatch):
+    """The writer thread's error reaches the caller before the scene's folder is published."""
+    from datagen.errors import DatagenError
+    from datagen.inpaint import driver
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset_320, ds)
+    calls = []
+
+    def failing(path, img, **kw):
+        calls.append(path)
+        if len(calls) == 2:
+            raise DatagenError(f"{path}: disk full")
+        return real(path, img, **kw)
+    real = driver.write_image_atomic
+    monkeypatch.setattr(driver, "write_image_atomic", failing)
+    with pytest.raises(DatagenError, match="disk full"):
+        driver.inpaint_dataset(ds, backend="learned", remover=tiny_remover, device="cpu", progress=False)
+    for sd in scenes(ds):
+        assert not (sd / "rgb_inpaint").exists() and not list(sd.glob(".rgb_inpaint.tmp_*")), sd
+    assert not json.loads((ds / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["complete"]
 
 
 def _assert_exit_2(p, *needles):

@@ -307,6 +307,12 @@ def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_p
     two = res["remover_two"]
     assert two["processes"] == 2 and two["images"] == res["remover"]["images"] > 1 and two["images_per_second"] > 0
     assert "in 2 processes of one thread at once" in md
+    # `datagen inpaint` as a user runs it, on the scenes linked five times: one process, two, the default
+    cmd = res["inpaint_command"]
+    assert set(cmd) == {"backend", "resolution", "1 worker", "2 workers", "1 worker (default)"}, cmd
+    n = len(list(tiny_dataset.glob("train_pbr/*/rgb_marker/*")))
+    assert all(cmd[k]["images"] == 5 * n for k in cmd if "worker" in k)
+    assert all(cmd[k]["ms_per_image"]["write"] > 0 for k in cmd if "worker" in k)
 
 
 def test_bench_reports_both_room_styles_and_the_sensors(tmp_path):

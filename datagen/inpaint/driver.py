@@ -11,6 +11,8 @@ import os
 import shutil
 import sys
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..bop.dataset import BopDataset, image_folder, mask_folders, open_dataset
@@ -176,15 +178,16 @@ def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str
 def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", variant: str = "marker",
                     backend: str | None = None, name: str = "rgb_inpaint", mode: str | None = None,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True,
-                    remover: str | Path | None = None, workers: int = 1) -> dict:
+                    remover: str | Path | None = None, workers: int | None = None) -> dict:
     """Inpaint every image of the variant. Scenes already inpainted with the same options and inputs are
     kept (a rerun resumes); scenes made with other options are redone; `inpaint.json` records the
     settings when every scene is done. `backend` None: the default (learned), or the backend the folder
     was made with (resolve_backend); the record's 'note' says when that happened. The learned backend
     uses `remover` (default: the shipped model).
     `workers` > 1 inpaints that many scenes at once in spawned processes of one thread each (0: one per
-    core); every image is removed alone, so the output is the same byte for byte. `dataset`: a folder, or
-    the BopDataset handle a caller has open on it (its scenes and labels)."""
+    core; None: `auto_workers`); every image is removed alone, so the output is the same byte for byte.
+    `dataset`: a folder, or the BopDataset handle a caller has open on it (its scenes and labels)."""
+    started = time.perf_counter()
     ds = open_dataset(dataset)
     dataset = ds.root
     check_name(split, "--split")
@@ -198,20 +201,33 @@ def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", 
     fn = get_backend(backend, lama_weights=lama_weights, remover=remover, device=device)
     if is_remover(fn):
         remover, mode = fn.path, REMOVER_MODE
-    if workers < 0:
+    if workers is not None and workers < 0:
         raise DatagenError(f"--workers must be 0 (one per core) or more, got {workers}")
-    workers = workers or (os.cpu_count() or 1)
+    if workers == 0:
+        workers = os.cpu_count() or 1
     with output_lock(dataset):  # masks.json read under the lock: no other writer is changing it
         masks = None
         if is_remover(fn):
             masks = load_masks_record(dataset, split, variant)
             fn.check_masks(masks["dilations"], masks["element"], dataset / "masks.json")
         rec = _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, progress,
-                              remover if is_remover(fn) else None, device, workers, masks)
+                              remover if is_remover(fn) else None, device, workers, masks, started)
     return dict(rec, note=note) if note else rec
 
 
 _WORKER: dict = {}  # in a worker process: the backend it built and the dataset's models
+
+
+# A worker process costs its start-up (torch, the model, the textures), and one process already keeps
+# two cores busy while its writer thread encodes: on 100 images of 640x480 one process and two took the
+# same wall time (docs/removal.md, "datagen inpaint end to end"), so fewer images stay in one process.
+IMAGES_PER_WORKER = 100
+
+
+def auto_workers(scenes: int, images: int) -> int:
+    """Processes for `scenes` still to inpaint holding `images`: one per core, no more than the scenes,
+    and one per IMAGES_PER_WORKER images."""
+    return max(1, min(os.cpu_count() or 1, scenes, images // IMAGES_PER_WORKER))
 
 
 def _worker_init(parent: int, backend: str, lama_weights, remover, device: str, dataset: Path, albedo: bool) -> None:
@@ -231,6 +247,7 @@ def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mod
 
 
 PARTS = ("read", "prior", "remove", "write")  # where an inpainted image's time goes
+PNG_LEVEL = 1  # inpainted PNGs: zlib level 1 (35 % less encoding time than 3, files 7 % larger)
 
 
 def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models,
@@ -243,6 +260,16 @@ def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     sec = dict.fromkeys(PARTS, 0.0)
+    # PNG encoding (OpenCV releases the GIL) runs on a thread beside the next image's removal: on 2 cores
+    # one process keeps both busy
+    writer = ThreadPoolExecutor(1)
+    pending: deque = deque()  # at most a few images wait for it: a slow disk holds the removal back, not memory
+
+    def write(path: Path, img) -> float:
+        t = time.perf_counter()
+        write_image_atomic(path, img, png_level=PNG_LEVEL)
+        return time.perf_counter() - t
+
     try:
         t0 = time.perf_counter()
         gt = ds.gt(sd) if options.get("regions") else {}
@@ -267,20 +294,23 @@ def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn
             t2 = time.perf_counter()
             _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
             t3 = time.perf_counter()
-            write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out)
-            t4 = time.perf_counter()
-            for part, dt in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            pending.append(writer.submit(write, tmp / f"{im:06d}{img_p.suffix}", out))
+            while len(pending) > 4:
+                sec["write"] += pending.popleft().result()
+            for part, dt in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2)):
                 sec[part] += dt
+        sec["write"] += sum(f.result() for f in pending)  # a failed write raises here, before publishing
         t0 = time.perf_counter()
         publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
         sec["write"] += time.perf_counter() - t0
     finally:
+        writer.shutdown(wait=True, cancel_futures=True)
         shutil.rmtree(tmp, ignore_errors=True)
     return sec
 
 
 def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, progress, remover, device,
-                    workers, masks=None) -> dict:
+                    workers, masks=None, started: float | None = None) -> dict:
     dataset = ds.root
     clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
@@ -300,7 +330,10 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
             mw, mh = image_size(m_p)
             if (mw, mh) != (w, h):
                 raise DatagenError(f"{m_p}: mask is {mw}x{mh} but {img_p} is {w}x{h}")
-    if (existing.get(key) or {}).get("options") != options or not existing[key].get("complete"):
+    prev = (existing.get(key) or {}).get("options")
+    # what a rerun changes: e.g. the remover's model file (a newer datagen ships a retrained one)
+    changed = sorted(k for k in set(prev or {}) | set(options) if (prev or {}).get(k) != options.get(k)) if prev else []
+    if prev != options or not existing[key].get("complete"):
         existing[key] = {"name": name, "options": options, "complete": False}
         write_json_atomic(path, existing)
     from tqdm import tqdm
@@ -311,7 +344,10 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     todo = [(sd, sj, inputs) for sd, sj, inputs in todo if not is_current(sd / name, STAGE, options, inputs)]
     bar = tqdm(total=len(by_scene), initial=len(by_scene) - len(todo), desc=f"inpaint {backend}", unit="scene",
                disable=not progress, file=sys.stderr)
-    if workers <= 1 or len(todo) <= 1:
+    if workers is None:
+        workers = auto_workers(len(todo), sum(len(sj) for _, sj, _ in todo))
+    workers = 1 if workers <= 1 or len(todo) <= 1 else min(workers, len(todo))  # the processes that run
+    if workers == 1:
         models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
         for sd, sj, inputs in todo:
             for k, v in _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models, ds).items():
@@ -323,7 +359,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
 
         from .. import interrupt
         init = (os.getpid(), backend, lama_weights, remover, device, Path(dataset), bool(options.get("albedo")))
-        with interrupt.hard(), ProcessPoolExecutor(max_workers=min(workers, len(todo)),
+        with interrupt.hard(), ProcessPoolExecutor(max_workers=workers,
                                                    mp_context=interrupt.spawn_context(),
                                                    initializer=_worker_init, initargs=init) as pool:
             futs = [pool.submit(_worker_scene, sd, sj, name, options, inputs, mode) for sd, sj, inputs in todo]
@@ -340,13 +376,16 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     seconds = time.perf_counter() - t0
     record = {"name": name, "split": split, "variant": variant, "backend": backend, "mode": mode,
               "masks": options["masks"], "dilations": rec["dilations"], "element": rec["element"],
-              "images": len(jobs), "seconds": round(seconds, 3), "scenes_made": made,
+              "images": len(jobs), "seconds": round(seconds, 3), "scenes_made": made, "workers": workers,
+              # the call's wall time: the model's loading (torch's import), planning and fingerprinting too
+              "wall_seconds": round(time.perf_counter() - (started if started is not None else t0), 3),
               "images_made": sum(len(sj) for _, sj, _ in todo),
               # seconds per image made by part, summed over the worker processes (their wall time is `seconds`)
               "seconds_per_image": {k: round(v / max(1, sum(len(sj) for _, sj, _ in todo)), 5) for k, v in parts.items()},
               "lama_weights": str(lama_weights) if backend == "lama" else None,
               "remover": str(remover) if remover is not None else None,
-              "options": options, "complete": True}
+              "options": options, "complete": True,
+              "redone_because": changed if made else []}  # options that differ from the folder's last run
     existing = read_json(path) if path.is_file() else {}
     existing[key] = record
     write_json_atomic(path, existing)

@@ -20,13 +20,13 @@ from skimage.metrics import structural_similarity
 
 from ..bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from ..errors import DatagenError
-from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
+from ..fileio import encode_image, read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
 from ..guard import check_out
 from ..markers.stage import depth_folder, load_masks_record
 from ..markers.masks import project_markers
 from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import MarkerMasks, get_backend, is_remover, read_regions
-from .driver import DEFAULT_BACKEND, DEFAULT_MODE, mask_pair
+from .driver import DEFAULT_BACKEND, DEFAULT_MODE, PNG_LEVEL, mask_pair
 from .passes import REMOVER_MODE, feather
 
 INFLUENCE_THRESHOLD = 12
@@ -86,6 +86,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
     equal_paper_8x = {b: [] for b, fn in fns.items() if not is_remover(fn)}
     seconds = {b: {m: 0.0 for m in ((REMOVER_MODE,) if is_remover(fn) else METHODS[1:])} for b, fn in fns.items()}
     models = AlbedoModels(dataset / "models")
+    parts = {"read": 0.0, "write": 0.0}  # shared by every method
     for sd in list_scenes(dataset / split):
         if not (sd / "rgb").is_dir() or not (sd / f"rgb_{variant}").is_dir():
             raise DatagenError(f"{sd}: fidelity needs the markerless twin rgb/ and rgb_{variant}/ (a datagen render)")
@@ -97,12 +98,21 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                 break
             im = int(im_key)
             plain = read_image(find_image(sd, "rgb", im))
-            marked = read_image(find_image(sd, f"rgb_{variant}", im))
             exact = read_image(sd / f"mask_{variant}" / f"{im:06d}.png", unchanged=True) > 0
+            t0 = time.perf_counter()  # what `datagen inpaint` reads per image (its 'read' part)
+            marked_p = find_image(sd, f"rgb_{variant}", im)
+            marked = read_image(marked_p)
             m4 = read_image(sd / f4 / f"{im:06d}.png", unchanged=True) > 0
             m8 = read_image(sd / f8 / f"{im:06d}.png", unchanged=True) > 0
             m0_p = sd / rec["folders"][0] / f"{im:06d}.png"
             m0 = read_image(m0_p, unchanged=True) > 0 if m0_p.is_file() else None
+            objects = read_regions(sd, im, len(gt[im_key])) if any(map(is_remover, fns.values())) else None
+            t_read = time.perf_counter() - t0
+            t0 = time.perf_counter()  # and writes: the PNG encoding of a result
+            encode_image(marked, marked_p.suffix, png_level=PNG_LEVEL)
+            t_write = time.perf_counter() - t0
+            parts["read"] += t_read
+            parts["write"] += t_write
             # M0 against the exact marker masks, marker by marker
             K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
             depth = read_depth_mm(find_image(sd, depth_folder(sd, variant), im), ds)
@@ -129,13 +139,12 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                 if is_remover(fn):
                     if m0 is None:
                         raise DatagenError(f"{m0_p}: M0 missing (the {b} backend reads it); rerun `datagen masks`")
-                    objects = read_regions(sd, im, len(gt[im_key]))
                     t0 = time.perf_counter()  # the albedo prior's ray casting is part of the remover's time
                     albedo = (read_albedo(models, gt[im_key], K, objects, m0, fn.albedo_margin(m0),
                                           where=f"{sd / 'scene_gt.json'}: image {im}")
                               if uses_albedo(fn.config) else None)  # None without regions
                     out = fn.remove(marked, MarkerMasks(m0, m4, m8, objects, albedo))
-                    seconds[b][REMOVER_MODE] += time.perf_counter() - t0
+                    seconds[b][REMOVER_MODE] += time.perf_counter() - t0 + t_read + t_write
                     row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, _ssim_map(out, plain))
                                                              for reg, rg in regions.items()}
                     results[b] = {"4x": out, REMOVER_MODE: out}
@@ -150,7 +159,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                 r["feather"] = feather(r["4x"], r["paper"], m4, m8)
                 t["feather"] = time.perf_counter() - t0 + t["paper"]
                 for key in r:
-                    seconds[b][key] += t[key]
+                    seconds[b][key] += t[key] + t_read + t_write
                     S = _ssim_map(r[key], plain)
                     row["methods"][f"{b}/{key}"] = {reg: region_metrics(r[key], plain, rg, S)
                                                    for reg, rg in regions.items()}
@@ -175,7 +184,9 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
         "m4_recall": recall_hit / recall_all if recall_all else None,
         "paper_equals_8x": {b: {"all_images": all(v), "fraction": float(np.mean(v))} for b, v in
                             equal_paper_8x.items()},
+        # `datagen inpaint`'s per-image measurement: reading, the removal (prior included), the PNG encoding
         "seconds_per_image": {b: {m: s / len(per_image) for m, s in d.items()} for b, d in seconds.items()},
+        "seconds_per_image_read_write": {k: v / len(per_image) for k, v in parts.items()},
         "summary": summary, "per_image": per_image,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -238,8 +249,11 @@ def markdown(rep: dict) -> str:
         lines.append(f"| {m} | {_fmt(s['m8']['psnr'])} | {_fmt(s['m8']['ssim'], 4)} | {_fmt(s['m8']['mae'])} | "
                      f"{_fmt(s['influence']['psnr'])} | {_fmt(s['influence']['ssim'], 4)} | "
                      f"{_fmt(s['image']['psnr'])} | {_fmt(s['image']['ssim'], 4)} |")
-    lines += ["", "Seconds per image (the hole filling, or a remover's albedo prior and removal, the first image's "
-              "set-up included: `datagen inpaint`'s prior + remove parts, without its reading and writing):", ""]
+    rw = rep.get("seconds_per_image_read_write", {})
+    lines += ["", "Seconds per image as `datagen inpaint` counts them (its read, prior, remove and write parts: "
+              f"reading the image and masks, {rw.get('read', 0):.3f} s; the hole filling, or a remover's albedo prior "
+              f"and removal, the first image's set-up included; the PNG encoding, {rw.get('write', 0):.3f} s); its "
+              "end-to-end figure adds loading the model and planning:", ""]
     for b, d in rep["seconds_per_image"].items():
         lines.append(f"- {b}: " + ", ".join(f"{m} {s:.3f}" for m, s in d.items()))
     return "\n".join(lines) + "\n"
