@@ -214,7 +214,7 @@ def build_unseen_library(out: Path, marker_radius: float = 6.0) -> Path:
         "bottle": lambda: (procedural.bottle_mesh(), None),
         "book": lambda: procedural.carton(procedural.BOOK, "book"),
     }
-    models = _write_library(Path(out) / "models", builders, marker_radius)
+    models = _write_library(Path(out) / "models", {name: builders[name] for name in UNSEEN}, marker_radius)
     write_json_atomic(Path(out) / "camera.json", UNSEEN_CAMERA)
     return models
 

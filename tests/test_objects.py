@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from datagen.objects import DEFAULT_LIBRARY, ObjectLibrary, models_info_entry
+from datagen.objects import DEFAULT_LIBRARY, UNSEEN, ObjectLibrary, models_info_entry
 from datagen.ply import read_ply, write_ply
 from datagen.procedural import uv_box
 
@@ -32,7 +32,7 @@ def test_unseen_objects_are_a_bop_dataset_that_no_shipped_recipe_renders(tmp_pat
     assert _digest(tmp_path / "a" / "models") == _digest(tmp_path / "b" / "models")
     lib = ObjectLibrary(tmp_path / "a" / "models")
     names = json.loads((tmp_path / "a" / "models" / "names.json").read_text())
-    assert sorted(names) == ["book", "bottle", "cereal"]
+    assert list(names) == UNSEEN == ["cereal", "bottle", "book"]
     shipped = set(json.loads((DEFAULT_LIBRARY / "names.json").read_text()))
     for p in (Path(__file__).resolve().parent.parent / "blender_scenes").glob("*.yaml"):
         objs = (yaml.safe_load(p.read_text()) or {}).get("objects") or {}
