@@ -332,7 +332,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
                 raise DatagenError(f"{m_p}: mask is {mw}x{mh} but {img_p} is {w}x{h}")
     prev = (existing.get(key) or {}).get("options")
     # what a rerun changes: e.g. the remover's model file (a newer datagen ships a retrained one)
-    changed = sorted(k for k in set(prev or {}) | set(options) if (prev or {}).get(k) != options.get(k)) if prev else []
+    changed = sorted(k for k in set(prev) | set(options) if prev.get(k) != options.get(k)) if prev else []
     if prev != options or not existing[key].get("complete"):
         existing[key] = {"name": name, "options": options, "complete": False}
         write_json_atomic(path, existing)
