@@ -142,14 +142,15 @@ def bench_remover_cores(dataset: Path, variant: str = "marker", backend: str = "
             "images_per_second": n / seconds if seconds else None, "resolution": parts[0]["resolution"]}
 
 
-def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned", workers=(1, 2, None),
-                          repeat: int = 5) -> dict:
+def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned",
+                          runs=((1, 1), (2, 1), (None, None)), repeat: int = 5) -> dict:
     """`datagen inpaint` as a user runs it, on a linked view of the dataset (its images and labels shared,
     nothing of it written), its scenes linked `repeat` times under new scene ids so the command's start-up
     (torch, the model) weighs on it as on a dataset of that size: masks first (untimed), then the wall
-    time of the call per image and its split by part (reading, the albedo prior, removal, writing), in
-    each of `workers` processes (None: the command's default, `auto_workers`). The model's first image,
-    which sets up torch's kernels, is inside these figures."""
+    time of the call per image, its rate once started, and its split by part (reading, the albedo prior,
+    removal, writing) for each (processes, image threads) of `runs` (None: the command's defaults,
+    `auto_workers` and `image_threads`). The model's first image, which sets up torch's kernels, is inside
+    these figures."""
     import shutil
 
     from .inpaint.driver import inpaint_dataset
@@ -167,12 +168,17 @@ def bench_inpaint_command(dataset: Path, out: Path, backend: str = "learned", wo
             link_tree(sd, view / "train_pbr" / f"{r * len(src) + k:06d}", skip=skip)
     make_masks(view, progress=False)
     res = {}
-    for w in workers:
+    for w, t in runs:
         t0 = time.perf_counter()
-        rec = inpaint_dataset(view, backend=backend, name=f"rgb_bench_w{w}", progress=False, workers=w)
+        rec = inpaint_dataset(view, backend=backend, name=f"rgb_bench_w{w}_t{t}", progress=False, workers=w,
+                              threads=t)
         wall = time.perf_counter() - t0
-        res[f"{rec['workers']} worker{'s' if rec['workers'] > 1 else ''}" + (" (default)" if w is None else "")] = {
+        p, th = rec["workers"], rec["threads"]
+        key = f"{p} process{'es' if p > 1 else ''} x {th} thread{'s' if th > 1 else ''}"
+        res[key + (" (default)" if w is None else "")] = {
             "images": rec["images_made"], "wall_seconds": wall, "images_per_second": rec["images_made"] / wall,
+            "images_per_second_once_started": rec["images_made"] / rec["seconds"],
+            "start_seconds": wall - rec["seconds"],
             "ms_per_image": {k: 1000 * v for k, v in rec["seconds_per_image"].items()}}
     first = next(iter(sorted(view.glob("train_pbr/*/rgb_marker/*"))), None)
     size = list(read_image(first).shape[1::-1]) if first else None
@@ -494,7 +500,9 @@ def markdown(res: dict) -> str:
         for k, v in c.items():
             if isinstance(v, dict):
                 lines.append(f"- `datagen inpaint --backend {c['backend']}` as a user runs it ({k}, {v['images']} images at "
-                             f"{c['resolution']}, wall time): {v['images_per_second']:.1f} images/s; per image "
+                             f"{c['resolution']}, wall time): {v['images_per_second']:.1f} images/s end to end, "
+                             f"{v['images_per_second_once_started']:.1f} once started ({v['start_seconds']:.1f} s "
+                             f"start-up); per image and thread "
                              + ", ".join(f"{p} {ms:.1f} ms" for p, ms in v["ms_per_image"].items()))
     if res.get("remover_10"):
         r = res["remover_10"]

@@ -249,7 +249,7 @@ def _add_masks(sub) -> None:
 def cmd_inpaint(a) -> int:
     from .inpaint.driver import inpaint_dataset
     rec = inpaint_dataset(a.dataset, a.split, a.variant, a.backend, a.name, a.mode, a.lama_weights, a.device,
-                          progress=not a.no_progress, remover=a.remover, workers=a.workers)
+                          progress=not a.no_progress, remover=a.remover, workers=a.workers, threads=a.threads)
     if rec.get("note"):
         print(f"note: {rec['note']}", file=sys.stderr)
     if rec.get("redone_because"):
@@ -262,8 +262,10 @@ def cmd_inpaint(a) -> int:
     if rec["images_made"]:
         ms = rec["seconds_per_image"]
         print(f"inpaint: {rec['images_made'] / rec['wall_seconds']:.1f} images per second end to end "
-              f"({rec['wall_seconds']:.1f} s, loading the model and planning included; {rec['workers']} "
-              f"process{'es' if rec['workers'] > 1 else ''}); per image "
+              f"({rec['wall_seconds']:.1f} s, loading the model and planning included; "
+              f"{rec['images_made'] / max(rec['seconds'], 1e-9):.1f} per second once started; {rec['workers']} "
+              f"process{'es' if rec['workers'] > 1 else ''} of {rec['threads']} image thread"
+              f"{'s' if rec['threads'] > 1 else ''}); per image and thread "
               + ", ".join(f"{k} {1000 * v:.1f} ms" for k, v in ms.items()))
     if a.report:
         _fidelity(a.dataset, a.report, a.split, a.variant, a.report_backends or [rec["backend"]], a.max_images,
@@ -293,8 +295,11 @@ def _add_inpaint(sub) -> None:
     i.add_argument("--report-backends", type=lambda s: s.split(","), help="backends compared in the report "
                    "(default: --backend)")
     i.add_argument("--max-images", type=IMAGES, help="images measured in the report (default: all)")
-    i.add_argument("--workers", type=int, help="scenes inpainted at once, one process and thread each (0: one "
-                   "per core; default: one per core and per 100 images, at most one per scene); the images are the same")
+    i.add_argument("--workers", type=int, help="processes inpainting scenes at once, each removing images on "
+                   "one thread per core it has (0: one process per core; default: one per two cores and per 100 "
+                   "images, at most one per scene); the images are the same")
+    i.add_argument("--threads", type=int, help="image threads per process (default: the cores a process has, "
+                   "at most 4); the images are the same")
     _progress(i)
 
 

@@ -95,16 +95,24 @@ def read_json(path: str | os.PathLike, what: str = "", max_bytes: int = JSON_MAX
         raise DatagenError(f"{path}: unreadable ({e})") from None
 
 
-def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: int = 95, png_level: int = 3) -> None:
+def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: int = 95, png_level: int = 3,
+                       fast_png: bool = False) -> None:
     """Write a PNG/JPEG (RGB order in, converted to OpenCV's BGR) through a temporary file. `png_level`:
-    zlib's level (1 encodes a 640x480 photo in 35 % less time than 3, 7 % larger)."""
+    zlib's level (1 encodes a 640x480 photo in 35 % less time than 3, 7 % larger); `fast_png`: see
+    encode_image."""
     path = Path(path)
-    write_bytes_atomic(path, encode_image(img, path.suffix, jpg_quality, png_level, where=path))
+    write_bytes_atomic(path, encode_image(img, path.suffix, jpg_quality, png_level, where=path, fast_png=fast_png))
 
 
-def encode_image(img: np.ndarray, ext: str, jpg_quality: int = 95, png_level: int = 3, where="image") -> bytes:
-    """The bytes of a PNG/JPEG file of `img` (RGB order in, converted to OpenCV's BGR)."""
+def encode_image(img: np.ndarray, ext: str, jpg_quality: int = 95, png_level: int = 3, where="image",
+                 fast_png: bool = False) -> bytes:
+    """The bytes of a PNG/JPEG file of `img` (RGB order in, converted to OpenCV's BGR). `fast_png`: 8-bit
+    RGB(A) PNGs through fpng (a 640x480 render in 2.6 ms against zlib level 1's 29 ms, files 14 % larger;
+    any PNG reader decodes them); other PNGs through OpenCV at `png_level`."""
     ext = ext.lower()
+    if fast_png and ext == ".png" and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] in (3, 4):
+        import fpng
+        return fpng.from_ndarray(np.ascontiguousarray(img))
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     params = [cv2.IMWRITE_JPEG_QUALITY, jpg_quality] if ext in (".jpg", ".jpeg") else [cv2.IMWRITE_PNG_COMPRESSION, png_level]
@@ -117,6 +125,21 @@ def encode_image(img: np.ndarray, ext: str, jpg_quality: int = 95, png_level: in
 # The largest image datagen decodes: 2^27 pixels, a 16K equirectangular HDRI (16384x8192), 400 MB as 8-bit
 # RGB. A PNG of a few MB can claim 30000x30000 (900 Mpx, several GB decoded): its header is read first.
 MAX_IMAGE_PIXELS = 2**27
+
+
+_PIL_QUIET = []
+
+
+def _quiet_pil() -> None:
+    """PIL's decompression-bomb warning off, once per process: datagen refuses images by its own limit
+    (MAX_IMAGE_PIXELS, above PIL's), and a `catch_warnings` per header is slow and not thread-safe
+    (`datagen inpaint` reads on several threads)."""
+    if not _PIL_QUIET:
+        import warnings
+
+        from PIL import Image
+        warnings.filterwarnings("ignore", category=Image.DecompressionBombWarning)
+        _PIL_QUIET.append(True)
 
 
 def image_header_size(path: Path) -> tuple[int, int] | None:
@@ -140,14 +163,11 @@ def image_header_size(path: Path) -> tuple[int, int] | None:
             return dims[b"X"], dims[b"Y"]
         except (OSError, ValueError, IndexError, KeyError):
             return None
-    import warnings
-
     from PIL import Image
+    _quiet_pil()
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(path) as im:
-                return im.size
+        with Image.open(path) as im:
+            return im.size
     except Image.DecompressionBombError:  # PIL's own bomb limit: read the size without it
         old, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
         try:

@@ -227,3 +227,25 @@ def test_default_backend_beats_raw_and_telea_8x_on_objects_it_never_saw(tmp_path
         assert best[region]["psnr"] > s["raw"][region]["psnr"] + 1.0, region
         assert best[region]["psnr"] > s["telea/8x"][region]["psnr"], region
         assert best[region]["psnr"] > s["fsr/feather"][region]["psnr"], region
+
+
+def test_fast_png_round_trips_a_render_exactly_and_falls_back_where_fpng_cannot(tiny_dataset, tmp_path):
+    """Inpainted images are written through fpng: any PNG reader gets the render's pixels back exactly;
+    what fpng does not write (grey, 16-bit) goes through OpenCV at the given zlib level."""
+    from PIL import Image
+
+    from datagen.fileio import encode_image, read_image, write_image_atomic
+    src = sorted(tiny_dataset.rglob("rgb_marker/*.png"))[0]
+    rgb = read_image(src)
+    fast = encode_image(rgb, ".png", fast_png=True)
+    assert fast[:8] == b"\x89PNG\r\n\x1a\n" and fast != encode_image(rgb, ".png", png_level=1)
+    p = tmp_path / "fast.png"
+    write_image_atomic(p, rgb, fast_png=True)
+    assert p.read_bytes() == fast
+    assert np.array_equal(read_image(p), rgb)                      # OpenCV (BGR file order handled)
+    assert np.array_equal(np.asarray(Image.open(p).convert("RGB")), rgb)  # and PIL
+    rgba = np.dstack([rgb, np.arange(rgb.size // 3, dtype=np.uint8).reshape(rgb.shape[:2])])
+    write_image_atomic(tmp_path / "a.png", rgba, fast_png=True)
+    assert np.array_equal(cv2.imread(str(tmp_path / "a.png"), cv2.IMREAD_UNCHANGED)[..., [2, 1, 0, 3]], rgba)
+    for img in (rgb[..., 0].copy(), (rgb.astype(np.uint16) * 257)):  # grey, 16-bit: OpenCV's encoder
+        assert encode_image(img, ".png", png_level=1, fast_png=True) == encode_image(img, ".png", png_level=1)

@@ -91,8 +91,11 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
     assert rec["mode"] == "joint" and rec["masks"] == ["mask_marker_proj", "mask_marker_d4", "mask_marker_d8"]
     assert rec["options"]["regions"] == "mask_visib"  # version 2 and 3 models read the object masks
     assert rec["options"]["albedo"] == "models"  # and version 3 the models (the albedo prior)
-    # a tiny render has few images: one process (auto_workers), and the wall time holds the model's loading
-    assert rec["workers"] == 1 and rec["wall_seconds"] >= rec["seconds"] > 0
+    # a tiny render has few images: one process (auto_workers) of a thread per core, and the wall time
+    # holds the model's loading
+    from datagen.inpaint.driver import image_threads
+    assert rec["workers"] == 1 and rec["threads"] == image_threads(1)
+    assert rec["wall_seconds"] >= rec["seconds"] > 0
     changed_near = 0
     for sd in scenes(ds):
         for p in sorted((sd / "rgb_learned").iterdir()):
@@ -112,7 +115,7 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
                    "--device", "cpu", "--no-progress")
     assert f"{len(scenes(ds))} scene(s) made" in redo.stdout
     assert "made with other options (remover" in redo.stderr and "redone" in redo.stderr, redo.stderr
-    # two worker processes, one scene each: the same bytes as one process
+    # two worker processes of one thread, one scene each: the same bytes as one process of its threads
     assert len(scenes(ds)) >= 2
     par = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--name", "rgb_learned2",
                   "--device", "cpu", "--workers", "2", "--no-progress")
@@ -124,38 +127,52 @@ def test_far_pixels_are_byte_identical_and_a_rerun_resumes(tiny_dataset_320, tin
             assert (sd / "rgb_learned2" / n).read_bytes() == (sd / "rgb_learned" / n).read_bytes(), (sd, n)
     bad = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--workers", "-1", check=False)
     _assert_exit_2(bad, "--workers")
+    bad = datagen("inpaint", ds, "--backend", "learned", "--remover", tiny_remover, "--threads", "0", check=False)
+    _assert_exit_2(bad, "--threads")
 
 
-def test_auto_workers_start_a_process_per_core_only_where_enough_images_pay_for_it(monkeypatch):
+def test_auto_workers_start_a_process_per_two_cores_only_where_enough_images_pay_for_it(monkeypatch):
+    """Each process removes images on one thread per core it has (image_threads)."""
     from datagen.inpaint import driver
-    monkeypatch.setattr(driver.os, "cpu_count", lambda: 2)
     per = driver.IMAGES_PER_WORKER
+    monkeypatch.setattr(driver.os, "cpu_count", lambda: 2)
+    assert driver.auto_workers(scenes=50, images=10 * per) == 1  # one process's two threads fill 2 cores
+    assert driver.image_threads(1) == 2 and driver.image_threads(2) == 1
+    monkeypatch.setattr(driver.os, "cpu_count", lambda: 16)
     assert driver.auto_workers(scenes=4, images=20) == 1  # make render's 20 views: one process
     assert driver.auto_workers(scenes=4, images=2 * per) == 2
     assert driver.auto_workers(scenes=1, images=10 * per) == 1  # one scene is one process's job
-    assert driver.auto_workers(scenes=50, images=10 * per) == 2  # no more than the cores
+    assert driver.auto_workers(scenes=50, images=100 * per) == 8  # a process per two cores
+    assert driver.image_threads(8) == 2 and driver.image_threads(1) == driver.MAX_THREADS
     assert driver.auto_workers(scenes=0, images=0) == 1
+    monkeypatch.setattr(driver.os, "cpu_count", lambda: None)
+    assert driver.auto_workers(scenes=9, images=10 * per) == 1 and driver.image_threads(1) == 1
 
 
-def test_a_failed_write_publishes_nothing(tiny_dataset_320, tiny_remover, tmp_path, monkeypatch):
-    """The writer thread's error reaches the caller before the scene's folder is published."""
+def test_a_failed_write_publishes_nothing_of_its_scene(tiny_dataset_320, tiny_remover, tmp_path, monkeypatch):
+    """An image thread's error reaches the caller before its scene's folder is published; scenes finished
+    before it are published whole (a rerun resumes them), and the record stays incomplete."""
     from datagen.errors import DatagenError
     from datagen.inpaint import driver
     ds = tmp_path / "ds"
     shutil.copytree(tiny_dataset_320, ds)
-    calls = []
+    last = scenes(ds)[-1]
+    doomed = sorted((last / "rgb_marker").iterdir())[-1].name
 
     def failing(path, img, **kw):
-        calls.append(path)
-        if len(calls) == 2:
+        if path.parent.parent == last and path.name == doomed:
             raise DatagenError(f"{path}: disk full")
         return real(path, img, **kw)
     real = driver.write_image_atomic
     monkeypatch.setattr(driver, "write_image_atomic", failing)
     with pytest.raises(DatagenError, match="disk full"):
         driver.inpaint_dataset(ds, backend="learned", remover=tiny_remover, device="cpu", progress=False)
+    assert not (last / "rgb_inpaint").exists()
     for sd in scenes(ds):
-        assert not (sd / "rgb_inpaint").exists() and not list(sd.glob(".rgb_inpaint.tmp_*")), sd
+        assert not list(sd.glob(".rgb_inpaint.tmp_*")), sd
+        if (sd / "rgb_inpaint").exists():
+            assert sorted(p.name for p in (sd / "rgb_inpaint").iterdir()) == sorted(
+                p.name for p in (sd / "rgb_marker").iterdir()), sd
     assert not json.loads((ds / "inpaint.json").read_text())["train_pbr/rgb_inpaint"]["complete"]
 
 

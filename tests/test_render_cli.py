@@ -307,12 +307,18 @@ def test_bench_quick_reports_stages_twins_and_raycast_labels(tiny_dataset, tmp_p
     two = res["remover_two"]
     assert two["processes"] == 2 and two["images"] == res["remover"]["images"] > 1 and two["images_per_second"] > 0
     assert "in 2 processes of one thread at once" in md
-    # `datagen inpaint` as a user runs it, on the scenes linked five times: one process, two, the default
+    # `datagen inpaint` as a user runs it, on the scenes linked five times: one thread, two processes, and
+    # the default (one process of a thread per core for so few images)
+    from datagen.inpaint.driver import image_threads
     cmd = res["inpaint_command"]
-    assert set(cmd) == {"backend", "resolution", "1 worker", "2 workers", "1 worker (default)"}, cmd
+    t = image_threads(1)
+    default = f"1 process x {t} thread{'s' if t > 1 else ''} (default)"
+    assert set(cmd) == {"backend", "resolution", "1 process x 1 thread", "2 processes x 1 thread", default}, cmd
     n = len(list(tiny_dataset.glob("train_pbr/*/rgb_marker/*")))
-    assert all(cmd[k]["images"] == 5 * n for k in cmd if "worker" in k)
-    assert all(cmd[k]["ms_per_image"]["write"] > 0 for k in cmd if "worker" in k)
+    runs = [v for k, v in cmd.items() if "process" in k]
+    assert all(v["images"] == 5 * n and v["ms_per_image"]["write"] > 0 for v in runs)
+    assert all(v["images_per_second_once_started"] > v["images_per_second"] and v["start_seconds"] > 0 for v in runs)
+    assert "once started" in md
 
 
 def test_bench_reports_both_room_styles_and_the_sensors(tmp_path):

@@ -13,6 +13,7 @@ import sys
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 from ..bop.dataset import BopDataset, image_folder, mask_folders, open_dataset
@@ -178,14 +179,16 @@ def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str
 def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", variant: str = "marker",
                     backend: str | None = None, name: str = "rgb_inpaint", mode: str | None = None,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True,
-                    remover: str | Path | None = None, workers: int | None = None) -> dict:
+                    remover: str | Path | None = None, workers: int | None = None,
+                    threads: int | None = None) -> dict:
     """Inpaint every image of the variant. Scenes already inpainted with the same options and inputs are
     kept (a rerun resumes); scenes made with other options are redone; `inpaint.json` records the
     settings when every scene is done. `backend` None: the default (learned), or the backend the folder
     was made with (resolve_backend); the record's 'note' says when that happened. The learned backend
     uses `remover` (default: the shipped model).
     `workers` > 1 inpaints that many scenes at once in spawned processes of one thread each (0: one per
-    core; None: `auto_workers`); every image is removed alone, so the output is the same byte for byte.
+    core; None: `auto_workers`); each removes images on `threads` threads (None: `image_threads`). Every
+    image is removed alone, so the output is the same byte for byte at any count.
     `dataset`: a folder, or the BopDataset handle a caller has open on it (its scenes and labels)."""
     started = time.perf_counter()
     ds = open_dataset(dataset)
@@ -205,29 +208,53 @@ def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", 
         raise DatagenError(f"--workers must be 0 (one per core) or more, got {workers}")
     if workers == 0:
         workers = os.cpu_count() or 1
+    if threads is not None and threads < 1:
+        raise DatagenError(f"--threads must be 1 or more, got {threads}")
     with output_lock(dataset):  # masks.json read under the lock: no other writer is changing it
         masks = None
         if is_remover(fn):
             masks = load_masks_record(dataset, split, variant)
             fn.check_masks(masks["dilations"], masks["element"], dataset / "masks.json")
         rec = _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, progress,
-                              remover if is_remover(fn) else None, device, workers, masks, started)
+                              remover if is_remover(fn) else None, device, workers, masks, started, threads)
     return dict(rec, note=note) if note else rec
+
+
+@contextmanager
+def one_thread_each():
+    """OpenCV's and torch's own thread pools at one thread while image threads run (each image thread is
+    a core's work: nested pools would oversubscribe), restored after."""
+    import cv2
+    torch = sys.modules.get("torch")  # the torch backends imported it; the others need not
+    before = cv2.getNumThreads(), torch.get_num_threads() if torch else None
+    cv2.setNumThreads(1)
+    if torch:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before[0])
+        if torch:
+            torch.set_num_threads(before[1])
 
 
 _WORKER: dict = {}  # in a worker process: the backend it built and the dataset's models
 
 
-# A worker process costs its start-up (torch, the model, the textures), and one process already keeps
-# two cores busy while its writer thread encodes: on 100 images of 640x480 one process and two took the
-# same wall time (docs/removal.md, "datagen inpaint end to end"), so fewer images stay in one process.
+# A worker process costs its start-up (torch's import, the model, the textures), and one process's two
+# image threads keep two cores busy (OpenCV and torch release the GIL): on 1000 images of 640x480 on 2
+# cores, one process of two threads took 45.6 s and two processes of one 48.4 s (docs/removal.md,
+# "datagen inpaint end to end"). So a process is started per two cores, and only for IMAGES_PER_WORKER
+# images or more.
 IMAGES_PER_WORKER = 100
+THREADS_PER_WORKER = 2
 
 
 def auto_workers(scenes: int, images: int) -> int:
-    """Processes for `scenes` still to inpaint holding `images`: one per core, no more than the scenes,
-    and one per IMAGES_PER_WORKER images."""
-    return max(1, min(os.cpu_count() or 1, scenes, images // IMAGES_PER_WORKER))
+    """Processes for `scenes` still to inpaint holding `images`: one per THREADS_PER_WORKER cores, no more
+    than the scenes, and one per IMAGES_PER_WORKER images."""
+    cores = os.cpu_count() or 1
+    return max(1, min(cores // THREADS_PER_WORKER, scenes, images // IMAGES_PER_WORKER))
 
 
 def _worker_init(parent: int, backend: str, lama_weights, remover, device: str, dataset: Path, albedo: bool) -> None:
@@ -242,75 +269,111 @@ def _worker_init(parent: int, backend: str, lama_weights, remover, device: str, 
     _WORKER["models"] = AlbedoModels(dataset / "models") if albedo else None
 
 
-def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mode: str) -> dict:
-    return _inpaint_scene(sd, sj, name, options, inputs, _WORKER["fn"], mode, _WORKER["models"])
+def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mode: str, threads: int) -> dict:
+    return next(_inpaint_scenes([(sd, sj, inputs)], name, options, _WORKER["fn"], mode, _WORKER["models"], threads))[1]
 
 
 PARTS = ("read", "prior", "remove", "write")  # where an inpainted image's time goes
-PNG_LEVEL = 1  # inpainted PNGs: zlib level 1 (35 % less encoding time than 3, files 7 % larger)
+PNG_LEVEL = 1  # PNGs fpng cannot write (not 8-bit RGB): zlib level 1 (35 % less encoding time than 3)
+FAST_PNG = True  # inpainted 8-bit RGB PNGs through fpng (fileio.encode_image): 2.6 ms against 29 ms
 
 
-def _inpaint_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, fn, mode: str, models,
-                   ds: BopDataset | None = None) -> dict:
-    """One scene's images into a temporary folder, published whole as `sd/name`; returns the seconds
-    spent on each of PARTS (reading images, masks and labels; the albedo prior; removal; writing).
-    `ds`: the handle the labels come from (a worker process opens its own)."""
-    ds = ds if ds is not None else open_dataset(sd.parent.parent)
-    tmp = sd / f".{name}.tmp_{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    sec = dict.fromkeys(PARTS, 0.0)
-    # PNG encoding (OpenCV releases the GIL) runs on a thread beside the next image's removal: on 2 cores
-    # one process keeps both busy
-    writer = ThreadPoolExecutor(1)
-    pending: deque = deque()  # at most a few images wait for it: a slow disk holds the removal back, not memory
+MAX_THREADS = 4  # image threads per process: measured to 2 (3 on 2 cores was slower); more would meet the GIL
 
-    def write(path: Path, img) -> float:
-        t = time.perf_counter()
-        write_image_atomic(path, img, png_level=PNG_LEVEL)
-        return time.perf_counter() - t
+
+def image_threads(workers: int) -> int:
+    """Threads removing images at once in each of `workers` processes: the cores each has, at most
+    MAX_THREADS. OpenCV and torch release the GIL, so two threads in one process use two cores without a
+    second process's start-up (torch's import, about 2 s)."""
+    return max(1, min(MAX_THREADS, (os.cpu_count() or 1) // max(1, workers)))
+
+
+def _inpaint_image(job, options: dict, fn, mode: str, models, gt: dict, cams: dict, tmp: Path) -> dict:
+    """One image: read, prior, removal, written into the scene's temporary folder; seconds per part."""
+    sd, im, img_p, m4_p, m8_p, m0_p = job
+    t0 = time.perf_counter()
+    img = read_image(img_p)
+    m4 = read_image(m4_p, unchanged=True) > 0
+    m8 = read_image(m8_p, unchanged=True) > 0
+    m0 = read_image(m0_p, unchanged=True) > 0 if m0_p else None
+    regions = read_regions(sd, im, len(gt.get(str(im), []))) if options.get("regions") else None
+    if regions is not None and regions.shape != m8.shape:
+        raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
+                           f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
+    t1 = time.perf_counter()
+    albedo = None
+    if options.get("albedo") and m0 is not None:  # None without regions
+        K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
+        albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0, fn.albedo_margin(m0),
+                             where=f"{sd / 'scene_gt.json'}: image {im}")
+    t2 = time.perf_counter()
+    _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
+    t3 = time.perf_counter()
+    write_image_atomic(tmp / f"{im:06d}{img_p.suffix}", out, png_level=PNG_LEVEL, fast_png=FAST_PNG)
+    return dict(zip(PARTS, (t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3)))
+
+
+def _inpaint_scenes(todo: list, name: str, options: dict, fn, mode: str, models, threads: int,
+                    ds: BopDataset | None = None):
+    """Each scene's images into a temporary folder, published whole as `sd/name`; yields (scene, seconds
+    spent on each of PARTS: reading images, masks and labels; the albedo prior; removal; writing) as each
+    scene is published. Images run on `threads` threads, streamed across scenes so no thread idles at a
+    scene's end; at most a few images per thread are in flight (memory stays bounded). `ds`: the handle
+    the labels come from (a worker process opens its own)."""
+    ds = ds if ds is not None else open_dataset(todo[0][0].parent.parent)
+    pool = ThreadPoolExecutor(threads)
+    pending: deque = deque()  # (scene, future), in submission order
+    open_tmp: dict[Path, Path] = {}
+    left: dict[Path, int] = {}
+    secs: dict[Path, dict] = {}
+
+    def finish_oldest():
+        sd, fut = pending.popleft()
+        for k, v in fut.result().items():  # an image's error raises here, before its scene is published
+            secs[sd][k] += v
+        left[sd] -= 1
+        if left[sd] == 0:
+            t0 = time.perf_counter()
+            inputs = next(i for s, _, i in todo if s == sd)
+            publish_dir(open_tmp.pop(sd), sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
+            secs[sd]["write"] += time.perf_counter() - t0
+            return sd, secs.pop(sd)
+        return None
 
     try:
-        t0 = time.perf_counter()
-        gt = ds.gt(sd) if options.get("regions") else {}
-        cams = ds.camera(sd) if options.get("albedo") else {}
-        sec["read"] += time.perf_counter() - t0
-        for _, im, img_p, m4_p, m8_p, m0_p in sj:
+        for sd, sj, _ in todo:
             t0 = time.perf_counter()
-            img = read_image(img_p)
-            m4 = read_image(m4_p, unchanged=True) > 0
-            m8 = read_image(m8_p, unchanged=True) > 0
-            m0 = read_image(m0_p, unchanged=True) > 0 if m0_p else None
-            regions = read_regions(sd, im, len(gt.get(str(im), []))) if options.get("regions") else None
-            if regions is not None and regions.shape != m8.shape:
-                raise DatagenError(f"{sd / 'mask_visib'}: masks of image {im:06d} are {regions.shape[1]}x"
-                                   f"{regions.shape[0]}, but {img_p} is {img.shape[1]}x{img.shape[0]}")
-            t1 = time.perf_counter()
-            albedo = None
-            if options.get("albedo") and m0 is not None:  # None without regions
-                K, _ = camera_K(cams, str(im), sd / "scene_camera.json")
-                albedo = read_albedo(models, gt.get(str(im), []), K, regions, m0, fn.albedo_margin(m0),
-                                     where=f"{sd / 'scene_gt.json'}: image {im}")
-            t2 = time.perf_counter()
-            _, out = run_passes(img, m4, m8, fn, mode, m0, regions, albedo)
-            t3 = time.perf_counter()
-            pending.append(writer.submit(write, tmp / f"{im:06d}{img_p.suffix}", out))
-            while len(pending) > 4:
-                sec["write"] += pending.popleft().result()
-            for part, dt in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2)):
-                sec[part] += dt
-        sec["write"] += sum(f.result() for f in pending)  # a failed write raises here, before publishing
-        t0 = time.perf_counter()
-        publish_dir(tmp, sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
-        sec["write"] += time.perf_counter() - t0
+            gt = ds.gt(sd) if options.get("regions") else {}
+            cams = ds.camera(sd) if options.get("albedo") else {}
+            tmp = sd / f".{name}.tmp_{os.getpid()}"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+            open_tmp[sd], left[sd] = tmp, len(sj)
+            secs[sd] = dict.fromkeys(PARTS, 0.0)
+            secs[sd]["read"] += time.perf_counter() - t0
+            if not sj:  # a scene without images is published empty
+                pending.append((sd, pool.submit(dict)))
+                left[sd] = 1
+            for job in sj:
+                pending.append((sd, pool.submit(_inpaint_image, job, options, fn, mode, models, gt, cams, tmp)))
+                while len(pending) > 3 * threads:
+                    done = finish_oldest()
+                    if done:
+                        yield done
+        while pending:
+            done = finish_oldest()
+            if done:
+                yield done
     finally:
-        writer.shutdown(wait=True, cancel_futures=True)
-        shutil.rmtree(tmp, ignore_errors=True)
-    return sec
+        for _, f in pending:
+            f.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+        for tmp in open_tmp.values():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, progress, remover, device,
-                    workers, masks=None, started: float | None = None) -> dict:
+                    workers, masks=None, started: float | None = None, threads: int | None = None) -> dict:
     dataset = ds.root
     clean_stale(dataset, (".*.tmp", f"{split}/*/.{name}.tmp_*", f"{split}/*/.{name}.old_*",
                           f"{split}/*/.*.datagen.json.*.tmp"))
@@ -347,13 +410,15 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     if workers is None:
         workers = auto_workers(len(todo), sum(len(sj) for _, sj, _ in todo))
     workers = 1 if workers <= 1 or len(todo) <= 1 else min(workers, len(todo))  # the processes that run
+    threads = threads or image_threads(workers)
     if workers == 1:
         models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
-        for sd, sj, inputs in todo:
-            for k, v in _inpaint_scene(sd, sj, name, options, inputs, fn, mode, models, ds).items():
-                parts[k] += v
-            made += 1
-            bar.update()
+        with one_thread_each():
+            for _, sec in _inpaint_scenes(todo, name, options, fn, mode, models, threads, ds) if todo else ():
+                for k, v in sec.items():
+                    parts[k] += v
+                made += 1
+                bar.update()
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -362,7 +427,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
         with interrupt.hard(), ProcessPoolExecutor(max_workers=workers,
                                                    mp_context=interrupt.spawn_context(),
                                                    initializer=_worker_init, initargs=init) as pool:
-            futs = [pool.submit(_worker_scene, sd, sj, name, options, inputs, mode) for sd, sj, inputs in todo]
+            futs = [pool.submit(_worker_scene, sd, sj, name, options, inputs, mode, threads) for sd, sj, inputs in todo]
             try:
                 for f in as_completed(futs):
                     for k, v in f.result().items():
@@ -377,6 +442,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     record = {"name": name, "split": split, "variant": variant, "backend": backend, "mode": mode,
               "masks": options["masks"], "dilations": rec["dilations"], "element": rec["element"],
               "images": len(jobs), "seconds": round(seconds, 3), "scenes_made": made, "workers": workers,
+              "threads": threads,
               # the call's wall time: the model's loading (torch's import), planning and fingerprinting too
               "wall_seconds": round(time.perf_counter() - (started if started is not None else t0), 3),
               "images_made": sum(len(sj) for _, sj, _ in todo),

@@ -26,7 +26,7 @@ from ..markers.stage import depth_folder, load_masks_record
 from ..markers.masks import project_markers
 from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import MarkerMasks, get_backend, is_remover, read_regions
-from .driver import DEFAULT_BACKEND, DEFAULT_MODE, PNG_LEVEL, mask_pair
+from .driver import DEFAULT_BACKEND, DEFAULT_MODE, FAST_PNG, PNG_LEVEL, mask_pair
 from .passes import REMOVER_MODE, feather
 
 INFLUENCE_THRESHOLD = 12
@@ -109,7 +109,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
             objects = read_regions(sd, im, len(gt[im_key])) if any(map(is_remover, fns.values())) else None
             t_read = time.perf_counter() - t0
             t0 = time.perf_counter()  # and writes: the PNG encoding of a result
-            encode_image(marked, marked_p.suffix, png_level=PNG_LEVEL)
+            encode_image(marked, marked_p.suffix, png_level=PNG_LEVEL, fast_png=FAST_PNG)
             t_write = time.perf_counter() - t0
             parts["read"] += t_read
             parts["write"] += t_write

@@ -201,7 +201,9 @@ class LearnedRemover:
         self.path = Path(path) if path else DEFAULT_MODEL
         self.device = pick_device(device)
         self.net, self.config, self.training = load_remover(self.path, self.device)
-        self.net.eval()
+        # channels-last: oneDNN's convolutions on crops run 15-20 % faster on a CPU than in NCHW
+        self.net.eval().to(memory_format=torch.channels_last)
+        self._last_scale = None
 
     def check_masks(self, dilations, element, where: Path) -> None:
         """The masks must be made as the model's training masks were (dilations and element)."""
@@ -226,23 +228,28 @@ class LearnedRemover:
         w_all = support_weight(masks.m8, c["reach"], c["feather"])
         s = self.scale(masks.m0)
         threads = torch.get_num_threads()
-        torch.set_num_threads(INFER_THREADS)
+        if threads != INFER_THREADS:  # `datagen inpaint`'s image threads set it once for the call (no race)
+            torch.set_num_threads(INFER_THREADS)
         try:
             if s < 1.0:
                 self._rescaled(img, masks, w_all, out, s)
             else:
                 self._crops(img, masks, w_all, out)
         finally:
-            torch.set_num_threads(threads)
+            if threads != INFER_THREADS:
+                torch.set_num_threads(threads)
         return out
 
     def scale(self, m0: np.ndarray) -> float:
         """1, or the factor that brings markers larger than the model knows to its training median radius
         (models without `marker_radius_px`, made before it was recorded, always run at 1)."""
+        last = self._last_scale  # the prior's margin and the removal ask for the same image's scale
+        if last is not None and last[0] is m0:
+            return last[1]
         known, r = self.config.get("marker_radius_px"), marker_radius(m0)
-        if not known or r is None or r <= RESCALE_ABOVE * known:
-            return 1.0
-        return known / r
+        s = 1.0 if not known or r is None or r <= RESCALE_ABOVE * known else known / r
+        self._last_scale = (m0, s)  # one tuple, swapped whole: image threads never see half of it
+        return s
 
     def albedo_margin(self, m0: np.ndarray) -> int:
         """Px around M0 the albedo prior is cast with (`albedo.read_albedo`): the hole's pixel and the
@@ -297,7 +304,8 @@ class LearnedRemover:
                 ph, pw = (-x.shape[1]) % ALIGN, (-x.shape[2]) % ALIGN
                 if ph or pw:
                     x = np.pad(x, ((0, 0), (0, ph), (0, pw)), mode="reflect" if min(x.shape[1:]) > 1 else "edge")
-                r = self.net(torch.from_numpy(x)[None].to(self.device))[0, :, :y1 - y0, :x1 - x0]
+                xt = torch.from_numpy(x)[None].to(self.device).contiguous(memory_format=torch.channels_last)
+                r = self.net(xt)[0, :, :y1 - y0, :x1 - x0]
                 r = r.permute(1, 2, 0).float().cpu().numpy()
                 w = w_all[sl][..., None]
                 guess = x[:3, :y1 - y0, :x1 - x0].transpose(1, 2, 0)
