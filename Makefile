@@ -36,7 +36,7 @@ bench-pose: $(STAMP)
 # 4 mm markers seen in reflections); remover_large.yaml (five targets, lamps only, 12 mm markers). Then
 # seeded training on one CPU thread.
 REMOVER_DATA   ?= output/remover
-REMOVER_STEPS  ?= 4000
+REMOVER_STEPS  ?= 8000
 REMOVER_RENDERS = $(REMOVER_DATA)/default $(REMOVER_DATA)/remover $(REMOVER_DATA)/randomised $(REMOVER_DATA)/camera \
                   $(REMOVER_DATA)/large
 remover-data: $(STAMP)

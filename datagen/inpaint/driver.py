@@ -28,7 +28,7 @@ from .passes import MODES, REMOVER_MODE, run_passes
 
 # The learned remover with its shipped model: closest to the markerless twin of all backends, and the
 # only one that beat leaving the markers in on every measurement (docs/removal.md, "Why learned is the default": tiny at
-# 320x240 inside M8, raw 18.9 dB, fsr/feather 22.7, learned 24.9; the issue's run of the same recipe had
+# 320x240 inside M8, raw 18.9 dB, fsr/feather 22.7, learned 26.0; the issue's run of the same recipe had
 # fsr/feather below raw). The classical backends' second pass is the feathered one, which beats the
 # paper's; a remover runs its own ('joint') mode.
 DEFAULT_BACKEND = "learned"
