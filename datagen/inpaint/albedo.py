@@ -17,6 +17,7 @@ datasets without models get none (the remover then runs on the fill from the nei
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,11 +79,13 @@ class AlbedoModels:
     def __init__(self, models_dir: Path | None):
         self.dir = Path(models_dir) if models_dir else None
         self._cache: dict[int, _Model | None] = {}
+        self._lock = threading.Lock()  # `datagen inpaint`'s image threads share one set of models
 
     def get(self, obj_id: int) -> _Model | None:
-        if obj_id not in self._cache:
-            self._cache[obj_id] = self._load(obj_id)
-        return self._cache[obj_id]
+        with self._lock:
+            if obj_id not in self._cache:
+                self._cache[obj_id] = self._load(obj_id)
+            return self._cache[obj_id]
 
     def _load(self, obj_id: int) -> _Model | None:
         if self.dir is None:
@@ -98,7 +101,11 @@ class AlbedoModels:
         colors = srgb_to_linear(md.colors) if md.colors is not None and tex is None else None
         if tex is None and colors is None:
             return None
-        return _Model(md.trimesh(), md.faces, md.uv if tex is not None else None, tex, colors)
+        tm = md.trimesh()
+        # one ray here, under the lock: trimesh builds its Embree scene and triangles on first use, and the
+        # image threads then only read them
+        tm.ray.intersects_id(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), multiple_hits=False)
+        return _Model(tm, md.faces, md.uv if tex is not None else None, tex, colors)
 
 
 def _cast_albedo(m: _Model, K: np.ndarray, R: np.ndarray, t: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:

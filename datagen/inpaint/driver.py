@@ -270,7 +270,8 @@ def _worker_init(parent: int, backend: str, lama_weights, remover, device: str, 
 
 
 def _worker_scene(sd: Path, sj: list, name: str, options: dict, inputs: str, mode: str, threads: int) -> dict:
-    return next(_inpaint_scenes([(sd, sj, inputs)], name, options, _WORKER["fn"], mode, _WORKER["models"], threads))[1]
+    [(_, sec)] = _inpaint_scenes([(sd, sj, inputs)], name, options, _WORKER["fn"], mode, _WORKER["models"], threads)
+    return sec
 
 
 PARTS = ("read", "prior", "remove", "write")  # where an inpainted image's time goes
@@ -326,6 +327,7 @@ def _inpaint_scenes(todo: list, name: str, options: dict, fn, mode: str, models,
     open_tmp: dict[Path, Path] = {}
     left: dict[Path, int] = {}
     secs: dict[Path, dict] = {}
+    inputs_of = {sd: inputs for sd, _, inputs in todo}
 
     def finish_oldest():
         sd, fut = pending.popleft()
@@ -334,8 +336,7 @@ def _inpaint_scenes(todo: list, name: str, options: dict, fn, mode: str, models,
         left[sd] -= 1
         if left[sd] == 0:
             t0 = time.perf_counter()
-            inputs = next(i for s, _, i in todo if s == sd)
-            publish_dir(open_tmp.pop(sd), sd / name, {"stage": STAGE, "options": options, "inputs": inputs})
+            publish_dir(open_tmp.pop(sd), sd / name, {"stage": STAGE, "options": options, "inputs": inputs_of[sd]})
             secs[sd]["write"] += time.perf_counter() - t0
             return sd, secs.pop(sd)
         return None
@@ -351,10 +352,7 @@ def _inpaint_scenes(todo: list, name: str, options: dict, fn, mode: str, models,
             open_tmp[sd], left[sd] = tmp, len(sj)
             secs[sd] = dict.fromkeys(PARTS, 0.0)
             secs[sd]["read"] += time.perf_counter() - t0
-            if not sj:  # a scene without images is published empty
-                pending.append((sd, pool.submit(dict)))
-                left[sd] = 1
-            for job in sj:
+            for job in sj:  # every scene planned has images (plan_inpaint's jobs)
                 pending.append((sd, pool.submit(_inpaint_image, job, options, fn, mode, models, gt, cams, tmp)))
                 while len(pending) > 3 * threads:
                     done = finish_oldest()
