@@ -102,8 +102,8 @@ class AlbedoModels:
         if tex is None and colors is None:
             return None
         tm = md.trimesh()
-        # one ray here, under the lock: trimesh builds its Embree scene and triangles on first use, and the
-        # image threads then only read them
+        # one ray here, under the lock: trimesh builds its Embree scene on first use, and the image threads
+        # then only query it
         tm.ray.intersects_id(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), multiple_hits=False)
         return _Model(tm, md.faces, md.uv if tex is not None else None, tex, colors)
 
