@@ -186,8 +186,8 @@ def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", 
     settings when every scene is done. `backend` None: the default (learned), or the backend the folder
     was made with (resolve_backend); the record's 'note' says when that happened. The learned backend
     uses `remover` (default: the shipped model).
-    `workers` > 1 inpaints that many scenes at once in spawned processes of one thread each (0: one per
-    core; None: `auto_workers`); each removes images on `threads` threads (None: `image_threads`). Every
+    `workers` > 1 inpaints that many scenes at once in spawned processes (0: one per core; None:
+    `auto_workers`); each process removes images on `threads` threads (None: `image_threads`). Every
     image is removed alone, so the output is the same byte for byte at any count.
     `dataset`: a folder, or the BopDataset handle a caller has open on it (its scenes and labels)."""
     started = time.perf_counter()
@@ -363,9 +363,7 @@ def _inpaint_scenes(todo: list, name: str, options: dict, fn, mode: str, models,
             if done:
                 yield done
     finally:
-        for _, f in pending:
-            f.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool.shutdown(wait=True, cancel_futures=True)  # the images not started are cancelled
         for tmp in open_tmp.values():
             shutil.rmtree(tmp, ignore_errors=True)
 
@@ -412,7 +410,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     if workers == 1:
         models = AlbedoModels(Path(dataset) / "models") if options.get("albedo") else None
         with one_thread_each():
-            for _, sec in _inpaint_scenes(todo, name, options, fn, mode, models, threads, ds) if todo else ():
+            for _, sec in _inpaint_scenes(todo, name, options, fn, mode, models, threads, ds):
                 for k, v in sec.items():
                     parts[k] += v
                 made += 1
