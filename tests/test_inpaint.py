@@ -38,6 +38,26 @@ def test_masks_match_exact_marker_pixels(tiny_dataset_320, tmp_path):
             assert not (m0 & ~m4).any() and not (m4 & ~m8).any()
 
 
+def test_fidelity_splits_the_markers_by_silhouette(tiny_dataset_320, tmp_path):
+    """Per marker, inside its own M8: every visible marker lands in one group (counted here from the
+    render's exact marker ids), these renders hold markers of both kinds, and removal beats the marker
+    image in both."""
+    rep = fidelity_report(tiny_dataset_320, tmp_path / "fid", backends=("telea",), max_images=4)
+    by = rep["markers_by_silhouette"]
+    assert set(by) == {"raw", "telea/4x", "telea/8x", "telea/paper", "telea/ring", "telea/feather"}
+    n = {g: by["raw"][g]["markers"] for g in ("across", "inside")}
+    assert n["across"] >= 1 and n["inside"] >= 1, n
+    for g in n:
+        assert by["telea/feather"][g]["psnr"] > by["raw"][g]["psnr"] + 1.0, g
+    visible = 0
+    for row in rep["per_image"]:
+        scene, im = row["image"].split("/")
+        ids = cv2.imread(str(tiny_dataset_320 / "train_pbr" / scene / "mask_marker_id" / f"{im}.png"), cv2.IMREAD_UNCHANGED)
+        visible += len(np.unique(ids[ids > 0]))
+    assert abs(n["across"] + n["inside"] - visible) <= max(1, visible // 10), (n, visible)
+    assert "across a silhouette" in (tmp_path / "fid" / "fidelity.md").read_text()
+
+
 BACKENDS_IGNORING_HOLE = {"telea": True, "ns": True, "biharmonic": True, "fsr": True}
 
 

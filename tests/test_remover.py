@@ -48,6 +48,33 @@ def test_a_few_training_steps_lower_the_error_against_the_twin(tiny_dataset_320,
     assert notes["check_crops_psnr_model"] > notes["check_crops_psnr_raw"]
 
 
+def test_a_pasted_marker_is_one_marker_of_the_donor_and_joins_m0(tiny_dataset_320):
+    """The paste augmentation on markerless crops: what lands is one marker (one 4-connected part of M0, no
+    larger than the donor's largest marker at the largest scale), M0 grows by exactly it, nothing beyond
+    its one-pixel rim changes (the twin stays the exact target elsewhere), and it is brighter than the
+    surface it covers where the donor's markers are brighter than theirs (the renders' white spheres)."""
+    from datagen.inpaint.remover_train import _affine, _paste_marker, load_pairs
+    from datagen.markers.masks import dilate
+    pairs = load_pairs(tiny_dataset_320, "train_pbr", ["marker"])
+    largest = max(int(cv2.connectedComponentsWithStats(p.m0.astype(np.uint8), connectivity=4)[2][1:, 4].max())
+                  for p in pairs)
+    rng, pasted, brighter = np.random.default_rng(0), 0, 0
+    for i in range(40):
+        p, donor = pairs[i % len(pairs)], pairs[(i + 1) % len(pairs)]
+        a = cv2.warpAffine(p.plain, _affine(p.centres[0], 1.0, 0.0, False, 32), (32, 32))
+        before, m0 = a.copy(), np.zeros((32, 32), bool)
+        _paste_marker(a, m0, donor, rng, 32)
+        if not m0.any():
+            continue
+        pasted += 1
+        assert cv2.connectedComponents(m0.astype(np.uint8), connectivity=4)[0] == 2
+        assert m0.sum() <= largest * 1.6 ** 2 + 8
+        assert not ((a != before).any(-1) & ~dilate(m0, 1, "square")).any()
+        brighter += a[m0].mean() > before[m0].mean()
+    assert pasted >= 20
+    assert brighter >= 0.6 * pasted
+
+
 def test_training_is_deterministic_given_the_seed(tiny_dataset_320, tmp_path):
     a, b, c = tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "c.pt"
     for out, seed in ((a, 3), (b, 3), (c, 4)):

@@ -32,7 +32,7 @@ from ..fileio import read_image
 from ..markers.masks import dilate
 
 RING = 3          # px around the hole where the light on the object is fitted (5: -0.5 dB, constant fits)
-MARGIN = 8        # px around the hole where the albedo is cast (the ring at any training crop scale)
+MARGIN = 8        # px around a training crop's holes where the albedo is known (the ring at any crop scale)
 SUBPIXEL = (-0.25, 0.25)  # 2 x 2 rays per pixel, the texture's average over it (3 x 3: +0.2 dB with constant fits, twice the time)
 MIN_ALBEDO = 0.02  # linear; the gain-only fit's floor for a dark ring
 AFFINE_MIN_STD = 0.02  # linear albedo spread in the ring below which only a gain is fitted

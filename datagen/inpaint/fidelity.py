@@ -6,6 +6,9 @@ Regions (per image):
   above `INFLUENCE_THRESHOLD` (of 255), opened with a 3x3 square to drop isolated sampling noise,
   plus every exact marker pixel (shadows and reflections outside the masks show up here);
 - `image`: the whole image.
+Per marker, too: each marker's own M8 (its M0 pixels dilated as M8 is), grouped by whether it crosses a
+silhouette of the object masks (`mask_visib/`) or lies inside one outline, since the fill across an
+object's edge is where removal fails first.
 PSNR (dB, peak 255) and mean absolute error are over the region's pixels and channels; SSIM is
 skimage's (7x7 window, data_range 255) averaged over the region's pixels.
 """
@@ -23,7 +26,7 @@ from ..errors import DatagenError
 from ..fileio import encode_image, read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
 from ..guard import check_out
 from ..markers.stage import depth_folder, load_masks_record
-from ..markers.masks import project_markers
+from ..markers.masks import dilate, project_markers
 from .albedo import AlbedoModels, read_albedo, uses_albedo
 from .backends import MarkerMasks, get_backend, is_remover, read_regions
 from .driver import DEFAULT_BACKEND, DEFAULT_MODE, FAST_PNG, PNG_LEVEL, mask_pair
@@ -83,6 +86,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
         if is_remover(fn):
             fn.check_masks(rec["dilations"], rec["element"], dataset / "masks.json")
     per_image, ious, recall_hit, recall_all, sheet_rows = [], [], 0, 0, []
+    by_marker: dict[str, dict[str, list]] = {}  # method -> group -> [squared error, values, markers]
     equal_paper_8x = {b: [] for b, fn in fns.items() if not is_remover(fn)}
     seconds = {b: {m: 0.0 for m in ((REMOVER_MODE,) if is_remover(fn) else METHODS[1:])} for b, fn in fns.items()}
     models = AlbedoModels(dataset / "models")
@@ -134,7 +138,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
             row = {"image": f"{sd.name}/{im:06d}", "methods": {}}
             row["methods"]["raw"] = {reg: region_metrics(marked, plain, r, _ssim_map(marked, plain))
                                      for reg, r in regions.items()}
-            results = {}
+            results, outs = {}, {"raw": marked}
             for b, fn in fns.items():
                 if is_remover(fn):
                     if m0 is None:
@@ -148,6 +152,7 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                     row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, _ssim_map(out, plain))
                                                              for reg, rg in regions.items()}
                     results[b] = {"4x": out, REMOVER_MODE: out}
+                    outs[f"{b}/{REMOVER_MODE}"] = out
                     continue
                 # the paper's pass 1 is the 4x-only result; the ring pass refines the same pass 1
                 r, t = {}, {}
@@ -165,6 +170,10 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                                                    for reg, rg in regions.items()}
                 equal_paper_8x[b].append(bool(np.array_equal(r["paper"], r["8x"])))
                 results[b] = r
+                outs.update({f"{b}/{key}": img for key, img in r.items()})
+            silhouettes = objects if objects is not None else read_regions(sd, im, len(gt[im_key]))
+            if silhouettes is not None:
+                _add_markers(by_marker, outs, plain, ids0, [m["marker_id"] for m in lst], silhouettes, rec)
             per_image.append(row)
             if len(sheet_rows) < sheet_images and exact.sum() > 0:
                 shown = DEFAULT_BACKEND if DEFAULT_BACKEND in results else backends[0]
@@ -187,7 +196,10 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
         # `datagen inpaint`'s per-image measurement: reading, the removal (prior included), the PNG encoding
         "seconds_per_image": {b: {m: s / len(per_image) for m, s in d.items()} for b, d in seconds.items()},
         "seconds_per_image_read_write": {k: v / len(per_image) for k, v in parts.items()},
-        "summary": summary, "per_image": per_image,
+        "summary": summary,
+        "markers_by_silhouette": {m: {g: {"markers": v[2], "psnr": _psnr(v[0], v[1])} for g, v in d.items()}
+                                  for m, d in by_marker.items()},
+        "per_image": per_image,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out_dir / "fidelity.json", report)
@@ -197,6 +209,27 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
         write_image_atomic(out_dir / "fidelity_sheet.png",
                            np.concatenate([np.pad(r, ((0, 0), (0, w - r.shape[1]), (0, 0))) for r in sheet_rows]))
     return report
+
+
+def _add_markers(acc: dict, outs: dict, plain, ids0, marker_ids, silhouettes, rec) -> None:
+    """Each visible marker's squared error inside its own M8, per method, added to its group: 'across' where
+    that M8 holds more than one label of the object masks (an object's edge, or two objects), else 'inside'."""
+    for mid in marker_ids:
+        own = ids0 == mid + 1
+        if not own.any():
+            continue
+        o8 = dilate(own, rec["dilations"][1], rec["element"])
+        group = "across" if len(np.unique(silhouettes[o8])) > 1 else "inside"
+        ref = plain[o8].astype(np.float64)
+        for m, img in outs.items():
+            g = acc.setdefault(m, {"across": [0.0, 0, 0], "inside": [0.0, 0, 0]})[group]
+            g[0] += float(((img[o8] - ref) ** 2).sum())
+            g[1] += ref.size
+            g[2] += 1
+
+
+def _psnr(se: float, n: int) -> float | None:
+    return None if not n else (float(10 * np.log10(255.0**2 * n / se)) if se > 0 else float("inf"))
 
 
 def m0_overlay(img, m0, m4, m8):
@@ -249,6 +282,13 @@ def markdown(rep: dict) -> str:
         lines.append(f"| {m} | {_fmt(s['m8']['psnr'])} | {_fmt(s['m8']['ssim'], 4)} | {_fmt(s['m8']['mae'])} | "
                      f"{_fmt(s['influence']['psnr'])} | {_fmt(s['influence']['ssim'], 4)} | "
                      f"{_fmt(s['image']['psnr'])} | {_fmt(s['image']['ssim'], 4)} |")
+    by = rep.get("markers_by_silhouette") or {}
+    if by:
+        lines += ["", "Per marker, PSNR inside its own M8 (markers in brackets): across a silhouette of the object "
+                  "masks, or inside one outline:", "", "| method | across a silhouette | inside an outline |", "|---|---|---|"]
+        for m, d in by.items():
+            lines.append(f"| {m} | {_fmt(d['across']['psnr'])} ({d['across']['markers']}) | "
+                         f"{_fmt(d['inside']['psnr'])} ({d['inside']['markers']}) |")
     rw = rep.get("seconds_per_image_read_write", {})
     lines += ["", "Seconds per image as `datagen inpaint` counts them (its read, prior, remove and write parts: "
               f"reading the image and masks, {rw.get('read', 0):.3f} s; the hole filling, or a remover's albedo prior "

@@ -7,8 +7,9 @@ shadows and reflections included. Masks are made here in memory exactly as `data
 Each step draws crops around random markers with the same augmentation applied to input and target:
 rotation, flip and scale (M4 / M8 are re-dilated at the crop's scale, as at inference), colour (gain,
 brightness, gamma), blur, sensor noise and JPEG, so the remover carries over to other recipes, cameras
-and real captures. The loss is the squared error of the blended output against the twin over the support (the pixels
-the remover may change). Seeded and deterministic: the same dataset, settings and seed give the same
+and real captures. Half the crops also get markers cut from other pairs pasted at random points (the
+twin is the exact target there too). The loss is the squared error of the blended output against the
+twin over the support (the pixels the remover may change). Seeded and deterministic: the same dataset, settings and seed give the same
 weights on the same machine.
 """
 from __future__ import annotations
@@ -37,6 +38,8 @@ DEPTH_TOL_REL = 0.5  # `datagen masks`' default
 REGIONS_DROPPED = 0.25
 # and of the others, without the albedo prior, as objects without a textured model give them
 ALBEDO_DROPPED = 0.2
+# the share of augmented crops given one or two more markers, cut from a render and pasted anywhere
+PASTED = 0.5
 CHECKPOINT_EVERY = 500  # steps; a killed training resumes from the last one (`.MODEL.ckpt` beside --out)
 
 
@@ -47,13 +50,13 @@ class Pair:
     m0: np.ndarray       # bool HxW
     centres: np.ndarray  # (n, 2) x, y of the visible markers' pixels, to draw crops around
     regions: np.ndarray | None = None  # uint16 HxW, the visible objects (mask_visib/) as labels
-    albedo: tuple[np.ndarray, np.ndarray] | None = None  # the targets' model albedo near the markers (sRGB, known)
+    albedo: tuple[np.ndarray, np.ndarray] | None = None  # the visible targets' model albedo (sRGB, known)
 
 
 def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: float = DEPTH_TOL_REL,
                albedo: bool = False) -> list[Pair]:
     """Every (marker twin, markerless twin) pair with a visible marker, with its M0 (and with `albedo`, the
-    model-albedo prior cast with a margin for the crops' scale augmentation)."""
+    model-albedo prior on every visible target pixel; a crop keeps it known near its markers only)."""
     models = AlbedoModels(dataset / "models") if albedo else None
     scenes = list_scenes(dataset / split)
     if not scenes:
@@ -81,6 +84,9 @@ def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: fl
                 raise DatagenError(f"{sd / 'mask_visib'}: the object masks of image {im:06d} are missing (the "
                                    f"remover learns object silhouettes from them); train-remover needs a datagen render")
             K, ds = camera_K(cams, im_key, sd / "scene_camera.json")
+            # every visible target pixel's albedo, once a view: a crop's markers, pasted ones too, may lie anywhere
+            full = (read_albedo(models, gt[im_key], K, regions, np.ones(plain.shape[:2], bool), 0,
+                                f"{sd / 'scene_gt.json'}: image {im}") if models is not None else None)
             for v in variants:
                 img_p, d_p = find_image(sd, f"rgb_{v}", im), find_image(sd, depth_folder(sd, v), im)
                 if img_p is None or d_p is None:
@@ -97,9 +103,7 @@ def load_pairs(dataset: Path, split: str, variants: list[str], depth_tol_rel: fl
                                         [m["radius"] for m in lst], depth, ds, depth_tol_rel)
                 ys, xs = np.nonzero(m0)
                 if len(xs):
-                    alb = (read_albedo(models, gt[im_key], K, regions, m0, MARGIN, f"{sd / 'scene_gt.json'}: image {im}")
-                           if models is not None else None)
-                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1), regions, alb))
+                    pairs.append(Pair(marked, plain, m0, np.stack([xs, ys], 1), regions, full))
     if not pairs:
         raise DatagenError(f"{dataset / split}: no image shows a marker; nothing to learn from")
     return pairs
@@ -136,15 +140,34 @@ def _augment_colour(a: np.ndarray, b: np.ndarray, rng) -> tuple[np.ndarray, np.n
     return a, b
 
 
-def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
+def _paste_marker(a: np.ndarray, m0: np.ndarray, donor: Pair, rng, size: int) -> None:
+    """One marker of `donor` (its M0 pixels as rendered, rotated, scaled and flipped) pasted in place at a
+    random point of the crop `a`, and added to its M0. The crop's own twin is the exact target there, so
+    the remover also learns markers where the recipes put none (distractors, walls, floors) and across
+    more silhouettes than 158 pairs hold. Pasted markers cast no shadow."""
+    c = donor.centres[rng.integers(len(donor.centres))]
+    at = rng.uniform(6, size - 6, 2)
+    M = _affine(c, float(np.exp(rng.uniform(np.log(0.6), np.log(1.6)))), rng.uniform(0, 360), rng.random() < 0.5, size)
+    M[:, 2] += at - size / 2.0
+    alpha = cv2.warpAffine(donor.m0.astype(np.float32), M, (size, size), flags=cv2.INTER_LINEAR)
+    _, labels = cv2.connectedComponents((alpha > 0.5).astype(np.uint8), connectivity=4)
+    lab = labels[int(at[1]), int(at[0])]
+    if lab == 0:  # the point fell on a rim pixel: nothing of this marker is pasted
+        return
+    comp = labels == lab
+    alpha *= dilate(comp, 1, "square")  # its anti-aliased rim, not the donor's other markers
+    patch = cv2.warpAffine(donor.marked, M, (size, size), flags=cv2.INTER_LINEAR).astype(np.float32)
+    a[:] = np.rint(a * (1.0 - alpha[..., None]) + patch * alpha[..., None]).astype(np.uint8)
+    m0 |= comp
+
+
+def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True, donors: list[Pair] | None = None):
     """One training crop: net input [C, S, S], target RGB [3, S, S] in [0, 1], support weight [S, S]. A
-    quarter of the augmented crops come without object regions, so the model also runs where none are known."""
+    quarter of the augmented crops come without object regions, so the model also runs where none are known;
+    half get markers of `donors` pasted (`_paste_marker`)."""
     c = p.centres[rng.integers(len(p.centres))] + rng.uniform(-size / 3, size / 3, 2)
-    if augment:
-        M = _affine(c, float(np.exp(rng.uniform(np.log(0.6), np.log(1.6)))), rng.uniform(0, 360),
-                    rng.random() < 0.5, size)
-    else:
-        M = _affine(c, 1.0, 0.0, False, size)
+    scale = float(np.exp(rng.uniform(np.log(0.6), np.log(1.6)))) if augment else 1.0
+    M = _affine(c, scale, rng.uniform(0, 360) if augment else 0.0, augment and rng.random() < 0.5, size)
     warp = lambda im, interp: cv2.warpAffine(im, M, (size, size), flags=interp, borderMode=cv2.BORDER_REFLECT)
     a, b = warp(p.marked, cv2.INTER_LINEAR), warp(p.plain, cv2.INTER_LINEAR)
     m0 = warp(p.m0.astype(np.float32), cv2.INTER_LINEAR) > 0.5
@@ -153,7 +176,13 @@ def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
     if p.albedo is not None and uses_albedo(cfg):  # known where the whole interpolation footprint is
         albedo = (warp(p.albedo[0], cv2.INTER_LINEAR), warp(p.albedo[1].astype(np.float32), cv2.INTER_LINEAR) > 0.999)
     if augment:
+        if donors and rng.random() < PASTED:
+            for _ in range(int(rng.integers(1, 3))):
+                _paste_marker(a, m0, donors[rng.integers(len(donors))], rng, size)
         a, b = _augment_colour(a, b, rng)
+    if albedo is not None:  # known near the crop's markers only (pasted ones too), as inference casts it
+        albedo = (albedo[0], albedo[1] & dilate(dilate(m0, 1, "square"), max(1, round(MARGIN * scale)), "square"))
+    if augment:
         if rng.random() < REGIONS_DROPPED:
             regions = albedo = None  # a capture without masks has neither
         elif rng.random() < ALBEDO_DROPPED:
@@ -165,7 +194,7 @@ def sample_crop(p: Pair, cfg: dict, size: int, rng, augment: bool = True):
 
 
 def _batch(pairs, cfg, size, n, rng, augment=True):
-    xs, ys, ws = zip(*(sample_crop(pairs[rng.integers(len(pairs))], cfg, size, rng, augment) for _ in range(n)))
+    xs, ys, ws = zip(*(sample_crop(pairs[rng.integers(len(pairs))], cfg, size, rng, augment, pairs) for _ in range(n)))
     return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys)), torch.from_numpy(np.stack(ws))[:, None]
 
 
