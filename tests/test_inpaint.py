@@ -58,6 +58,25 @@ def test_fidelity_splits_the_markers_by_silhouette(tiny_dataset_320, tmp_path):
     assert "across a silhouette" in (tmp_path / "fid" / "fidelity.md").read_text()
 
 
+def test_fidelity_splits_m8_into_marker_effects_and_untouched_pixels(tiny_dataset_320, tmp_path):
+    """The three parts partition M8 image by image (pixels and squared error add up to M8's), the marker
+    image is exact nowhere but on untouched pixels, and a fill changes the marker pixels most."""
+    rep = fidelity_report(tiny_dataset_320, tmp_path / "fid", backends=("telea",), max_images=4)
+    parts = ("m8_marker", "m8_effects", "m8_untouched")
+    se = lambda r: 0.0 if not r["px"] or r["psnr"] == float("inf") else r["px"] * 255.0**2 / 10 ** (r["psnr"] / 10)
+    for row in rep["per_image"]:
+        for m, regs in row["methods"].items():
+            assert sum(regs[p]["px"] for p in parts) == regs["m8"]["px"], (row["image"], m)
+            assert sum(se(regs[p]) for p in parts) == pytest.approx(se(regs["m8"]), rel=1e-6), (row["image"], m)
+    s = rep["summary"]
+    assert s["raw"]["m8_marker"]["px"] > 0 and s["raw"]["m8_untouched"]["px"] > s["raw"]["m8_marker"]["px"]
+    # the marker image differs from its twin by at most the influence threshold on untouched pixels
+    # (measured: MAE 1.5, +18 dB over the marker pixels)
+    assert s["raw"]["m8_untouched"]["mae"] <= 12 and s["raw"]["m8_untouched"]["psnr"] > s["raw"]["m8_marker"]["psnr"] + 12
+    assert s["telea/feather"]["m8_marker"]["psnr"] > s["raw"]["m8_marker"]["psnr"] + 3  # measured +5.9 dB
+    assert "shadows, reflections" in (tmp_path / "fid" / "fidelity.md").read_text()
+
+
 BACKENDS_IGNORING_HOLE = {"telea": True, "ns": True, "biharmonic": True, "fsr": True}
 
 

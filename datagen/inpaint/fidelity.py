@@ -5,7 +5,10 @@ Regions (per image):
 - `influence`: where the marker changes the image: max-channel |marker twin - markerless twin|
   above `INFLUENCE_THRESHOLD` (of 255), opened with a 3x3 square to drop isolated sampling noise,
   plus every exact marker pixel (shadows and reflections outside the masks show up here);
-- `image`: the whole image.
+- `image`: the whole image;
+- M8 in three parts, to say where the error inside it is: `m8_marker` (the exact marker pixels),
+  `m8_effects` (the influence region's other pixels: the marker's shadows and reflections) and
+  `m8_untouched` (pixels the marker does not change, where any change a method makes is damage).
 Per marker, too: each marker's own M8 (its M0 pixels dilated as M8 is), grouped by whether it crosses a
 silhouette of the object masks (`mask_visib/`) or lies inside one outline, since the fill across an
 object's edge is where removal fails first.
@@ -33,7 +36,8 @@ from .driver import DEFAULT_BACKEND, DEFAULT_MODE, FAST_PNG, PNG_LEVEL, mask_pai
 from .passes import REMOVER_MODE, feather
 
 INFLUENCE_THRESHOLD = 12
-REGIONS = ("m8", "influence", "image")
+REGIONS = ("m8", "influence", "image", "m8_marker", "m8_effects", "m8_untouched")
+M8_PARTS = REGIONS[3:]
 METHODS = ("raw", "4x", "8x", "paper", "ring", "feather")
 
 
@@ -57,6 +61,11 @@ def _ssim_map(a, b):
     return S.mean(-1)
 
 
+def _se(r: dict) -> float:
+    """A region's squared error (summed over its pixels, channel-averaged) from its PSNR and pixel count."""
+    return 0.0 if not r["px"] or r["psnr"] == float("inf") else r["px"] * 255.0**2 / 10 ** (r["psnr"] / 10)
+
+
 def _aggregate(rows: list[dict]) -> dict:
     """Pooled over images: PSNR from the pooled MSE, SSIM and MAE pixel-weighted."""
     out = {}
@@ -66,7 +75,7 @@ def _aggregate(rows: list[dict]) -> dict:
         if not px:
             out[reg] = {"psnr": None, "ssim": None, "mae": None, "px": 0}
             continue
-        mse = sum((255.0**2 / 10 ** (r["psnr"] / 10)) * r["px"] for r in rs if r["psnr"] != float("inf")) / px
+        mse = sum(map(_se, rs)) / px
         out[reg] = {"psnr": float(10 * np.log10(255.0**2 / mse)) if mse > 0 else float("inf"),
                     "ssim": sum(r["ssim"] * r["px"] for r in rs) / px,
                     "mae": sum(r["mae"] * r["px"] for r in rs) / px, "px": px}
@@ -134,7 +143,8 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
             recall_hit += int((m4 & exact).sum())
             recall_all += int(exact.sum())
             infl = influence_region(marked, plain, exact)
-            regions = {"m8": m8, "influence": infl, "image": np.ones_like(m8)}
+            regions = {"m8": m8, "influence": infl, "image": np.ones_like(m8), "m8_marker": m8 & exact,
+                       "m8_effects": m8 & infl & ~exact, "m8_untouched": m8 & ~infl}
             row = {"image": f"{sd.name}/{im:06d}", "methods": {}}
             row["methods"]["raw"] = {reg: region_metrics(marked, plain, r, _ssim_map(marked, plain))
                                      for reg, r in regions.items()}
@@ -262,6 +272,11 @@ def _sheet_row(marked, overlay, p1, p2, plain, m8, label, backend, size=200):
     return row
 
 
+def _share(s: dict, part: str) -> float:
+    """A part's share of the squared error inside M8, from the pooled PSNRs and pixel counts."""
+    return _se(s[part]) / _se(s["m8"]) if _se(s["m8"]) else 0.0
+
+
 def _fmt(x, nd=2):
     return "-" if x is None else ("inf" if x == float("inf") else f"{x:.{nd}f}")
 
@@ -282,6 +297,11 @@ def markdown(rep: dict) -> str:
         lines.append(f"| {m} | {_fmt(s['m8']['psnr'])} | {_fmt(s['m8']['ssim'], 4)} | {_fmt(s['m8']['mae'])} | "
                      f"{_fmt(s['influence']['psnr'])} | {_fmt(s['influence']['ssim'], 4)} | "
                      f"{_fmt(s['image']['psnr'])} | {_fmt(s['image']['ssim'], 4)} |")
+    lines += ["", "Inside M8 by part, PSNR (the part's share of the method's squared error inside M8): the marker's "
+              "pixels, its shadows and reflections (the influence region's other pixels), and the pixels it does not "
+              "change:", "", "| method | marker | shadows, reflections | untouched |", "|---|---|---|---|"]
+    for m, s in rep["summary"].items():
+        lines.append(f"| {m} | " + " | ".join(f"{_fmt(s[p]['psnr'])} ({_share(s, p):.0%})" for p in M8_PARTS) + " |")
     by = rep.get("markers_by_silhouette") or {}
     if by:
         lines += ["", "Per marker, PSNR inside its own M8 (markers in brackets): across a silhouette of the object "
