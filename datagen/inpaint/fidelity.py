@@ -8,7 +8,8 @@ Regions (per image):
 - `image`: the whole image;
 - M8 in three parts, to say where the error inside it is: `m8_marker` (the exact marker pixels),
   `m8_effects` (the influence region's other pixels: the marker's shadows and reflections) and
-  `m8_untouched` (pixels the marker does not change, where any change a method makes is damage).
+  `m8_untouched` (pixels the marker changes by no more than the threshold: nearly all a method changes
+  there is damage).
 Per marker, too: each marker's own M8 (its M0 pixels dilated as M8 is), grouped by whether it crosses a
 silhouette of the object masks (`mask_visib/`) or lies inside one outline, since the fill across an
 object's edge is where removal fails first.
