@@ -60,7 +60,7 @@ def test_fidelity_splits_the_markers_by_silhouette(tiny_dataset_320, tmp_path):
 
 def test_fidelity_splits_m8_into_marker_effects_and_untouched_pixels(tiny_dataset_320, tmp_path):
     """The three parts partition M8 image by image (pixels and squared error add up to M8's), the marker
-    image is exact nowhere but on untouched pixels, and a fill changes the marker pixels most."""
+    image is close to its twin only on the untouched pixels, and a fill improves the marker pixels."""
     rep = fidelity_report(tiny_dataset_320, tmp_path / "fid", backends=("telea",), max_images=4)
     parts = ("m8_marker", "m8_effects", "m8_untouched")
     se = lambda r: 0.0 if not r["px"] or r["psnr"] == float("inf") else r["px"] * 255.0**2 / 10 ** (r["psnr"] / 10)
