@@ -147,8 +147,8 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
             regions = {"m8": m8, "influence": infl, "image": np.ones_like(m8), "m8_marker": m8 & exact,
                        "m8_effects": m8 & infl & ~exact, "m8_untouched": m8 & ~infl}
             row = {"image": f"{sd.name}/{im:06d}", "methods": {}}
-            row["methods"]["raw"] = {reg: region_metrics(marked, plain, r, _ssim_map(marked, plain))
-                                     for reg, r in regions.items()}
+            S = _ssim_map(marked, plain)  # once per image and method, for all its regions
+            row["methods"]["raw"] = {reg: region_metrics(marked, plain, r, S) for reg, r in regions.items()}
             results, outs = {}, {"raw": marked}
             for b, fn in fns.items():
                 if is_remover(fn):
@@ -160,7 +160,8 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
                               if uses_albedo(fn.config) else None)  # None without regions
                     out = fn.remove(marked, MarkerMasks(m0, m4, m8, objects, albedo))
                     seconds[b][REMOVER_MODE] += time.perf_counter() - t0 + t_read + t_write
-                    row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, _ssim_map(out, plain))
+                    S = _ssim_map(out, plain)
+                    row["methods"][f"{b}/{REMOVER_MODE}"] = {reg: region_metrics(out, plain, rg, S)
                                                              for reg, rg in regions.items()}
                     results[b] = {"4x": out, REMOVER_MODE: out}
                     outs[f"{b}/{REMOVER_MODE}"] = out
