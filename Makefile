@@ -34,7 +34,8 @@ bench-pose: $(STAMP)
 # 3-8 random markers on two targets); remover_randomised.yaml (randomised rooms, 16 samples, no
 # denoiser, 9 mm markers); remover_camera.yaml (HDRI skies, the realistic colour camera with JPEG,
 # 4 mm markers seen in reflections); remover_large.yaml (five targets, lamps only, 12 mm markers). Then
-# seeded training on one CPU thread.
+# seeded training on one CPU thread, its crops drawn ahead by a worker process on another core
+# (--workers auto; the same weights as without one).
 REMOVER_DATA   ?= output/remover
 REMOVER_STEPS  ?= 8000
 REMOVER_RENDERS = $(REMOVER_DATA)/default $(REMOVER_DATA)/remover $(REMOVER_DATA)/randomised $(REMOVER_DATA)/camera \

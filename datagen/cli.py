@@ -338,11 +338,24 @@ def _add_fidelity(sub) -> None:
 def cmd_train_remover(a) -> int:
     from .inpaint.remover_train import train_remover
     n = train_remover(a.dataset, a.out, a.steps, a.batch, a.crop, a.lr, a.seed, a.device, a.split, a.variants,
-                      a.reach, a.threads, progress=not a.no_progress, widths=a.widths)
+                      a.reach, a.threads, progress=not a.no_progress, widths=a.widths,
+                      workers=None if a.workers == "auto" else a.workers)
     print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {', '.join(a.dataset)}, {n['steps']} steps "
-          f"on {n['device']} in {n['seconds']:.0f} s; PSNR on 64 check crops (support): raw "
+          f"on {n['device']} in {n['seconds']:.0f} s ({n['loader_workers']} crop worker(s)); PSNR on 64 check crops (support): raw "
           f"{n['check_crops_psnr_raw']:.2f} dB -> {n['check_crops_psnr_model']:.2f} dB -> {a.out}")
     return 0
+
+
+def _auto_or(kind):
+    """An argparse type taking 'auto' or what `kind` takes."""
+    def parse(s: str):
+        if s == "auto":
+            return s
+        try:
+            return kind(s)
+        except argparse.ArgumentTypeError as e:
+            raise argparse.ArgumentTypeError(f"'auto' or: {e}") from None
+    return parse
 
 
 def _add_train_remover(sub) -> None:
@@ -364,6 +377,9 @@ def _add_train_remover(sub) -> None:
     tm.add_argument("--reach", type=int_in(1, 256, " px"), help="pixels beyond M8 the remover may change (default 16; shadows)")
     tm.add_argument("--threads", type=int_in(0, 1024, " (0: all cores)"), default=0,
                     help="CPU threads for torch (0: all cores)")
+    tm.add_argument("--workers", type=_auto_or(int_in(0, 64, " processes")), default="auto",
+                    help="processes drawing the training crops ahead of the network (0: none; auto: up to 8 for "
+                    "a GPU, on a CPU the cores --threads leaves); the weights are the same at any count")
     tm.add_argument("--widths", type=_int_list(1, 1024, "U-Net widths"),
                     help="the U-Net's four level widths, e.g. 32,48,64,96 (default: 24,32,48,64)")
     _progress(tm)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
 
@@ -76,6 +77,7 @@ def test_a_pasted_marker_is_one_marker_of_the_donor_and_joins_m0(tiny_dataset_32
 
 
 def test_training_is_deterministic_given_the_seed(tiny_dataset_320, tmp_path):
+    """The same seed gives the same weights, another seed others, and crop workers do not change them."""
     a, b, c = tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "c.pt"
     for out, seed in ((a, 3), (b, 3), (c, 4)):
         train_remover(tiny_dataset_320, out, steps=4, batch=4, crop=32, seed=seed, device="cpu", threads=1,
@@ -83,6 +85,19 @@ def test_training_is_deterministic_given_the_seed(tiny_dataset_320, tmp_path):
     sa, sb, sc = (torch.load(p, weights_only=True)["state_dict"] for p in (a, b, c))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+    # crops drawn by two spawned worker processes ahead of the network: the same weights, bit for bit
+    d = tmp_path / "d.pt"
+    p = datagen("train-remover", tiny_dataset_320, "--out", d, "--steps", "4", "--batch", "4", "--crop", "32", "--seed",
+                "3", "--device", "cpu", "--threads", "1", "--workers", "2", "--no-progress")
+    assert "(2 crop worker(s))" in p.stdout
+    notes = load_remover(d, "cpu")[2]
+    sd = torch.load(d, weights_only=True)["state_dict"]
+    assert all(torch.equal(sa[k], sd[k]) for k in sa) and notes["loader_workers"] == 2
+    _assert_exit_2(datagen("train-remover", tiny_dataset_320, "--out", tmp_path / "e.pt", "--workers", "many",
+                           check=False), "--workers", "auto")
+    from datagen.inpaint.remover_train import auto_loader_workers
+    cores, cpu = os.cpu_count() or 1, torch.device("cpu")  # auto: on a CPU the cores torch's threads leave
+    assert auto_loader_workers(cpu, 0) == 0 and auto_loader_workers(cpu, 1) == min(8, cores - 1)
 
 
 def test_training_on_several_renders_with_other_widths(tiny_dataset_320, tmp_path):
