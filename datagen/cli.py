@@ -339,7 +339,7 @@ def cmd_train_remover(a) -> int:
     from .inpaint.remover_train import train_remover
     n = train_remover(a.dataset, a.out, a.steps, a.batch, a.crop, a.lr, a.seed, a.device, a.split, a.variants,
                       a.reach, a.threads, progress=not a.no_progress, widths=a.widths,
-                      workers=None if a.workers == "auto" else a.workers)
+                      workers=a.workers)
     print(f"train-remover: {n['pairs']} twin pairs ({', '.join(n['variants'])}) of {', '.join(a.dataset)}, {n['steps']} steps "
           f"on {n['device']} in {n['seconds']:.0f} s ({n['loader_workers']} crop worker(s)); PSNR on 64 check crops (support): raw "
           f"{n['check_crops_psnr_raw']:.2f} dB -> {n['check_crops_psnr_model']:.2f} dB -> {a.out}")
@@ -347,10 +347,11 @@ def cmd_train_remover(a) -> int:
 
 
 def _auto_or(kind):
-    """An argparse type taking 'auto' or what `kind` takes."""
+    """An argparse type taking 'auto' (None: the callee picks) or what `kind` takes. argparse passes a
+    string default through it too, so default="auto" arrives as None and prints as auto in --help."""
     def parse(s: str):
         if s == "auto":
-            return s
+            return None
         try:
             return kind(s)
         except argparse.ArgumentTypeError as e:
