@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from .errors import DatagenError
-from .guard import MAX_IDS, MAX_SEED, float_in, int_in
+from .guard import MAX_IDS, MAX_SEED, check_out, float_in, int_in, output_lock
 
 EPOCHS = int_in(1, 10_000, " epochs")
 SEED = int_in(0, MAX_SEED, " (a 32-bit seed)")
@@ -185,12 +185,14 @@ def _add_image_stats(sub) -> None:
 
 def cmd_objects(a) -> int:
     from .objects import build_shipped_library, build_unseen_library
-    if a.unseen:
-        out = build_unseen_library(Path(a.out))
-        print(f"unseen objects written to {out}, their camera to {Path(a.out) / 'camera.json'} "
-              f"(datagen render blender_scenes/bop_pbr.yaml --bop-dataset {a.out})")
-        return 0
-    out = build_shipped_library(Path(a.out) / "models" if not str(a.out).endswith("models") else Path(a.out))
+    root = check_out(a.out, "--out")
+    with output_lock(root):
+        if a.unseen:
+            out = build_unseen_library(root)
+            print(f"unseen objects written to {out}, their camera to {root / 'camera.json'} "
+                  f"(datagen render blender_scenes/bop_pbr.yaml --bop-dataset {a.out})")
+            return 0
+        out = build_shipped_library(root / "models" if not str(a.out).endswith("models") else root)
     print(f"objects written to {out}")
     return 0
 
@@ -277,7 +279,8 @@ def _add_inpaint(sub) -> None:
     from .inpaint.backends import BACKENDS
     from .inpaint.driver import DEFAULT_BACKEND, DEFAULT_MODE
     from .inpaint.passes import MODES
-    i = _command(sub, "inpaint", "remove markers: pass 1 with M4, pass 2 with M8",
+    i = _command(sub, "inpaint", f"remove markers: the {DEFAULT_BACKEND} remover (the default) in one pass over M0, "
+                 f"M4 and M8, or a classical backend in two passes (M4, then M8 as --mode says)",
                  "datagen inpaint output/default --report output/fidelity", cmd_inpaint)
     i.add_argument("dataset", help="BOP dataset root (masks made with `datagen masks`)")
     i.add_argument("--split", default="train_pbr", help="split folder")

@@ -6,7 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .bop.reader import find_image
+from .bop.reader import camera_K, find_image
 from .fileio import read_image, read_json, write_image_atomic
 from .geometry import project
 
@@ -16,9 +16,8 @@ TWINS = (("rgb", None), ("rgb_marker", "marker"), ("rgb_markeraug", "markeraug")
 def annotate_view(scene_dir: Path, im_id: int, tile_w: int = 480) -> np.ndarray:
     """One row: no markers | fixed markers | random markers, each annotated."""
     gt = read_json(scene_dir / "scene_gt.json")[str(im_id)]
-    cam = read_json(scene_dir / "scene_camera.json")[str(im_id)]
+    K, _ = camera_K(read_json(scene_dir / "scene_camera.json"), str(im_id), scene_dir / "scene_camera.json")
     markers = read_json(scene_dir / "scene_markers.json")[str(im_id)]
-    K = np.array(cam["cam_K"]).reshape(3, 3)
     tiles = []
     for folder, variant in TWINS:
         img = read_image(find_image(scene_dir, folder, im_id) or scene_dir / folder / f"{im_id:06d}.png").copy()

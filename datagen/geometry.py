@@ -136,6 +136,42 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
 ROTATION_TOL = 2e-2
 
 
+# What a real camera can be: a field of view between these (a 0.5 degree telephoto to a 170 degree
+# fisheye, undistorted), square-ish pixels and a principal point near the image. A K outside them is
+# a unit or typing slip (fx in metres, a K of another image size), and renders or predicts nonsense.
+FOV_DEG = (0.5, 170.0)
+ASPECT = (0.25, 4.0)  # fy / fx
+PP_MARGIN = 0.5  # the principal point within half the image beyond each edge
+
+
+def intrinsics_problem(fx, fy, cx, cy, width=None, height=None) -> str | None:
+    """Why (fx, fy, cx, cy) is no camera for an image of width x height (None: size unknown), or None.
+    The one check every reader of a K uses (camera.json, scene_camera.json's cam_K, the recipe)."""
+    try:
+        v = np.array([fx, fy, cx, cy], float)
+    except (TypeError, ValueError):
+        return f"fx, fy, cx, cy must be numbers, got {[fx, fy, cx, cy]}"
+    if not np.isfinite(v).all():
+        return f"fx={fx}, fy={fy}, cx={cx}, cy={cy} must be finite"
+    if fx <= 0 or fy <= 0:
+        return f"fx={fx:g} and fy={fy:g} must be > 0 (focal lengths in pixels)"
+    if not ASPECT[0] <= fy / fx <= ASPECT[1]:
+        return f"fy / fx = {fy / fx:.3g} is no camera's pixel aspect (expected {ASPECT[0]:g}..{ASPECT[1]:g})"
+    if width is None or height is None:
+        return None
+    for f, n, axis in ((fx, width, "horizontal"), (fy, height, "vertical")):
+        fov = float(np.degrees(2 * np.arctan2(n / 2, f)))
+        if not FOV_DEG[0] <= fov <= FOV_DEG[1]:
+            return (f"f{'x' if axis == 'horizontal' else 'y'}={f:g} px gives a {axis} field of view of {fov:.3g} "
+                    f"degrees on {width}x{height} images (a camera has {FOV_DEG[0]:g}..{FOV_DEG[1]:g}): focal "
+                    f"lengths are in pixels of this image size")
+    for c, n, name in ((cx, width, "cx"), (cy, height, "cy")):
+        if not -PP_MARGIN * n <= c <= (1 + PP_MARGIN) * n:
+            return (f"{name}={c:g} puts the principal point far outside the {width}x{height} image (expected "
+                    f"{-PP_MARGIN * n:g}..{(1 + PP_MARGIN) * n:g} px)")
+    return None
+
+
 def rotation_problem(R, tol: float = ROTATION_TOL) -> str | None:
     """Why R is not a rotation matrix (wrong size, non-finite, not orthonormal, a reflection), or None.
     Metrics computed from a non-rotation are numbers with no meaning, so readers refuse them."""

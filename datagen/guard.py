@@ -203,6 +203,26 @@ def output_lock(folder: str | Path, lock_file: str | Path | None = None):
                 break
 
 
+def check_idle(folder: str | Path, option: str = "dataset") -> None:
+    """A reader's check that no writer holds the folder's lock (`datagen render` adding scenes, masks,
+    inpaint): scenes appear whole, but a listing taken mid-render is of a dataset that is not done. The
+    lock is tested, not taken, so any number of readers share a dataset."""
+    path = Path(folder) / LOCK
+    if holds_lock(folder) or not path.is_file():
+        return
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return  # released and removed since
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise DatagenError(f"{option} {folder}: is being written by {_holder(path)} (lock {path}); wait for it to "
+                           f"finish, then rerun") from None
+    finally:
+        os.close(fd)
+
+
 def holds_lock(folder: str | Path, lock_file: str | Path | None = None) -> bool:
     return str(Path(lock_file or Path(folder) / LOCK).resolve()) in _HELD
 

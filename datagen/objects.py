@@ -8,7 +8,11 @@ YCB-V's) loads the same way, and objects without a stored layout get one generat
 """
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -21,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from . import procedural
 from .errors import DatagenError
 from .fileio import read_json, write_image_atomic, write_json_atomic
+from .guard import check_own_files, file_digest, record_own_files
 from .ply import MeshData, read_ply, write_ply
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
@@ -196,7 +201,11 @@ def build_shipped_library(out_dir: Path, marker_radius: float = 6.0) -> Path:
         "mug": lambda: (procedural.mug_mesh(), None),
         "woodblock": lambda: (procedural.wood_block_mesh(), None),
     }
-    return _write_library(out_dir, {name: builders[name] for name in SHIPPED}, marker_radius)
+    out_dir = Path(out_dir)
+    with _staged(out_dir) as tmp:
+        _write_library(tmp, {name: builders[name] for name in SHIPPED}, marker_radius)
+        _publish([(tmp, out_dir)])
+    return out_dir
 
 
 # Objects no shipped recipe renders, so no shipped model trained on: the learned remover's held-out
@@ -214,9 +223,13 @@ def build_unseen_library(out: Path, marker_radius: float = 6.0) -> Path:
         "bottle": lambda: (procedural.bottle_mesh(), None),
         "book": lambda: procedural.carton(procedural.BOOK, "book"),
     }
-    models = _write_library(Path(out) / "models", {name: builders[name] for name in UNSEEN}, marker_radius)
-    write_json_atomic(Path(out) / "camera.json", UNSEEN_CAMERA)
-    return models
+    out = Path(out)
+    with _staged(out) as tmp:
+        _write_library(tmp / "models", {name: builders[name] for name in UNSEEN}, marker_radius)
+        (tmp / "top").mkdir()
+        write_json_atomic(tmp / "top" / "camera.json", UNSEEN_CAMERA)
+        _publish([(tmp / "models", out / "models"), (tmp / "top", out)])
+    return out / "models"
 
 
 def _write_library(out_dir: Path, builders: dict, marker_radius: float) -> Path:
@@ -241,6 +254,33 @@ def _write_library(out_dir: Path, builders: dict, marker_radius: float) -> Path:
     write_json_atomic(out_dir / "names.json", names)
     write_json_atomic(out_dir / "markers.json", markers)
     return out_dir
+
+
+@contextmanager
+def _staged(out: Path):
+    """A temporary folder beside `out` for the files before they are published (removed after)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.objects_", dir=out.parent))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _publish(pairs: list[tuple[Path, Path]]) -> None:
+    """Move each staged folder's files into its destination. A file there already is replaced only when
+    `datagen objects` wrote it itself (unchanged since) or it holds the same bytes: a user's model or a
+    dataset's models_info.json of the same name is named, and nothing is written."""
+    for src, dst in pairs:
+        names = sorted(p.name for p in src.iterdir())
+        same = [n for n in names if (dst / n).is_file() and file_digest(dst / n) == file_digest(src / n)]
+        check_own_files(dst, [n for n in names if n not in same], "objects")
+    for src, dst in pairs:
+        names = sorted(p.name for p in src.iterdir())
+        dst.mkdir(parents=True, exist_ok=True)
+        for n in names:
+            os.replace(src / n, dst / n)
+        record_own_files(dst, names, "objects")
 
 
 class ObjectLibrary:

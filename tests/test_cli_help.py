@@ -33,3 +33,12 @@ def test_help_shows_defaults_and_a_working_example(name):
     assert argv[:2] == ["datagen", name]
     args = parser.parse_args(argv[1:])  # the example is a valid command line
     assert args.func is c.get_default("func")
+
+
+def test_inpaint_says_what_its_default_does():
+    """The default backend (the learned remover) runs one joint pass over M0, M4 and M8; the two passes
+    (M4, then M8) are the classical backends'."""
+    from datagen.inpaint.driver import DEFAULT_BACKEND
+    text = " ".join(build_parser().format_help().split())
+    assert DEFAULT_BACKEND == "learned" and "the learned remover (the default) in one pass over M0, M4 and M8" in text
+    assert "remove markers: pass 1 with M4, pass 2 with M8" not in text

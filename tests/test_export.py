@@ -350,7 +350,7 @@ def test_gdrn_configs_keep_every_resolution_at_its_own_size(tiny_dataset_320, tm
             assert (ref["width"], ref["height"]) == (w, h)
             md = (out / "TRAINING.md").read_text()
             assert f"`INPUT.MIN_SIZE_TRAIN=({h},)`, `INPUT.MAX_SIZE_TRAIN={w}`" in md and f"{w}x{h} pixels" in md
-            assert '"pytorch_lightning==1.7.7" "torchmetrics<0.12"' in md and "lite.wrappers" in md
+            assert '"pytorch_lightning==1.7.7" "torchmetrics<0.12"' in md and "lite.wrappers" in md and '"pip<24.1"' in md
             assert "exit 0" in md and '! grep -q "An error has been caught" train_dgsize.log' in md
 
 

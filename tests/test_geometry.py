@@ -44,3 +44,25 @@ def test_blender_camera_from_K_centred_principal_point_has_no_shift():
     q = blender_camera_from_K(Intrinsics(500, 400, 329.5, 229.5, 640, 480))
     assert q.shift_x == pytest.approx(-10 / 640) and q.shift_y == pytest.approx(-10 / (640 * 0.8))
     assert q.pixel_aspect_y / q.pixel_aspect_x == pytest.approx(500 / 400)
+
+
+def test_one_camera_check_for_every_reader_of_a_K():
+    """`intrinsics_problem` (camera.json, cam_K, the recipe) accepts real cameras, among them a 640x480 LM-O
+    K, a telephoto and fx != fy with the principal point off centre, and names what is wrong with the rest."""
+    from datagen.bop.reader import check_K
+    from datagen.errors import DatagenError
+    from datagen.geometry import intrinsics_problem
+    for cam in [(572.4, 573.6, 325.3, 242.0, 640, 480), (8000.0, 8000.0, 320, 240, 640, 480),
+                (75.0, 82.5, 42.2, 27.6, 80, 60), (100.0, 100.0, -10.0, 250.0, 320, 240)]:
+        assert intrinsics_problem(*cam) is None, cam
+    bad = {(1e30, 1e30, 320, 240): "field of view", (1e-9, 1e-9, 320, 240): "field of view",
+           (600, 600, -1e6, 240): "cx=-1e+06", (600, 600, 320, 1e6): "cy=1e+06", (0, 600, 320, 240): "> 0",
+           (600, 100, 320, 240): "aspect", (float("nan"), 600, 320, 240): "finite", ("a", 600, 320, 240): "numbers"}
+    for (fx, fy, cx, cy), needle in bad.items():
+        assert needle in (intrinsics_problem(fx, fy, cx, cy, 640, 480) or ""), (fx, fy, cx, cy)
+    K = [572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, 1]
+    assert np.allclose(check_K(K, "f", (640, 480)), np.reshape(K, (3, 3)))
+    for raw, needle in ([K[:8], "8 number"], [[0] * 9, "pinhole"], [["x"] * 9, "not a list of numbers"], [None, "not a list of numbers"],
+                        [[*K[:8], 2], "pinhole"]):
+        with pytest.raises(DatagenError, match=needle):
+            check_K(raw, "f: image 0")

@@ -363,6 +363,18 @@ def test_training_md_pins_setuptools_and_says_what_each_trainer_needs_built():
     md = {t: howto(t, "dgx", {"train_pbr": [0], "test": [0]}, {1: "teabox"}, 64, facts) for t in ("gdrnpp", "gdrnet")}
     for text in md.values():
         assert '"pytorch_lightning==1.7.7" "torchmetrics<0.12" "setuptools<81"' in text and "pkg_resources" in text
+        # pip 24.1+ rejects 1.7.7's metadata (torch>=1.9.*); mmcv 1.x and detectron2 build against what is installed
+        assert 'pip install "pip<24.1" "setuptools<81"' in text and "pip install --no-build-isolation" in text
+        assert "Python 3.10" in text and "python3.10 -m venv" in text and '"mmcv<2"' in text
+        assert text.index("pip install torch torchvision") < text.index('pip install "pip<24.1"')
+        # step 3 imports what training imports (main_gdrn.py) and makes a training sample
+        assert "python -c 'import core.gdrn_modeling.main_gdrn, mmcv;" in text and "ds[0]" in text
+        assert "VOCdevkit/VOC2012" in text and "CHANGE_BG_PROB=0" in text
     assert "compile_cpp_egl_renderer.sh" in md["gdrnpp"] and "engine_utils.py`, whose line 7" in md["gdrnpp"]
+    # their data_utils.py: `from collections import Sequence` (gone in 3.10); the renderer: EGL/GL, CUDA, PyOpenGL 3.1.7
+    assert "from collections.abc import Sequence; from collections import /' core/utils/data_utils.py" in md["gdrnpp"]
+    assert "collections.abc" not in md["gdrnet"] and "PyOpenGL" not in md["gdrnet"]
+    assert '"PyOpenGL==3.1.7"' in md["gdrnpp"] and "libassimp-dev libegl-dev libgl-dev" in md["gdrnpp"]
+    assert "find_package(CUDA REQUIRED)" in md["gdrnpp"] and "PyFrameObject" in md["gdrnpp"]
     assert "used with `TEST.USE_DEPTH_REFINE` or `DEBUG` only" not in md["gdrnpp"]
     assert "compile_cpp_egl_renderer.sh" not in md["gdrnet"] and "renderer need not be built" in md["gdrnet"]

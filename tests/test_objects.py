@@ -1,5 +1,6 @@
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,12 +15,40 @@ from conftest import datagen
 
 
 def _digest(folder: Path) -> dict:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+    """sha256 of a models folder's files (hidden names, i.e. the command's own record, left out)."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())
+            if p.is_file() and not p.name.startswith(".")}
 
 
 def test_datagen_objects_rebuilds_the_shipped_files_bit_identically(tmp_path):
     datagen("objects", "--out", tmp_path)
     assert _digest(tmp_path / "models") == _digest(DEFAULT_LIBRARY)
+
+
+def test_objects_never_replaces_a_users_models_and_reruns_over_its_own(tmp_path):
+    """A folder holding a user's obj_000001.ply and models_info.json (or a dataset's models/) is refused for
+    both libraries with nothing written; the command's own earlier output, or files of the same bytes (the
+    repository's objects/), are rebuilt in place; an empty --out is a message, not the current folder."""
+    user = tmp_path / "user" / "models"
+    user.mkdir(parents=True)
+    (user / "obj_000001.ply").write_text("my scan")
+    (user / "models_info.json").write_text("{}")
+    for flags in ([], ["--unseen"]):
+        p = datagen("objects", "--out", tmp_path / "user", *flags, check=False)
+        assert p.returncode == 2 and "obj_000001.ply" in p.stderr and "did not write" in p.stderr, p.stderr
+        assert sorted(q.name for q in (tmp_path / "user").rglob("*")) == ["models", "models_info.json", "obj_000001.ply"]
+        assert (user / "obj_000001.ply").read_text() == "my scan"
+    datagen("objects", "--out", tmp_path / "mine")
+    datagen("objects", "--out", tmp_path / "mine")  # its own files: rebuilt
+    same = tmp_path / "same" / "models"
+    shutil.copytree(DEFAULT_LIBRARY, same)  # the same bytes, no record (a checkout's objects/)
+    datagen("objects", "--out", tmp_path / "same")
+    assert _digest(same) == _digest(DEFAULT_LIBRARY)
+    (tmp_path / "mine" / "models" / "names.json").write_text("{}")  # changed since: the user's now
+    p = datagen("objects", "--out", tmp_path / "mine", check=False)
+    assert p.returncode == 2 and "names.json" in p.stderr
+    p = datagen("objects", "--out", "", check=False)
+    assert p.returncode == 2 and "--out '': empty" in p.stderr
 
 
 def test_unseen_objects_are_a_bop_dataset_that_no_shipped_recipe_renders(tmp_path):

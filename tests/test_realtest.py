@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -129,3 +130,103 @@ def test_real_test_scores_runs_on_photos_with_only_labels_and_another_camera(tin
     p = datagen("real-test", "--real", str(real), "--run", f"a={tmp_path / 'nothing'}", "--out", tmp_path / "r2",
                 check=False)
     assert p.returncode == 2 and "nothing is no finished `datagen train` run" in p.stderr and not (tmp_path / "r2").exists()
+
+
+def _csv_poses(path) -> list[tuple]:
+    """A results CSV's rows without the time column (which differs between any two runs)."""
+    rows = Path(path).read_text().splitlines()[1:]
+    return [tuple(r.split(",")[:6]) for r in rows]
+
+
+@pytest.mark.slow
+def test_real_test_never_reports_one_run_under_another_name_nor_touches_what_it_did_not_write(tiny_dataset_320,
+                                                                                             tmp_path):
+    """Labels that sanitise alike (`x/y`, `x_y`) each report their own run; the same label given another
+    run is predicted again (its weights differ by content, whatever the files' times); a --out holding a
+    user's files, or a run's own training dataset, is refused with nothing written; and every bad label,
+    camera or image of the real split is named in the user's split, never in the view's copy."""
+    from datagen.errors import DatagenError
+    from datagen.pose.realcompare import parse_runs, run_real_test
+    from datagen.pose.train import train
+    from conftest import datagen
+    real, _ = _photo_split(tiny_dataset_320, tmp_path / "photos", {1: 7, 2: 3})
+    runs = []
+    for seed in (0, 1):
+        runs.append(tmp_path / f"run{seed}")
+        train(tiny_dataset_320, runs[-1], epochs=1, seed=seed, device="cpu", progress=False)
+
+    def rt(out, *specs):
+        return run_real_test(parse_runs(list(specs)), f"{real}:test", out, "cpu", floor=False)
+
+    def poses(summary, label):
+        return _csv_poses(summary["tables"][label]["csv"][0])
+    alone = [poses(rt(tmp_path / f"alone{i}", f"a={r}"), "a") for i, r in enumerate(runs)]
+    assert alone[0] != alone[1]  # two seeds: two sets of poses
+    both = rt(tmp_path / "both", f"x/y={runs[0]}", f"x_y={runs[1]}")
+    assert poses(both, "x/y") == alone[0] and poses(both, "x_y") == alone[1]
+    assert len(set(both["tables"]["x/y"]["csv"] + both["tables"]["x_y"]["csv"])) == 2
+    rt(tmp_path / "again", f"a={runs[0]}")
+    assert poses(rt(tmp_path / "again", f"a={runs[1]}"), "a") == alone[1]  # run1's model.pt is older than the CSV
+
+    # a user's folder, and a run's own training dataset: refused, nothing written or removed
+    user = tmp_path / "user"
+    for rel, text in (("view/my_notes.txt", "notes"), ("real_test.md", "mine"), ("results/a-0.csv", "mine")):
+        (user / rel).parent.mkdir(parents=True, exist_ok=True)
+        (user / rel).write_text(text)
+    before = {p: p.read_bytes() for p in user.rglob("*") if p.is_file()}
+    p = datagen("real-test", "--real", f"{real}:test", "--run", f"a={runs[0]}", "--out", user, "--device", "cpu",
+                check=False)
+    assert p.returncode == 2 and "view/my_notes.txt" in p.stderr and "did not write" in p.stderr, p.stderr
+    assert {q: q.read_bytes() for q in user.rglob("*") if q.is_file()} == before
+    listing = sorted(tiny_dataset_320.rglob("*"))
+    for out in (tiny_dataset_320, tiny_dataset_320 / "sub"):
+        with pytest.raises(DatagenError, match="inside the input"):
+            rt(out, f"a={runs[0]}")
+    assert sorted(tiny_dataset_320.rglob("*")) == listing
+    # our own folder with a user's file added: refused too; without it, it reruns
+    (tmp_path / "again" / "view" / "notes.txt").write_text("x")
+    with pytest.raises(DatagenError, match="view/notes.txt"):
+        rt(tmp_path / "again", f"a={runs[1]}")
+    (tmp_path / "again" / "view" / "notes.txt").unlink()
+    rt(tmp_path / "again", f"a={runs[1]}")
+
+    # every bad input of the real split: a message naming the user's file and the field, nothing written
+    def first(sd, name):
+        body = json.loads((sd / name).read_text())
+        return body, body[min(body, key=int)]
+
+    def edit(name, change):
+        def do(sd):
+            body, entry = first(sd, name)
+            change(entry)
+            (sd / name).write_text(json.dumps(body))
+        return do
+    cases = {
+        "cam_K NaN": (edit("scene_camera.json", lambda c: c.update(cam_K=[float("nan")] * 9)), "scene_camera.json", "finite"),
+        "cam_K zeros": (edit("scene_camera.json", lambda c: c.update(cam_K=[0] * 9)), "scene_camera.json", "pinhole"),
+        "fx 0": (edit("scene_camera.json", lambda c: c["cam_K"].__setitem__(0, 0)), "scene_camera.json", "> 0"),
+        "fx = fy = 1e30": (edit("scene_camera.json", lambda c: c["cam_K"].__setitem__(slice(0, 5, 4), [1e30, 1e30])),
+                           "scene_camera.json", "field of view"),
+        "8 numbers": (edit("scene_camera.json", lambda c: c.update(cam_K=c["cam_K"][:8])), "scene_camera.json", "8 number(s)"),
+        "strings": (edit("scene_camera.json", lambda c: c.update(cam_K=["a"] * 9)), "scene_camera.json", "not a list of numbers"),
+        "no cam_K": (edit("scene_camera.json", lambda c: c.pop("cam_K")), "scene_camera.json", "cam_K"),
+        "bbox NaN": (edit("scene_gt_info.json", lambda i: i[0].update(bbox_visib=[float("nan")] * 4)),
+                     "scene_gt_info.json", "bbox_visib"),
+        "R x 1.01": (edit("scene_gt.json", lambda g: g[0].update(cam_R_m2c=[x * 1.01 for x in g[0]["cam_R_m2c"]])),
+                     "scene_gt.json", "not a rotation"),
+        "R NaN": (edit("scene_gt.json", lambda g: g[0].update(cam_R_m2c=[float("nan")] * 9)), "scene_gt.json", "finite"),
+        "rgb missing": (lambda sd: sorted((sd / "rgb").iterdir())[0].unlink(), "rgb", "missing"),
+        "rgb truncated": (lambda sd: (lambda f: f.write_bytes(f.read_bytes()[:200]))(sorted((sd / "rgb").iterdir())[0]),
+                          "rgb/", "not a readable image"),
+    }
+    for i, (what, (change, file, needle)) in enumerate(cases.items()):
+        bad = tmp_path / f"bad{i}"
+        shutil.copytree(real, bad)
+        sd = bad / "test" / "000000"
+        change(sd)
+        out = tmp_path / f"bad_out{i}"
+        with pytest.raises(DatagenError) as e:
+            run_real_test(parse_runs([f"a={runs[0]}"]), f"{bad}:test", out, "cpu", floor=False)
+        msg = str(e.value)
+        assert str(sd / file) in msg and needle in msg and "/view/" not in msg, (what, msg)
+        assert not out.exists(), what

@@ -89,15 +89,53 @@ def test_training_is_deterministic_given_the_seed(tiny_dataset_320, tmp_path):
     d = tmp_path / "d.pt"
     p = datagen("train-remover", tiny_dataset_320, "--out", d, "--steps", "4", "--batch", "4", "--crop", "32", "--seed",
                 "3", "--device", "cpu", "--threads", "1", "--workers", "2", "--no-progress")
-    assert "(2 crop worker(s))" in p.stdout
+    used = min(2, len(os.sched_getaffinity(0)))  # at most a worker per core
+    assert f"({used} crop worker(s))" in p.stdout
     notes = load_remover(d, "cpu")[2]
     sd = torch.load(d, weights_only=True)["state_dict"]
-    assert all(torch.equal(sa[k], sd[k]) for k in sa) and notes["loader_workers"] == 2
+    assert all(torch.equal(sa[k], sd[k]) for k in sa) and notes["loader_workers"] == used
     _assert_exit_2(datagen("train-remover", tiny_dataset_320, "--out", tmp_path / "e.pt", "--workers", "many",
                            check=False), "--workers", "auto")
     from datagen.inpaint.remover_train import auto_loader_workers
     cores, cpu = os.cpu_count() or 1, torch.device("cpu")  # auto: on a CPU the cores torch's threads leave
     assert auto_loader_workers(cpu, 0) == 0 and auto_loader_workers(cpu, 1) == min(8, cores - 1)
+
+
+def test_any_step_count_trains_workers_are_capped_and_a_render_being_written_is_not_read(tiny_dataset_320,
+                                                                                            tmp_path):
+    """20 steps (a warm-up of 5 % is one step, which torch's one-cycle schedule divides by) train; 64 crop
+    workers on this machine's cores become one per core at most, said on stderr, with the same weights; and
+    while a writer holds the dataset's lock (`datagen render` adding scenes), train-remover and train refuse
+    to read it, naming the holder."""
+    import fcntl
+
+    from datagen.guard import LOCK
+    from datagen.inpaint.remover_train import warmup_fraction
+    assert all(warmup_fraction(n) * n > 1 and warmup_fraction(n) < 1 for n in range(2, 100))
+    for steps in (1, 2, 20):
+        train_remover(tiny_dataset_320, tmp_path / f"s{steps}.pt", steps=steps, batch=2, crop=32, device="cpu",
+                      threads=1, progress=False)
+    cores = len(os.sched_getaffinity(0))
+    p = datagen("train-remover", tiny_dataset_320, "--out", tmp_path / "w.pt", "--steps", "2", "--batch", "2",
+                "--crop", "32", "--device", "cpu", "--threads", "1", "--workers", "64", "--no-progress")
+    assert f"64 asked, {min(64, cores)} used: {cores} core(s)" in p.stderr, p.stderr
+    assert load_remover(tmp_path / "w.pt", "cpu")[2]["loader_workers"] == min(64, cores)
+    w = torch.load(tmp_path / "w.pt", weights_only=True)["state_dict"]
+    s2 = torch.load(tmp_path / "s2.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(w[k], s2[k]) for k in w), max(float((w[k].float() - s2[k].float()).abs().max()) for k in w)
+    lock = tiny_dataset_320 / LOCK
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT)
+    try:
+        os.write(fd, b"process 1 (datagen render)\n")
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        for args in (["train-remover", tiny_dataset_320, "--out", tmp_path / "x.pt", "--steps", "2"],
+                     ["train", tiny_dataset_320, "--out", tmp_path / "run", "--epochs", "1"]):
+            p = datagen(*args, "--no-progress", check=False)
+            assert p.returncode == 2 and "is being written by process 1 (datagen render)" in p.stderr, p.stderr
+        assert not (tmp_path / "x.pt").exists() and not (tmp_path / "run").exists()
+    finally:
+        os.close(fd)
+        lock.unlink()
 
 
 def test_training_on_several_renders_with_other_widths(tiny_dataset_320, tmp_path):

@@ -489,3 +489,22 @@ def test_distractors_from_another_models_folder_render_where_scene_world_says(tm
     bad = tmp_path / "bad"
     p = datagen("render", _recipe_variant(tmp_path, edit), "--out", bad, "--no-progress", check=False)
     _assert_fails(p, "models_info.json: not found", "objects.distractors.models_dir", out=bad)
+
+
+def test_a_bop_dataset_camera_that_is_no_camera_is_named_before_anything_is_written(tmp_path):
+    """`render --bop-dataset B` reads B/camera.json through the check every reader of a K shares: strings,
+    a JSON list, focal lengths of 1e30 or 1e-9 px, a principal point a million pixels off and a width of
+    320.7 are each a message naming the file and the field, and --out is never created."""
+    bop = tmp_path / "B"
+    shutil.copytree(ROOT / "objects" / "models", bop / "models")
+    good = {"fx": 300.0, "fy": 300.0, "cx": 159.5, "cy": 119.5, "width": 320, "height": 240, "depth_scale": 0.1}
+    cases = [({**good, "fx": "abc"}, "field 'fx' is 'abc', not a number"), ([1, 2, 3], "JSON list, not an object"),
+             ({**good, "fx": 1e30, "fy": 1e30}, "field of view"), ({**good, "cx": -1e6}, "cx=-1e+06"),
+             ({**good, "fx": 1e-9, "fy": 1e-9}, "field of view"), ({**good, "width": 320.7}, "not a whole number")]
+    for cam, needle in cases:
+        (bop / "camera.json").write_text(json.dumps(cam))
+        out = tmp_path / "o"
+        p = datagen("render", ROOT / "blender_scenes" / "bop_pbr.yaml", "--bop-dataset", bop, "--out", out,
+                    "--scenes", "1", "--views", "1", "--no-progress", check=False)
+        _assert_fails(p, str(bop / "camera.json"), needle)
+        assert p.returncode == 2 and not out.exists(), (cam, p.stderr)

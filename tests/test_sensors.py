@@ -414,8 +414,9 @@ def test_metering_brings_the_mean_to_middle_grey_whatever_a_lamp_in_view_does():
 
 
 def test_a_camera_render_from_before_auto_exposure_resumes_unmetered_only(sensor_dataset, tmp_path):
-    """A realistic-camera recipe.yaml from before `sensor.rgb.auto_exposure` metered nothing: it resumes
-    with metering off, and resuming it with today's default (metering on) is refused by the field's name."""
+    """A realistic-camera recipe.yaml from before `sensor.rgb.auto_exposure` metered nothing: the recipe it
+    was made with (no such field) resumes it as it was made, metering off (docs/render.md); asking for
+    metering is refused by the field's name, and `auto_exposure: false` is accepted."""
     old = tmp_path / "old"
     shutil.copytree(sensor_dataset, old)
     body = yaml.safe_load((old / "recipe.yaml").read_text())
@@ -428,7 +429,11 @@ def test_a_camera_render_from_before_auto_exposure_resumes_unmetered_only(sensor
         rec = tmp_path / "r.yaml"
         rec.write_text(yaml.safe_dump(data))
         return datagen("render", rec, "--out", old, "--resolution", "160x120", "--no-progress", check=False)
+    written = (old / "recipe.yaml").read_bytes()
     p = rerun(CAMERA)
+    assert p.returncode == 0 and "resuming as it was made (auto_exposure: false" in p.stderr, p.stderr
+    assert (old / "recipe.yaml").read_bytes() == written
+    p = rerun({**CAMERA, "auto_exposure": True})
     assert p.returncode == 2 and "sensor.rgb.auto_exposure" in p.stderr, p.stderr
     p = rerun({**CAMERA, "auto_exposure": False})
     assert p.returncode == 0, p.stderr

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import DatagenError
 from ..fileio import read_json
-from ..geometry import rotation_problem
+from ..geometry import Intrinsics, intrinsics_problem, rotation_problem
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
@@ -47,12 +47,38 @@ def read_depth_mm(path: Path, depth_scale: float) -> np.ndarray:
     return d.astype(np.float64) * depth_scale
 
 
-def camera_K(scene_camera: dict, im_key: str, file: Path) -> tuple[np.ndarray, float]:
+def check_K(raw, where: str, size: tuple[int, int] | None = None) -> np.ndarray:
+    """A scene_camera.json cam_K as a 3x3 pinhole matrix, checked by `intrinsics_problem` (against the
+    image size when known): every reader of a K refuses one that is no camera, naming `where`."""
+    fix = "cam_K is 9 numbers, row-major [fx, 0, cx, 0, fy, cy, 0, 0, 1], in pixels of this image"
+    try:
+        if not isinstance(raw, (list, tuple, np.ndarray)):
+            raise TypeError
+        K = np.array(raw, float)
+    except (TypeError, ValueError):
+        raise DatagenError(f"{where}: cam_K {str(raw)[:80]} is not a list of numbers; {fix}") from None
+    if K.size != 9:
+        raise DatagenError(f"{where}: cam_K has {K.size} number(s); {fix}")
+    K = K.reshape(3, 3)
+    if np.isfinite(K).all() and (K[1, 0] != 0 or np.abs(K[2] - [0, 0, 1]).max() > 1e-9):
+        raise DatagenError(f"{where}: cam_K {K.ravel().tolist()} is no pinhole matrix (its last row must be 0, 0, 1 "
+                           f"and K[1][0] 0); {fix}")
+    problem = intrinsics_problem(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *(size or (None, None)))
+    if problem:
+        raise DatagenError(f"{where}: cam_K {problem}; {fix}")
+    return K
+
+
+def camera_K(scene_camera: dict, im_key: str, file: Path, size: tuple[int, int] | None = None
+             ) -> tuple[np.ndarray, float]:
     try:
         cam = scene_camera[im_key]
-        K = np.array(cam["cam_K"], float).reshape(3, 3)
+        raw = cam["cam_K"]
     except KeyError as e:
         raise DatagenError(f"{file}: image {im_key}: field {e} missing (cam_K is required)") from None
+    except TypeError:
+        raise DatagenError(f"{file}: image {im_key}: must be an object with cam_K") from None
+    K = check_K(raw, f"{file}: image {im_key}", size)
     dist = cam.get("cam_dist") or cam.get("dist")
     if dist is not None and np.any(np.abs(np.asarray(dist, float)) > 0):
         raise DatagenError(f"{file}: image {im_key} has lens distortion {list(dist)}; datagen assumes undistorted "
@@ -60,6 +86,30 @@ def camera_K(scene_camera: dict, im_key: str, file: Path) -> tuple[np.ndarray, f
                            f"COLMAP reconstruction, or cv2.undistort with the same coefficients) and remove the "
                            f"distortion field")
     return K, float(cam.get("depth_scale", 1.0))
+
+
+def camera_json_intrinsics(cfile: Path) -> Intrinsics:
+    """A BOP camera.json (fx, fy, cx, cy: numbers; width, height: whole pixels) as Intrinsics, checked
+    like every other K (`intrinsics_problem`), before anything is written from it."""
+    cam = read_json(cfile)
+    fix = "a BOP camera.json is an object with fx, fy, cx, cy (pixels) and width, height (whole pixels)"
+    if not isinstance(cam, dict):
+        raise DatagenError(f"{cfile}: holds a JSON {type(cam).__name__}, not an object; {fix}")
+    missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in cam]
+    if missing:
+        raise DatagenError(f"{cfile}: field(s) {', '.join(missing)} missing; {fix}")
+    for k in ("fx", "fy", "cx", "cy", "width", "height"):
+        if isinstance(cam[k], bool) or not isinstance(cam[k], (int, float)):
+            raise DatagenError(f"{cfile}: field '{k}' is {cam[k]!r}, not a number; {fix}")
+    for k in ("width", "height"):
+        if not (np.isfinite(cam[k]) and cam[k] == int(cam[k])):
+            raise DatagenError(f"{cfile}: field '{k}' is {cam[k]!r}, not a whole number of pixels; {fix}")
+    intr = Intrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
+                      int(cam["width"]), int(cam["height"]))
+    problem = intrinsics_problem(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    if problem:
+        raise DatagenError(f"{cfile}: {problem}; {fix}")
+    return intr
 
 
 def check_dataset_camera(root: Path) -> None:

@@ -16,7 +16,7 @@ from PIL import Image
 from ..labels import bbox_xywh
 from ..errors import DatagenError
 from ..fileio import JSON_MAX_BYTES, check_size
-from ..geometry import rotation_problem
+from ..geometry import intrinsics_problem, rotation_problem
 from ..guard import content_changes
 from ..ply import PLY_MAX_BYTES, mesh_problem
 from .reader import find_image, list_splits
@@ -246,6 +246,12 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
         if not _floats(c.get("cam_K"), 9):
             rep.add(where_c, "cam_K must be 9 numbers")
             continue
+        Kc = np.array(c["cam_K"], float).reshape(3, 3)
+        size = (W, H) if isinstance(W, int) and isinstance(H, int) else (None, None)
+        problem = intrinsics_problem(Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], *size)
+        if problem:
+            rep.add(where_c, f"cam_K {problem}")
+            continue
         ds = c.get("depth_scale", cam.get("depth_scale"))
         if not isinstance(ds, (int, float)) or ds <= 0:
             rep.add(where_c, f"depth_scale {ds!r} must be a positive number")
@@ -339,9 +345,17 @@ def validate(root: str | Path, splits: list[str] | None = None, dataset: BopData
     rep = Report()
     check_content(root, rep)
     cam = _load_json(root / "camera.json", rep) or {}
-    for key in ("fx", "fy", "cx", "cy", "width", "height", "depth_scale"):
-        if not isinstance(cam.get(key), (int, float)):
-            rep.add(root / "camera.json", f"field '{key}' missing or not a number")
+    if not isinstance(cam, dict):
+        rep.add(root / "camera.json", "must be a JSON object with fx, fy, cx, cy, width, height, depth_scale")
+        cam = {}
+    bad = [key for key in ("fx", "fy", "cx", "cy", "width", "height", "depth_scale")
+           if not isinstance(cam.get(key), (int, float)) or isinstance(cam.get(key), bool)]
+    for key in bad:
+        rep.add(root / "camera.json", f"field '{key}' missing or not a number")
+    if not bad:
+        problem = intrinsics_problem(cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["width"], cam["height"])
+        if problem:
+            rep.add(root / "camera.json", problem)
     models = check_models(root, rep)
     if splits is None:
         splits = list_splits(root)

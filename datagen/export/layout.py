@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..bop.reader import find_image, label_pose, list_scenes, list_splits
+from ..bop.reader import camera_K, find_image, label_pose, list_scenes, list_splits
 from ..bop.validate import require_valid, validate
 from ..bop.writer import targets_file
 from ..errors import DatagenError
@@ -167,7 +167,7 @@ def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[in
         stats["images"] += 1
         if extra_part is None:
             continue
-        K = np.asarray(cams[k]["cam_K"], float).reshape(3, 3)
+        K, _ = camera_K(cams, k, sd / "scene_camera.json")
         for i, inst in enumerate(gt[k]):
             oid = id_map[inst["obj_id"]]
             R, t = label_pose(inst, f"{sd / 'scene_gt.json'}: image {k} instance {i}")

@@ -110,6 +110,11 @@ TRAINERS = {
         unknown='        raise ValueError("Unknown BOP dataset ({}).".format(dataset_name))',
         config_base="../lmo_pbr/convnext_a6_AugCosyAAEGray_BG05_mlL1_DMask_amodalClipBox_classAware_lmo.py",
         scripts="core/gdrn_modeling", heads="MODEL.POSE_NET", regions="MODEL.POSE_NET.GEO_HEAD.NUM_REGIONS",
+        loader="core/gdrn_modeling/datasets/data_loader.py",
+        req_fails="mmcv-full fails to build: \"Failed to build 'mmcv-full' when getting requirements to build wheel\"",
+        # what main_gdrn.py imports at start and their train loader at the first sample (imgaug), tested on 3.10
+        deps='"mmcv<2" "timm==0.6.7" "PyOpenGL==3.1.7" "pyassimp==4.1.3" einops fairscale imageio imgaug loguru '
+             'numba opencv-python pypng scikit-image scipy setproctitle six termcolor transforms3d',
         guards=[]),
     "gdrnet": dict(
         title="GDR-Net", repo="THU-DA-6D-Pose-Group/GDR-Net", commit="1be9fe7",
@@ -120,6 +125,10 @@ TRAINERS = {
         unknown='        raise ValueError("Unknown BOP dataset.")',
         config_base="../lmo/a6_cPnP_AugAAETrunc_BG0.5_lmo_real_pbr0.1_40e.py",
         scripts="core/gdrn_modeling", heads="MODEL.CDPN.ROT_HEAD", regions="MODEL.CDPN.ROT_HEAD.NUM_REGIONS",
+        loader="core/gdrn_modeling/data_loader.py",
+        req_fails="\"No matching distribution found for fastfunc\"",
+        deps='"mmcv<2" imageio imgaug loguru numba opencv-python pypng scikit-image scipy setproctitle six termcolor '
+             'transforms3d',
         # their dataset_factory imports lm_dataset_d2, which opens LM's image-set files at import time
         guards=[("core/gdrn_modeling/datasets/lm_dataset_d2.py", 546,
                  ["        im_ids = []", '        with open(cur_ann_file, "r") as f:'],
@@ -657,10 +666,28 @@ def _gdrn_howto(trainer: str, name: str, names: dict[int, str], scene_ids: dict,
     new = patch_files(trainer, name)
     changed = [t["factory"], PARAMS_FILE, t["test_utils"], EVAL_SCRIPT] + [g[0] for g in t["guards"]]
     factory_mod = t["factory"][:-3].replace("/", ".")
-    check = (f'python -c \'import mmcv; from detectron2.data import DatasetCatalog; '
-             f'from {factory_mod} import register_datasets_in_cfg; '
+    loader_mod = t["loader"][:-3].replace("/", ".")
+    # main_gdrn.py's imports (GDRNPP's renderer included), the splits, then one sample as their train loader makes it
+    check = (f'python -c \'import core.gdrn_modeling.main_gdrn, mmcv; from detectron2.data import DatasetCatalog; '
+             f'from {factory_mod} import register_datasets_in_cfg; from {loader_mod} import GDRN_DatasetFromList; '
              f'cfg = mmcv.Config.fromfile("configs/gdrn/{name}/{name}.py"); register_datasets_in_cfg(cfg); '
-             f'[print(n, len(DatasetCatalog.get(n)), "images") for n in cfg.DATASETS.TRAIN + cfg.DATASETS.TEST]\'')
+             f'[print(n, len(DatasetCatalog.get(n)), "images") for n in cfg.DATASETS.TRAIN + cfg.DATASETS.TEST]; '
+             f'ds = GDRN_DatasetFromList(cfg, split="train", lst=DatasetCatalog.get(cfg.DATASETS.TRAIN[0])); '
+             f'cfg.INPUT.CHANGE_BG_PROB and print(len(ds._bg_img_paths), "background images"); '
+             f'print("a training sample of", len(ds[0]), "fields")\'')
+    if trainer == "gdrnpp":
+        py_why = ("their renderer (below) does not compile on 3.11 and later, and torch 2.9 and later\n  "
+                  "have no wheels for 3.9")
+        fix_line = ("\n    cd $GDRN && sed -i '1s/^from collections import Sequence, /from collections.abc import "
+                    "Sequence; from collections import /' core/utils/data_utils.py")
+        fix_why = ("\n- the `sed` line: their `core/utils/data_utils.py` (imported by `main_gdrn.py`) starts with\n"
+                   "  `from collections import Sequence`, which Python 3.10 no longer has (ImportError: cannot import "
+                   "name\n  'Sequence' from 'collections'): it imports it from `collections.abc` instead, on the same "
+                   "line, so that\n  no line number changes (`git diff` shows it);")
+    else:
+        py_why = ("the version this was tested with (GDRNPP's renderer needs it), and torch 2.9 and later\n  "
+                  "have no wheels for 3.9")
+        fix_line = fix_why = ""
     objs = ", ".join(f"{i} {names[i]}" for i in sorted(names))
     sym = ", ".join(names[i] for i in facts["sym"]) or "none"
     w, h = facts["im_size"]
@@ -704,8 +731,15 @@ def _gdrn_howto(trainer: str, name: str, names: dict[int, str], scene_ids: dict,
 `lib.egl_renderer.egl_renderer_v3`, which loads the compiled `lib/egl_renderer/CppEGLRenderer` (and
 PyOpenGL and pyassimp): training and testing both fail at that import without it.
 
-    cd $GDRN && sh lib/egl_renderer/compile_cpp_egl_renderer.sh   # needs the EGL and OpenGL headers (e.g. libegl1-mesa-dev, libgl1-mesa-dev)
-    cd $GDRN && python -c "import lib.egl_renderer.egl_renderer_v3"   # prints nothing once it is built
+    sudo apt-get install -y build-essential cmake libassimp-dev libegl-dev libgl-dev
+    cd $GDRN && sh lib/egl_renderer/compile_cpp_egl_renderer.sh
+    cd $GDRN && python -c "import lib.egl_renderer.egl_renderer_v3"   # prints nothing (but warnings) once it is built
+
+The build also needs the CUDA toolkit (`nvcc`, in `/usr/local/cuda` or on `PATH`; their CMakeLists has
+`find_package(CUDA REQUIRED)`), best the CUDA version of your torch. It runs `cmake` and compiles their bundled
+pybind11 2.3.dev1, which fails on Python 3.11 and later (`invalid use of incomplete type 'PyFrameObject'`):
+hence Python 3.10. `libassimp-dev` is for pyassimp, which loads `libassimp.so` when the renderer is imported;
+`PyOpenGL==3.1.7` because with PyOpenGL 4.0.0 that import fails (`undefined symbol: eglBindAPI`).
 
 Nothing else of theirs needs building for this export: the FPS points (`models/fps_points.pkl`)
 and the xyz targets (`train_pbr/xyz_crop/`) come with it."""
@@ -740,11 +774,29 @@ shell where
 
     cd THIS_FOLDER && export EXPORT=$PWD   # this export
     export GDRN=/path/to/{t["repo"].split("/")[1]}   # your checkout of {t["title"]}
+    . $GDRN-venv/bin/activate   # its Python 3.10 environment, made by the install lines below (not before them)
 
-Install {t["title"]} as its README says, then the pins their code needs, which their requirements leave open:
+Install {t["title"]} with these lines, in this order, in a Python 3.10 environment (tested in fresh checkouts,
+starting from pip 26), and not with their README's `sh scripts/install_deps.sh`: with a current pip its
+`pip install -r` of their requirements stops ({t["req_fails"]}),
+and they leave open the versions below.
 
-    pip install "chardet<7" "numpy<1.24" "pytorch_lightning==1.7.7" "torchmetrics<0.12" "setuptools<81"
+    git clone https://github.com/{t["repo"]} $GDRN && git -C $GDRN checkout {t["commit"]}   # or use your checkout
+    python3.10 -m venv $GDRN-venv && . $GDRN-venv/bin/activate
+    pip install torch torchvision
+    pip install "pip<24.1" "setuptools<81"
+    pip install --no-build-isolation "chardet<7" "numpy<1.24" "pytorch_lightning==1.7.7" "torchmetrics<0.12" "setuptools<81" {t["deps"]} "git+https://github.com/facebookresearch/detectron2.git"{fix_line}
 
+- Python 3.10: {py_why}; `python3.10` is e.g. Ubuntu 22.04's, or make the environment
+  with `conda create -n gdrn python=3.10` instead of `venv`;
+- torch and torchvision first, and the build for your CUDA (the command pytorch.org gives for it; plain
+  `pip install torch torchvision` gets PyPI's default CUDA build): the packages after them require torch,
+  and pip would otherwise pull that default build (several GB) for them, whatever CUDA you have;
+- `pip<24.1`: pytorch_lightning 1.7.7 (as 1.6.5 to 1.8.0) declares `torch>=1.9.*`, which pip 24.1
+  and later reject ("Ignoring version 1.7.7 of pytorch_lightning since it has invalid metadata", then
+  "No matching distribution found"); pip 24.0 installs it (a DEPRECATION warning only);
+- `--no-build-isolation`: mmcv 1.x (an sdist) and detectron2 build with what is installed: mmcv's setup.py
+  imports `pkg_resources` (hence `setuptools<81` installed first) and detectron2's imports torch;
 - `chardet<7`: with chardet 7, their `lib/utils/is_binary_file.py` takes binary PLY models for text and
   `load_ply` fails with a UnicodeDecodeError;
 - `numpy<1.24`: their `load_ply` uses `np.float`;
@@ -754,7 +806,11 @@ Install {t["title"]} as its README says, then the pins their code needs, which t
   `torchmetrics` must be older than 0.12 (ImportError: `_compare_version`);
 - `setuptools<81`: `pytorch_lightning` 1.7.7 imports `pkg_resources`, which setuptools 81 and later
   no longer ship (ModuleNotFoundError: No module named 'pkg_resources'), and without the pin this
-  same `pip install` may upgrade setuptools past it; `python -c "import pytorch_lightning"` checks it.{build}
+  same `pip install` may upgrade setuptools past it; `mmcv<2`: their code imports `mmcv.Config`, `mmcv.cnn`
+  and `mmcv.runner`, which mmcv 2 no longer has; the rest is what their `main_gdrn.py` imports at start and
+  their train loader at the first sample (imgaug, for their colour augmentation), detectron2 from source as
+  their README says;{fix_why}
+- step 3 below imports all of it: `python -c "import pytorch_lightning"` checks the pins alone.{build}
 
 **Their scripts hide failures**: `main()` in `{t["scripts"]}/main_gdrn.py` is wrapped in loguru's
 `@logger.catch`, which logs the exception and returns, so `train_gdrn.sh` and `test_gdrn.sh` exit 0
@@ -765,6 +821,12 @@ and a finished training leaves `output/gdrn/{name}/{name}/model_final.pth`.
 1. Link the dataset where their code looks for it (the loaders write caches into it: keep it writable):
 
        mkdir -p $GDRN/datasets/BOP_DATASETS && ln -sfn $EXPORT $GDRN/datasets/BOP_DATASETS/{name}
+
+   Their lmo config, and so this one, pastes VOC2012 images behind half the training crops
+   (`INPUT.CHANGE_BG_PROB=0.5`, `BG_TYPE="VOC_table"`: the images `ImageSets/Main/diningtable_trainval.txt`
+   lists): put VOC2012 at `$GDRN/datasets/VOCdevkit/VOC2012/` as their README says, or set `CHANGE_BG_PROB=0`
+   in the `INPUT` dict of `configs/gdrn/{name}/{name}.py` after step 2. Without either, training stops at the
+   first background it pastes (AssertionError: BG ROOT: datasets/VOCdevkit/VOC2012/ does not exist).
 
 2. Register it, with nothing else to edit:
 
@@ -785,7 +847,10 @@ and a finished training leaves `output/gdrn/{name}/{name}/model_final.pth`.
    `git apply` changes nothing when any part fails; `ref/{name}.py: already exists in working directory`
    means an earlier export of '{name}' is applied: see "re-exporting" below.
 
-3. Check that their loaders read it (prints the image count of each split; the first run writes the caches):
+3. Check that everything training imports is installed and that their loaders read it: this imports their
+   `main_gdrn.py` (and so all it imports at start{", the renderer included" if trainer == "gdrnpp" else ""}), prints the image count of each split and
+   makes one training sample as their train loader does (their colour augmentation, and the backgrounds while
+   `CHANGE_BG_PROB` > 0); the first run writes the caches. It needs no GPU:
 
        cd $GDRN && {check}
 

@@ -14,6 +14,7 @@ weights on the same machine.
 """
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import time
@@ -27,6 +28,7 @@ import torch
 from ..bop.reader import camera_K, find_image, list_scenes, read_depth_mm
 from ..errors import DatagenError
 from ..fileio import read_image, read_json
+from ..guard import check_idle
 from ..markers.masks import dilate, project_markers
 from ..markers.stage import depth_folder
 from .albedo import MARGIN, AlbedoModels, read_albedo, uses_albedo
@@ -42,6 +44,8 @@ ALBEDO_DROPPED = 0.2
 # the share of augmented crops given one or two more markers, cut from a render and pasted anywhere
 PASTED = 0.5
 CHECKPOINT_EVERY = 500  # steps; a killed training resumes from the last one (`.MODEL.ckpt` beside --out)
+
+log = logging.getLogger("datagen.train_remover")
 
 
 @dataclass
@@ -229,6 +233,52 @@ def auto_loader_workers(dev: torch.device, threads: int) -> int:
     return max(0, min(8, cores - (threads or cores)))
 
 
+def warmup_fraction(steps: int) -> float:
+    """The one-cycle schedule's warm-up: 5 % of the steps, but at least 1.5 steps (torch divides by the
+    warm-up's length, which 5 % of 20 steps makes 0)."""
+    return 0.05 if steps >= 30 else min(0.75, 1.5 / steps)
+
+
+WORKER_BASE_BYTES = 300 << 20  # a spawned crop worker's imports (torch, OpenCV), measured 0.27 GB
+
+
+def _nbytes(obj) -> int:
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if isinstance(obj, dict):
+        return sum(_nbytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_nbytes(v) for v in obj)
+    return sum(_nbytes(v) for v in vars(obj).values()) if hasattr(obj, "__dict__") else 0
+
+
+def _available_bytes() -> int:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def cap_loader_workers(asked: int, pairs) -> tuple[int, str | None]:
+    """At most one crop worker per core this process may use (more only wait for a core) and as many as
+    half the available memory holds, each with its own copy of the pairs: (count, why it was lowered)."""
+    if asked <= 0:
+        return 0, None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    each = WORKER_BASE_BYTES + _nbytes(pairs)
+    by_memory = int(_available_bytes() // 2 // each)
+    n = max(0, min(asked, cores, by_memory))
+    if n == asked:
+        return n, None
+    return n, (f"{asked} asked, {n} used: {cores} core(s), and each worker holds its own copy of the twin pairs "
+               f"({each / 2**30:.2f} GB with its imports) in {_available_bytes() / 2**30:.1f} GB of available memory "
+               f"(half of it for workers); the weights are the same at any count")
+
+
 def _mse(out, y, w):
     return ((out - y) ** 2 * (w > 0)).sum() / ((w > 0).sum() * 3).clamp(min=1)
 
@@ -268,6 +318,8 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
                            f"batch {batch}, crop {crop}")
     from ..pose.train import pick_device
     dev = pick_device(device)  # before anything else: a GPU that is not there is a message, not a traceback
+    for d in datasets:
+        check_idle(d)  # a render still adding scenes is no training set yet
     if out.is_dir():
         raise DatagenError(f"{out}: is a folder; --out names the model file to write (e.g. remover.pt)")
     for d in datasets:  # the model and its checkpoint beside it would land among the input's images
@@ -289,7 +341,7 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
     torch.use_deterministic_algorithms(True, warn_only=True)
     net = RemoverNet(tuple(cfg["widths"]), in_ch=CHANNELS[tuple(cfg["inputs"])]).to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warmup_fraction(steps))
     held = _batch(pairs, cfg, crop, 64, _step_rng(seed, 2**31), augment=False)
     # what makes a checkpoint this run's: a rerun with these settings on these pairs resumes from it
     settings = {"config": cfg, "datasets": [str(d.resolve()) for d in datasets], "pairs": len(pairs), "split": split,
@@ -298,6 +350,9 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
     start, history, run, spent = _resume(ckpt, settings, net, opt, sched, dev)
     from tqdm import tqdm
     workers = (auto_loader_workers(dev, threads) if workers is None else int(workers)) if steps > start else 0
+    workers, why = cap_loader_workers(workers, pairs)
+    if why:
+        log.warning("--workers: %s", why)
     # spawned, not forked: a fork would inherit OpenCV's and OpenMP's thread pools, which hang in a child
     loader = torch.utils.data.DataLoader(
         _Steps(pairs, cfg, crop, batch, seed), batch_size=None, sampler=range(start, steps), num_workers=workers,

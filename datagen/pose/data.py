@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..bop.reader import find_image, label_pose, list_scenes
+from ..bop.reader import camera_K, find_image, label_pose, list_scenes
 from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import read_json
@@ -47,9 +47,10 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
             img = find_image(sd, "rgb", int(k))
             if img is None:
                 raise DatagenError(f"{sd / 'rgb'}: image {int(k):06d} missing; a training dataset needs its images")
-            K = np.array(cams[k]["cam_K"], float).reshape(3, 3)
+            K, _ = camera_K(cams, k, sd / "scene_camera.json")
             for n, (inst, inf) in enumerate(zip(gt[k], info[k])):
-                if inf["visib_fract"] < min_visib or inf["bbox_visib"][2] < 0:
+                box = box_of(inf, f"{sd / 'scene_gt_info.json'}: image {k} instance {n}")
+                if inf["visib_fract"] < min_visib or box[2] < 0:
                     continue
                 if wanted is not None and (int(sd.name), int(k), inst["obj_id"]) not in wanted:
                     continue
@@ -58,11 +59,26 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
                 else:  # predicting: the labels are not used
                     R = np.array(inst["cam_R_m2c"], float).reshape(3, 3)
                     t = np.array(inst["cam_t_m2c"], float)
-                items.append(Item(img, int(sd.name), int(k), inst["obj_id"], K, np.array(inf["bbox_visib"], float),
-                                  R, t, n))
+                items.append(Item(img, int(sd.name), int(k), inst["obj_id"], K, box, R, t, n))
     if not items and need_gt:
         raise DatagenError(f"{dataset / split}: no instance with visib_fract >= {min_visib} to train on")
     return items
+
+
+def box_of(info: dict, where: str) -> np.ndarray:
+    """An instance's bbox_visib (x, y, w, h; w = -1: not visible) and visib_fract, checked: a box of NaNs
+    crops nothing, and the error names the label, not a crop."""
+    try:
+        box = np.array(info["bbox_visib"], float)
+        vf = float(info["visib_fract"])
+    except (KeyError, TypeError, ValueError):
+        raise DatagenError(f"{where}: needs bbox_visib (4 numbers: x, y, w, h in pixels) and visib_fract (a number); "
+                           f"fix the label or rebuild scene_gt_info.json") from None
+    if box.shape != (4,) or not np.isfinite(box).all() or not np.isfinite(vf):
+        raise DatagenError(f"{where}: bbox_visib {info['bbox_visib']} and visib_fract {info['visib_fract']} must be "
+                           f"finite (bbox_visib 4 numbers: x, y, w, h in pixels); fix the label or rebuild "
+                           f"scene_gt_info.json")
+    return box
 
 
 def crop_box(box: np.ndarray, rng: np.random.Generator | None = None, shift: float = 0.1, scale: float = 0.15):
@@ -103,7 +119,11 @@ class ImageCache:
     def get(self, path: Path) -> np.ndarray:
         img = self.data.get(path)
         if img is None:
-            img = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            raw = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if raw is None:  # a view links the user's images: name their file, not the link
+                raise DatagenError(f"{Path(path).resolve()}: missing or not a readable image (truncated or of "
+                                   f"another format?); replace it, or drop the image's labels")
+            img = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
             if self.used + img.nbytes <= self.limit:
                 self.data[path] = img
                 self.used += img.nbytes

@@ -9,13 +9,17 @@ instances with paired bootstrap CIs (datagen.pose.stats), overall and per object
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DatagenError
 from ..fileio import read_json, write_bytes_atomic, write_json_atomic
-from ..guard import check_out, record_path
+from ..guard import LOCK, check_out, file_digest, fingerprint, output_lock, read_record
 from .evaluate import evaluate_files
 from .realtest import build_view, parse_spec
 from .stats import compare, instance_values, verdict
@@ -53,24 +57,109 @@ def _values(inst: list[dict], metric: str) -> np.ndarray:
                            "auc_add_s" if metric == "auc_adds" else metric)
 
 
-def _stale(csv: Path, *deps: Path) -> bool:
-    return not csv.is_file() or csv.stat().st_mtime < max(d.stat().st_mtime for d in deps)
+OWN = ".real-test.datagen.json"  # what this command wrote in its --out: files and what each CSV was made from
+OWN_TOP = {OWN, ".view.datagen.json", LOCK, "real_test.json", "real_test.md", "view", "results"}
+
+
+def result_name(label: str, i: int) -> str:
+    """The CSV of a label's i-th run: the label itself where it is a safe file name, else its safe form
+    and a digest of the label (`x/y` and `x_y` never share a file)."""
+    safe = "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in label)
+    if safe != label or safe.startswith("."):
+        safe = f"{safe.lstrip('.')}~{hashlib.sha256(label.encode()).hexdigest()[:8]}"
+    return f"{safe}-{i}.csv"
+
+
+def _own_record(out: Path) -> dict:
+    try:
+        rec = json.loads((out / OWN).read_text())
+        return rec if isinstance(rec, dict) and isinstance(rec.get("results"), dict) else {"results": {}}
+    except (OSError, ValueError):
+        return {"results": {}}
+
+
+def _check_own_out(out: Path) -> dict:
+    """--out is empty, new, or this command's own earlier output, unchanged: a folder holding anything else
+    (a user's notes in view/, their own real_test.md, a dataset) is refused before anything is written.
+    Returns the folder's record."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return {"results": {}}
+    rec = _own_record(out)
+    view = read_record(out / "view") or {}
+    if not (out / OWN).is_file() and view.get("stage") == "real-test view" and "files" not in view:
+        raise DatagenError(f"--out {out}: an output of an older `datagen real-test`, from before it recorded what it "
+                           f"wrote; which files are its own cannot be told, so nothing is replaced: use a new --out "
+                           f"(or delete this one)")
+    mine = {**{f"results/{n}": r.get("digest") for n, r in rec["results"].items()},
+            **{n: d for n, d in rec.get("files", {}).items()}}
+    mine.update({f"view/{n}": d for n, d in (view.get("files") or {}).items()})
+    theirs, stale = [], []
+    for dirpath, dirs, files in os.walk(out):
+        d = Path(dirpath)
+        for n in dirs + files:
+            q = d / n
+            rel = q.relative_to(out).as_posix()
+            if "/" not in rel and rel in OWN_TOP and (rel in (OWN, LOCK, ".view.datagen.json") or q.is_dir()):
+                continue
+            if rel.startswith((".view.tmp_", ".view.old_")) or (
+                    rel.rpartition("/")[0] in ("", "results") and n.startswith(".") and n.endswith(".tmp")):
+                stale.append(q)  # a killed run's temporaries: ours, and no other writer holds the lock
+                continue
+            want = mine.get(rel)
+            got = "link" if q.is_symlink() else "dir" if q.is_dir() else None
+            if want is None or (got or file_digest(q)) != want:
+                theirs.append(rel)
+    if theirs:
+        n = len(theirs)
+        raise DatagenError(f"--out {out}: holds {', '.join(theirs[:4])}{' ...' if n > 4 else ''} ({n} "
+                           f"{'entry' if n == 1 else 'entries'}) that `datagen real-test` did not write there (or "
+                           f"that changed since), and a run would replace or delete; choose a new or empty folder, "
+                           f"or move them")
+    for q in stale:
+        if q.is_dir() and not q.is_symlink():
+            shutil.rmtree(q, ignore_errors=True)
+        else:
+            q.unlink(missing_ok=True)
+    return rec
+
+
+def _run_key(label: str, run: Path, view_inputs: str) -> dict:
+    """What a CSV was predicted from: the run's weights and record by content, the view's inputs."""
+    cfg = read_json(run / "run.json", "run record").get("config", {})
+    return {"label": label, "run": str(run.resolve()), "model": file_digest(run / "model.pt"),
+            "run_json": file_digest(run / "run.json"), "view": view_inputs, "baseline": label == FLOOR,
+            # the floor is the mean pose of the run's training labels
+            "train_labels": fingerprint(Path(cfg["dataset"]) / cfg.get("split", "train_pbr")) if label == FLOOR else None}
 
 
 def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, device: str = "auto",
                   floor: bool = True) -> dict:
-    """Predict, evaluate and compare; writes OUT/real_test.json and .md. Reruns redo only what changed."""
-    from .train import predict
+    """Predict, evaluate and compare; writes OUT/real_test.json and .md. Reruns redo only what changed
+    (a CSV is reused only for the same run by content and the same view)."""
     root, split = parse_spec(real)
     all_runs = [r for rs in runs.values() for r in rs]
-    out = check_out(out, "--out", inputs=(root, *all_runs))
     first = all_runs[0]
+    datasets = []
+    for r in all_runs:
+        ds = Path(read_json(r / "run.json", "run record").get("config", {}).get("dataset", ""))
+        if str(ds) and ds not in datasets:
+            datasets.append(ds)
+    out = check_out(out, "--out", inputs=(root, *all_runs, *datasets))
     ours = Path(read_json(first / "run.json", "run record")["config"]["dataset"])
     if not (ours / "models").is_dir():
         raise DatagenError(f"{first / 'run.json'}: its training dataset {ours} has no models/ any more; the view of "
                            f"the real split needs the models the run was trained on")
+    with output_lock(out):
+        rec = _check_own_out(out)
+        return _run_locked(runs, root, split, out, ours, first, rec, device, floor)
+
+
+def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path, rec: dict, device: str,
+                floor: bool) -> dict:
+    from .train import predict
     view = out / "view"
     info = build_view(ours, root, split, view)
+    view_inputs = (read_record(view) or {}).get("inputs")
     (out / "results").mkdir(parents=True, exist_ok=True)
     evals: dict[str, list[dict]] = {}
     csvs: dict[str, list[str]] = {}
@@ -78,10 +167,16 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
     if floor:
         todo.append((FLOOR, 0, first))
     for label, i, run in todo:
-        tag = "".join(ch if ch.isalnum() else "_" for ch in label)
-        csv = out / "results" / f"{tag}-{i}.csv"
-        if _stale(csv, run / "model.pt", record_path(view)):
+        name = result_name(label, i)
+        csv = out / "results" / name
+        key = _run_key(label, run, view_inputs)
+        done = rec["results"].get(name)
+        if not (done and done.get("key") == key and csv.is_file() and file_digest(csv) == done.get("digest")):
+            rec["results"].pop(name, None)
+            write_json_atomic(out / OWN, rec)
             predict(run, view, csv, split=split, device=device, baseline="mean" if label == FLOOR else None)
+            rec["results"][name] = {"key": key, "digest": file_digest(csv)}
+            write_json_atomic(out / OWN, rec)
         evals.setdefault(label, []).append(evaluate_files(view, split, csv))
         csvs.setdefault(label, []).append(str(csv))
     labels = list(evals)
@@ -126,6 +221,8 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
                "tables": tables, "comparisons": comparisons}
     write_json_atomic(out / "real_test.json", summary)
     write_bytes_atomic(out / "real_test.md", markdown(summary).encode())
+    rec["files"] = {n: file_digest(out / n) for n in ("real_test.json", "real_test.md")}
+    write_json_atomic(out / OWN, rec)
     return summary
 
 

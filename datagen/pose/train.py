@@ -30,7 +30,7 @@ from torch import nn
 
 from ..bop.validate import require_valid
 from ..errors import DatagenError
-from ..guard import check_out, clean_stale, fingerprint, options_diff, output_lock
+from ..guard import check_idle, check_out, clean_stale, fingerprint, options_diff, output_lock
 from .evaluate import write_results_csv
 from ..fileio import read_json, write_bytes_atomic, write_json_atomic
 from .metrics import model_points, symmetry_rotations
@@ -259,6 +259,7 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
         raise DatagenError(f"--ema must be in 0..1 (the fraction of the run's steps the weight average spans; 0: "
                            f"the last weights), got {ema}")
     pick_device(device)  # a GPU that is not there is refused before anything is written
+    check_idle(dataset)  # a render still adding scenes is no training set yet
     run = check_out(run, "--out", inputs=(dataset,))
     if coords_cache is not None:
         coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))

@@ -21,13 +21,14 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
+from ..bop.reader import camera_json_intrinsics
 from ..bop.writer import camera_json, targets_file, test_targets, write_models
 from ..contact import contact_sheet
 from .. import interrupt
 from ..errors import DatagenError
 from ..fileio import check_writable_dir, dumps_json, read_json, write_bytes_atomic, write_image_atomic, \
     write_json_atomic
-from ..geometry import Intrinsics, invert_pose, make_pose
+from ..geometry import Intrinsics, intrinsics_problem, invert_pose, make_pose
 from ..guard import check_out, clean_stale, output_lock, replace_dir, write_content_record
 from ..labels import amodal_canvas, bbox_projected, depth_to_png, group_non_overlapping, gt_info
 from ..markers.influence import PAD_PX, camera_lights, influence_region, region_boxes
@@ -61,13 +62,7 @@ def quiet_stdout():
 def resolve_intrinsics(recipe: Recipe, resolution: tuple[int, int] | None = None) -> Intrinsics:
     r = recipe.render
     if r.camera_json is not None:
-        cam = read_json(r.camera_json)
-        try:
-            intr = Intrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
-                              int(cam["width"]), int(cam["height"]))
-        except KeyError as e:
-            raise DatagenError(f"{r.camera_json}: field {e} missing; a BOP camera.json has fx, fy, cx, cy, "
-                               f"width, height") from None
+        intr = camera_json_intrinsics(r.camera_json)
     elif r.intrinsics is not None:
         i = r.intrinsics
         intr = Intrinsics(i.fx, i.fy, i.cx, i.cy, *r.resolution)
@@ -80,9 +75,10 @@ def resolve_intrinsics(recipe: Recipe, resolution: tuple[int, int] | None = None
     where = r.camera_json or "the recipe's render section"
     if not (8 <= intr.width <= 8192 and 8 <= intr.height <= 8192):
         raise DatagenError(f"{where}: image size {intr.width}x{intr.height} must be in 8..8192 per side")
-    if not all(np.isfinite(x) for x in (intr.fx, intr.fy, intr.cx, intr.cy)) or intr.fx <= 0 or intr.fy <= 0:
-        raise DatagenError(f"{where}: intrinsics fx={intr.fx}, fy={intr.fy}, cx={intr.cx}, cy={intr.cy} must be "
-                           f"finite with fx, fy > 0")
+    problem = intrinsics_problem(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    if problem:
+        raise DatagenError(f"{where}: intrinsics {problem}" + (f" (at --resolution {intr.width}x{intr.height})"
+                                                              if resolution is not None else ""))
     return intr
 
 
@@ -177,6 +173,28 @@ def _migrate(old: dict) -> dict:
             r["twins"] = "full"
         old = {**old, "render": r}
     return old
+
+
+def _as_made(recipe: Recipe, out: Path, split: str) -> Recipe:
+    """The recipe a resumed render goes on with: one made before `sensor.rgb.auto_exposure` existed
+    metered nothing, and resumes so (as docs/render.md says) when the recipe given leaves the field unset."""
+    rgb = recipe.sensor.rgb
+    rfile = _recipe_file(out, split)
+    if rgb.model != "realistic" or "auto_exposure" in rgb.model_fields_set or not rfile.is_file():
+        return recipe
+    if not any(scene_complete(sd) for sd in (out / split).glob("*")):
+        return recipe
+    try:
+        old = yaml.safe_load(rfile.read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return recipe  # _prepare_root reports the file
+    old_rgb = (old.get("sensor") or {}).get("rgb") if isinstance(old, dict) else None
+    if not (isinstance(old_rgb, dict) and old_rgb.get("model") == "realistic" and "auto_exposure" not in old_rgb):
+        return recipe
+    log.info("%s: rendered before sensor.rgb.auto_exposure existed; resuming as it was made (auto_exposure: "
+             "false, no metering)", rfile)
+    return recipe.model_copy(update={"sensor": recipe.sensor.model_copy(
+        update={"rgb": rgb.model_copy(update={"auto_exposure": False})})})
 
 
 def json_roundtrip(obj):
@@ -726,7 +744,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
         overrides.update({"objects.bop_dataset": str(Path(bop_dataset).resolve()), "objects.models_dir": None,
                           "objects.targets": [], "objects.distractors.library": [], "render.intrinsics": None,
                           "render.camera_json": None})
-    recipe = load_recipe(recipe_path, overrides, RENDER_FLAGS)
+    recipe = _as_made(load_recipe(recipe_path, overrides, RENDER_FLAGS), out, split)
     M = recipe.markers  # what reaches beyond the influence region, if markers are seen by more rays
     leak = (("markers.indirect", "the markers' bounced light and reflections reach") if M.indirect else
             ("markers.bounce_shadows", "light bounced off the markers' shadows reaches") if M.bounce_shadows else None)
