@@ -12,6 +12,7 @@ from datagen.export import snippets as S
 
 TEMPLATES = {"gdrn_ref.py", "gdrn_dataset.py", "gdrnpp_config.py", "gdrnet_config.py", "zebrapose_info.py",
              "zebrapose_info_patch.py"}
+TEXTS = {"gdrn_training.md", "zebrapose_training.md", "zebrapose_config.txt"}  # TRAINING.md, ZebraPose's config
 CAM = {"fx": 300.5, "fy": 301.25, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240, "depth_scale": 0.1}
 
 
@@ -60,6 +61,21 @@ def test_every_template_is_python_with_placeholders():
     assert S.template("zebrapose_info_patch.py").splitlines()[-1] == S._ZP_INFO_LAST  # their file's last line
 
 
+def test_the_texts_are_templates_too_and_every_placeholder_has_its_value(tmp_path):
+    """TRAINING.md (both GDRN trainers, ZebraPose) and ZebraPose's config come from `gdrn_training.md`,
+    `zebrapose_training.md` and `zebrapose_config.txt`, filled by the same `fill` (which refuses a missing or a
+    leftover placeholder): each ships, names its values, and what is written has them all."""
+    import importlib.resources
+    shipped = {p.name for p in (importlib.resources.files(S.__package__) / "templates").iterdir()}
+    assert shipped == TEMPLATES | TEXTS
+    for name in TEXTS:
+        assert len(S.placeholders(S.template(name))) >= 2, name
+    files = _write_all(tmp_path)
+    written = {p.name for p in files}
+    assert {"TRAINING.md", "exp_dgtpl_BOP.txt", "exp_dgtpl_BOP_test_marker.txt"} <= written
+    assert not _unfilled(files)
+
+
 def test_fill_replaces_lines_and_tokens_and_refuses_what_does_not_match():
     text = 'NAME = "__DATAGEN_NAME__"\nfrom ref import __DATAGEN_NAME__ as _ref___DATAGEN_NAME__\nD = {\n' \
            '    # __DATAGEN_ROWS__\n}\nN = __DATAGEN_N__  # fps__DATAGEN_N___and_center\n'
@@ -87,7 +103,7 @@ def test_written_files_have_every_placeholder_filled_and_parse(tmp_path, monkeyp
     real = S.template
     monkeypatch.setattr(S, "template", lambda name: used.append(name) or real(name))
     files = _write_all(tmp_path)
-    assert set(used) == TEMPLATES  # every template went into a written file
+    assert set(used) == TEMPLATES | TEXTS  # every template went into a written file
     names = {p.relative_to(tmp_path).as_posix() for p in files}
     assert {"gdrnet_2/gdrnet/ref_dgtpl.py", "gdrnpp_1/gdrnpp/dgtpl_datagen.py", "gdrnpp_2/gdrnpp/config_dgtpl.py",
             "zebrapose_1/zebrapose/common_dataset_info_dgtpl.py", "zebrapose_2/zebrapose/dgtpl.patch",

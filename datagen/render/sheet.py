@@ -66,7 +66,7 @@ def render_sheet(out: Path, size: tuple[int, int] = (160, 120), samples: int = 1
                  threads: int = 0) -> dict:
     """Render every tile into `out` (`<label>.png`) and `materials_sheet.png`; returns their paths."""
     from .blender import BlenderScene, _set_matrix, _to_m
-    from .runner import quiet_stdout
+    from .scene_render import quiet_stdout
     W, H = size
     intr = Intrinsics.from_fov(60.0, W, H)
     bs = BlenderScene(ObjectLibrary(None), intr, threads)
