@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 
 from datagen.export import snippets as S
+from datagen.export import templating as TM
+from datagen.export import zebrapose as ZP
 
 TEMPLATES = {"gdrn_ref.py", "gdrn_dataset.py", "gdrnpp_config.py", "gdrnet_config.py", "zebrapose_info.py",
              "zebrapose_info_patch.py"}
@@ -58,7 +60,7 @@ def test_every_template_is_python_with_placeholders():
         assert S.placeholders(text), name
         assert S.PLACEHOLDER not in S.fill(text, **{k: [] if kind == "line" else "x"
                                                     for k, kind in S.placeholders(text).items()})
-    assert S.template("zebrapose_info_patch.py").splitlines()[-1] == S._ZP_INFO_LAST  # their file's last line
+    assert S.template("zebrapose_info_patch.py").splitlines()[-1] == ZP._ZP_INFO_LAST  # their file's last line
 
 
 def test_the_texts_are_templates_too_and_every_placeholder_has_its_value(tmp_path):
@@ -100,8 +102,8 @@ def test_fill_replaces_lines_and_tokens_and_refuses_what_does_not_match():
 
 def test_written_files_have_every_placeholder_filled_and_parse(tmp_path, monkeypatch):
     used = []
-    real = S.template
-    monkeypatch.setattr(S, "template", lambda name: used.append(name) or real(name))
+    real = TM.template
+    monkeypatch.setattr(TM, "template", lambda name: used.append(name) or real(name))
     files = _write_all(tmp_path)
     assert set(used) == TEMPLATES | TEXTS  # every template went into a written file
     names = {p.relative_to(tmp_path).as_posix() for p in files}
@@ -120,7 +122,7 @@ def test_written_files_have_every_placeholder_filled_and_parse(tmp_path, monkeyp
 
 
 def test_the_unfilled_check_fails_on_a_template_written_as_it_is(tmp_path, monkeypatch):
-    monkeypatch.setattr(S, "fill", lambda text, **values: text)  # a writer that forgot to fill
+    monkeypatch.setattr(TM, "fill", lambda text, **values: text)  # a writer that forgot to fill
     left = _unfilled(_write_all(tmp_path))
     assert any("ref_dgtpl.py: dataset_root = osp.join(bop_root, \"__DATAGEN_NAME__\")" in ln for ln in left)
     assert {Path(ln.split(":")[0]).name for ln in left} >= {"ref_dgtpl.py", "dgtpl_datagen.py", "config_dgtpl.py",
