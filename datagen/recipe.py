@@ -222,6 +222,17 @@ class LightsCfg(Strict):
 class PhysicsCfg(Strict):
     drop_region_mm: tuple[float, float] = (250.0, 250.0)
     drop_height_mm: Range = (100.0, 600.0)
+    target_rest: Literal["free", "upright", "prior"] = Field("free", description=(
+        "how the targets come to rest: free (dropped in a random orientation), upright (standing on the "
+        "base their models' -z faces, turned at random about the vertical, dropped from upright_drop_mm), as "
+        "LM and LM-O photograph them, or prior (each object's up direction drawn about the one rest_prior "
+        "gives, with its spread, then turned about the vertical) (docs/render.md, 'How objects rest'); "
+        "distractors always drop free"))
+    upright_drop_mm: Range = Field((10.0, 60.0), description=(
+        "an upright (or prior) target's lowest point above the floor at the drop"))
+    rest_prior: Optional[Path] = Field(None, description=(
+        "target_rest: prior: a rest_prior.json that `datagen real-test` writes from a real split (each "
+        "object's up direction in its frame and the spread about it, degrees)"))
     friction: Range = (0.5, 0.9)
     linear_damping: Range = (0.05, 0.2)
     angular_damping: Range = (0.05, 0.2)
@@ -246,10 +257,18 @@ class PhysicsCfg(Strict):
 
     _ranges = ranges(
         drop_height_mm=(0, MAX_MM),
+        upright_drop_mm=(0, MAX_MM),
         friction=(0, 10),  # Bullet's friction coefficient; real materials are below 2
         linear_damping=(0, 1),
         angular_damping=(0, 1),
     )
+
+    @model_validator(mode="after")
+    def _rest(self):
+        if (self.target_rest == "prior") != (self.rest_prior is not None):
+            raise ValueError("physics.target_rest: prior and physics.rest_prior go together (rest_prior: the "
+                             "rest_prior.json of `datagen real-test`)")
+        return self
 
     @model_validator(mode="after")
     def _times(self):
@@ -540,6 +559,8 @@ def load_recipe(path: str | Path, overrides: dict | None = None, flags: dict[str
         upd["room"] = recipe.room.model_copy(update={"texture_dir": (base / recipe.room.texture_dir).resolve()})
     if recipe.lights.hdri_dir and not recipe.lights.hdri_dir.is_absolute():
         upd["lights"] = recipe.lights.model_copy(update={"hdri_dir": (base / recipe.lights.hdri_dir).resolve()})
+    if recipe.physics.rest_prior and not recipe.physics.rest_prior.is_absolute():
+        upd["physics"] = recipe.physics.model_copy(update={"rest_prior": (base / recipe.physics.rest_prior).resolve()})
     if recipe.render.camera_json and not recipe.render.camera_json.is_absolute():
         upd["render"] = recipe.render.model_copy(update={"camera_json": (base / recipe.render.camera_json).resolve()})
     recipe = recipe.model_copy(update=upd) if upd else recipe

@@ -17,6 +17,7 @@ from .geometry import look_at_cv, make_pose
 from .objects import ObjectLibrary
 from .procedural import primitive_mesh
 from .recipe import Recipe
+from .rest import prior_rotation, read_rest_prior
 
 SPLITS = {"train_pbr": 0, "test": 1, "val": 2}
 PATTERNS = ("noise", "voronoi", "wave", "checker", "brick", "magic")
@@ -202,6 +203,11 @@ def _random_rotation(rng) -> np.ndarray:
     return Rotation.random(random_state=rng).as_matrix()
 
 
+def _upright_rotation(rng) -> np.ndarray:
+    """The model's +z up (world +z), turned at random about it."""
+    return Rotation.from_euler("z", rng.uniform(0.0, 2 * np.pi)).as_matrix()
+
+
 def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: str = "train_pbr",
                  seed: int | None = None) -> SceneDesc:
     """Everything random about a scene except camera views and random markers."""
@@ -259,11 +265,18 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
         lib = library if where is None else distractor_library(where)
         mesh = lib.get(oid).mesh if oid is not None else primitive_mesh(prim["kind"], prim["dims"])
         radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
-        z_lo, z_hi = P.drop_height_mm
+        upright = role == "target" and P.target_rest != "free"
+        rot = None
+        if upright:
+            rot = _upright_rotation(ro) if P.target_rest == "upright" else \
+                prior_rotation(ro, *read_rest_prior(str(P.rest_prior))[oid])
+        # upright or prior: the lowest point this far above the floor; free: the bounding sphere's bottom
+        z_lo, z_hi = P.upright_drop_mm if upright else P.drop_height_mm
+        base = -float((mesh.vertices @ rot.T)[:, 2].min()) if upright else radius
         for attempt in range(1000):
             lift = 50.0 * (attempt // 50)  # stack higher when the column is crowded
             c = np.array([ro.uniform(-0.5, 0.5) * P.drop_region_mm[0], ro.uniform(-0.5, 0.5) * P.drop_region_mm[1],
-                          uniform(ro, (z_lo + radius, z_hi + radius + lift))])
+                          uniform(ro, (z_lo + base, z_hi + base + lift))])
             if all(np.linalg.norm(c - c2) > radius + r2 + 5.0 for c2, r2 in placed):
                 break
         placed.append((c, radius))
@@ -271,7 +284,7 @@ def sample_scene(recipe: Recipe, library: ObjectLibrary, scene_id: int, split: s
         counts[role] += 1
         desc.objects.append(ObjectInstance(
             name=name, role=role, obj_id=oid, primitive=prim, material=mat,
-            drop_pose=make_pose(_random_rotation(ro), c).tolist(),
+            drop_pose=make_pose(rot if upright else _random_rotation(ro), c).tolist(),
             friction=uniform(rp, P.friction), linear_damping=uniform(rp, P.linear_damping),
             angular_damping=uniform(rp, P.angular_damping), models_dir=where))
     return desc

@@ -21,6 +21,7 @@ from ..errors import DatagenError
 from ..fileio import read_json, write_bytes_atomic, write_json_atomic
 from ..guard import LOCK, check_out, file_digest, fingerprint, output_lock, read_record
 from .evaluate import evaluate_files
+from ..rest import WITHIN_DEG, coverage, model_vertices, real_ups, rendered_ups, rest_prior_body
 from .realtest import build_view, parse_spec
 from .stats import compare, instance_values, verdict
 
@@ -58,7 +59,7 @@ def _values(inst: list[dict], metric: str) -> np.ndarray:
 
 
 OWN = ".real-test.datagen.json"  # what this command wrote in its --out: files and what each CSV was made from
-OWN_TOP = {OWN, ".view.datagen.json", LOCK, "real_test.json", "real_test.md", "view", "results"}
+OWN_TOP = {OWN, ".view.datagen.json", LOCK, "real_test.json", "real_test.md", "rest_prior.json", "view", "results"}
 
 
 def result_name(label: str, i: int) -> str:
@@ -218,12 +219,31 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
     summary = {"real": str(root), "split": split, "view": str(view), **info, "names": names,
                "runs": {label: [str(r) for r in rs] for label, rs in runs.items()},
                "training": {label: [_training(r) for r in rs] for label, rs in runs.items()},
+               "rest_coverage": _rest_coverage(runs, view / split),
                "tables": tables, "comparisons": comparisons}
     write_json_atomic(out / "real_test.json", summary)
     write_bytes_atomic(out / "real_test.md", markdown(summary).encode())
-    rec["files"] = {n: file_digest(out / n) for n in ("real_test.json", "real_test.md")}
+    written = ["real_test.json", "real_test.md"]
+    cov = next((c for c in summary["rest_coverage"].values() if c), None)
+    if cov:  # the split's rest orientations, for a recipe's physics.rest_prior (target_rest: prior)
+        write_json_atomic(out / "rest_prior.json", rest_prior_body(cov, f"{root}:{split}"))
+        written.append("rest_prior.json")
+    else:  # an earlier run's (checked to be this command's), of a split that gave one
+        (out / "rest_prior.json").unlink(missing_ok=True)
+    rec["files"] = {n: file_digest(out / n) for n in written}
     write_json_atomic(out / OWN, rec)
     return summary
+
+
+def _rest_coverage(runs: dict[str, list[Path]], real_split: Path) -> dict:
+    """Per training set (its first run's dataset), how its rest orientations cover the real split's
+    (datagen.rest): {label: {obj_id: {...}}}, and the real split's own under "real"."""
+    real = real_ups(real_split, model_vertices(real_split.parent / "models"))
+    got = {}
+    for label, rs in runs.items():
+        cfg = read_json(rs[0] / "run.json", "run record").get("config", {})
+        got[label] = coverage(rendered_ups(Path(cfg["dataset"]), cfg.get("split", "train_pbr")), real)
+    return got
 
 
 def _names(models: Path) -> dict[str, str]:
@@ -246,6 +266,28 @@ def _mean_table(rows: list[dict]) -> dict:
     return got
 
 
+def _coverage_lines(s: dict) -> list[str]:
+    """The rest-orientation table: a training set that never shows an object resting as the photos do
+    cannot be expected to find its pose there."""
+    cov = s.get("rest_coverage") or {}
+    labels = [lab for lab in cov if cov[lab]]
+    if not labels:
+        return []
+    objs = list(cov[labels[0]])
+    lines = ["", f"How the objects rest: the photos' table normal in each object's frame (mean and median spread "
+                 f"about it, over the images with three or more objects) and the share of each training set's "
+                 f"instances whose own up lies within {WITHIN_DEG:g} degrees of it.", "",
+             "| object | real up (object frame) | spread | " + " | ".join(f"{lab}: share" for lab in labels) + " |",
+             "|---|---|---|" + "---|" * len(labels)]
+    for o in objs:
+        r = cov[labels[0]][o]
+        shares = [cov[lab][o]["train_share_within_deg"] for lab in labels]
+        lines.append(f"| {o} {s['names'].get(o, '')} | {', '.join(f'{x:+.2f}' for x in r['real_up'])} | "
+                     f"{r['real_spread_deg']:.1f} deg | " +
+                     " | ".join("n/a" if v is None else f"{v:.0f} %" for v in shares) + " |")
+    return lines
+
+
 def _ci(c: dict) -> str:
     return f"{c['diff']:+.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]"
 
@@ -261,6 +303,7 @@ def markdown(s: dict) -> str:
             lines.append(f"- **{label}**: " + "; ".join(
                 f"{t['instances']} training instances from {t['dataset']}, {t['epochs']} epochs "
                 f"({(t['seconds'] or 0) / 60:.1f} min)" for t in tr))
+    lines += _coverage_lines(s)
     lines += ["", "| object | instances | " + " | ".join(f"{lab}: {m}" for lab in labels for m in METRICS.values()) + " |",
               "|---|---|" + "---|" * (len(labels) * len(METRICS))]
     objs = list(s["tables"][labels[0]]["per_object"])

@@ -104,6 +104,7 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     for oid in target_ids + [library.resolve(x) for x in recipe.objects.distractors.library]:
         library.get(oid).mesh  # fail early on a missing or broken model file
     _check_distractor_models(recipe, recipe_path)
+    _check_rest_prior(recipe, recipe_path, target_ids)
     _check_appearance(recipe)
     _check_stereo(recipe, intr)
     from .devices import choose  # bpy: the device is checked before anything is written
@@ -115,6 +116,21 @@ def render_dataset(recipe_path: str | Path, out: str | Path, *, split: str = "tr
     with output_lock(out):  # one writer per dataset; workers and Ray tasks run under this lock
         return _render_locked(recipe, out, split, intr, library, target_ids, shard, threads, progress, sheet,
                               workers, max_scenes_per_worker, executor, address, dev, gpus)
+
+
+def _check_rest_prior(recipe: Recipe, recipe_path, target_ids: list[int]) -> None:
+    """physics.rest_prior reads and names every target, before anything is written."""
+    from ..rest import read_rest_prior
+    P = recipe.physics
+    if P.rest_prior is None:
+        return
+    if not P.rest_prior.is_file():
+        raise DatagenError(f"{recipe_path}: physics.rest_prior {P.rest_prior}: file not found (`datagen real-test` "
+                           f"writes OUT/rest_prior.json)")
+    missing = sorted(set(target_ids) - set(read_rest_prior(str(P.rest_prior))))
+    if missing:
+        raise DatagenError(f"{P.rest_prior}: has no rest for the targets {missing}; a prior from a real split "
+                           f"holds the objects annotated in it: render those, or drop these from objects.targets")
 
 
 def _check_distractor_models(recipe: Recipe, recipe_path) -> None:

@@ -61,7 +61,7 @@ def check_external(external: list[tuple[str, str, str]], sc: dict, noise: bool) 
 
 def check_removers(removers: list[str], own: str) -> list[str]:
     """`own`: the backend of the study's III (learned, or what an older study's III was made with)."""
-    from .inpaint.backends import BACKENDS
+    from ..inpaint.backends import BACKENDS
     for b in removers:
         if b not in BACKENDS or b == own:
             raise DatagenError(f"--compare-remover {b}: choose an inpainting backend other than the study's own "
@@ -73,7 +73,7 @@ def check_removers(removers: list[str], own: str) -> list[str]:
                            "downloaded), so it cannot build III-lama; compare LaMa on a render with `datagen fidelity "
                            "DATASET --out DIR --backends lama,fsr --lama-weights FILE`, or compare another backend here (e.g. fsr)")
     if "learned" in removers or own == "learned":  # the shipped model must be built and sound before any work
-        from .inpaint.learned import DEFAULT_MODEL, load_remover
+        from ..inpaint.learned import DEFAULT_MODEL, load_remover
         load_remover(DEFAULT_MODEL, "cpu")
     return removers
 

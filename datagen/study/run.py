@@ -52,7 +52,7 @@ def _default_jobs(device: str) -> int:
     2-thread training (7.3 vs 4.6 s per epoch each, small scale); one on a GPU."""
     import os
 
-    from .pose.train import pick_device
+    from ..pose.train import pick_device
     return 2 if str(pick_device(device)) == "cpu" and (os.cpu_count() or 1) >= 2 else 1
 
 
@@ -111,11 +111,11 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     own = iii_backend(out_path / "render", out_path / "variants", None, None)[0]  # the backend of the study's III
     removers = check_removers(removers or [], own)
     if device in ("auto", "cpu", "cuda"):  # training's device, checked before the first render
-        from .pose.train import pick_device
+        from ..pose.train import pick_device
         pick_device(device)
     if reals:  # objects matched before any work (against the recipe's library, which the datasets' models come from)
-        from .objects import ObjectLibrary
-        from .recipe import load_recipe
+        from ..objects import ObjectLibrary
+        from ..recipe import load_recipe
         rc = load_recipe(recipe)
         lib = ObjectLibrary(rc.objects.models_dir)
         targets = {lib.resolve(t.object) for t in rc.objects.targets}
@@ -130,7 +130,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     device = device if device in ("auto", "cpu", "cuda") else "auto"  # torch's device for training
     with steps("render train"):
         render_dataset(recipe, render_dir, scenes=sc["scenes"], views=sc["views"], **common)
-    from .recipe import load_recipe
+    from ..recipe import load_recipe
     base_seed = load_recipe(recipe).render.seed
     with steps("render test"):
         render_dataset(recipe, render_dir, split="test", scenes=sc["test_scenes"], views=sc["test_views"],
@@ -219,7 +219,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
             r["comparisons"] = compare_orderings(r["results"], [], removers)
         cost = cost_model(steps.times, comparisons, order, n_seeds, train_s, jobs)
         add_cheapest_scales(comparisons, cost)
-    from .pose.gdr import DEFAULT_SOLVER
+    from ..pose.gdr import DEFAULT_SOLVER
     summary = {"recipe": str(recipe), "scale": scale, "seeds": seeds,
                "estimator": estimator + (f", solver {DEFAULT_SOLVER}" if estimator == "gdr" else ""), "settings": sc,
                "results": results, "grid": [[r, t, n] for r, t, n in grid], "external": ext,
@@ -237,7 +237,7 @@ def _removal_variant(render_dir: Path, out: Path, backend: str, progress: bool) 
     made again when the render's scenes or recipe changed since."""
     import shutil
 
-    from .links import link_tree
+    from ..links import link_tree
     view = out / f"render-{backend}"
     made_from = {"recipe": (render_dir / "recipe.yaml").read_text(),
                  "scenes": sorted(str(p.relative_to(render_dir)) for p in render_dir.glob("*/[0-9]*") if p.is_dir())}
