@@ -136,10 +136,10 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
 ROTATION_TOL = 2e-2
 
 
-# What a real camera can be: a field of view between these (a 0.5 degree telephoto to a 170 degree
-# fisheye, undistorted), square-ish pixels and a principal point near the image. A K outside them is
+# What a real camera can be: a field of view between these (a 0.5 degree telephoto to the 179 degrees
+# the recipe's hfov_deg allows), square-ish pixels and a principal point near the image. A K outside them is
 # a unit or typing slip (fx in metres, a K of another image size), and renders or predicts nonsense.
-FOV_DEG = (0.5, 170.0)
+FOV_DEG = (0.5, 179.0)
 ASPECT = (0.25, 4.0)  # fy / fx
 PP_MARGIN = 0.5  # the principal point within half the image beyond each edge
 

@@ -210,15 +210,34 @@ def check_idle(folder: str | Path, option: str = "dataset") -> None:
     path = Path(folder) / LOCK
     if holds_lock(folder) or not path.is_file():
         return
+    if _locked(path):
+        raise DatagenError(f"{option} {folder}: is being written by {_holder(path)} (lock {path}); wait for it to "
+                           f"finish, then rerun")
+
+
+def _locked(path: Path) -> bool:
+    """Whether some process holds a flock on `path`: read from /proc/locks where there is one (a test that
+    takes no lock, so a writer starting this instant never finds it taken), else by trying a shared lock."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False  # released and removed since
+    try:
+        with open("/proc/locks") as f:
+            ours = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+            return any(len(p) > 5 and p[1] == "FLOCK" and p[5].lower() == ours
+                       for p in (line.split() for line in f))
+    except OSError:
+        pass
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
-        return  # released and removed since
+        return False
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
     except BlockingIOError:
-        raise DatagenError(f"{option} {folder}: is being written by {_holder(path)} (lock {path}); wait for it to "
-                           f"finish, then rerun") from None
+        return True
     finally:
         os.close(fd)
 

@@ -111,7 +111,8 @@ def coverage(train: dict[int, np.ndarray], real: dict[int, np.ndarray]) -> dict[
     training set has no instance of the object or no up)."""
     got = {}
     for o in sorted(real):
-        mean = _unit(real[o].mean(axis=0))
+        raw = real[o].mean(axis=0)
+        mean = _unit(raw) if np.linalg.norm(raw) > 1e-6 else real[o][0]  # ups that cancel: no mean, the first
         tr = train.get(o)
         share = None if tr is None or not len(tr) else float(100.0 * np.mean(_angles_deg(tr, mean) <= WITHIN_DEG))
         got[str(o)] = {"real_up": [round(float(x), 4) for x in mean], "real_instances": int(len(real[o])),
@@ -151,7 +152,8 @@ def rest_prior_body(cov: dict[str, dict], source: str) -> dict:
     """What `datagen real-test` writes as rest_prior.json from a real split's cover (`coverage`)."""
     return {"source": source, "within_deg": WITHIN_DEG,
             "objects": {o: {"up": c["real_up"], "spread_deg": c["real_spread_deg"], "instances": c["real_instances"]}
-                        for o, c in cov.items()}}
+                        for o, c in cov.items() if c["real_spread_deg"] <= 90},  # two opposite rests: no one up
+            "left_out": sorted(o for o, c in cov.items() if c["real_spread_deg"] > 90)}
 
 
 def prior_rotation(rng: np.random.Generator, up: np.ndarray, spread_deg: float) -> np.ndarray:

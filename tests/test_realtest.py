@@ -140,7 +140,7 @@ def _csv_poses(path) -> list[tuple]:
 
 @pytest.mark.slow
 def test_real_test_never_reports_one_run_under_another_name_nor_touches_what_it_did_not_write(tiny_dataset_320,
-                                                                                             tmp_path):
+                                                                                             tmp_path, monkeypatch):
     """Labels that sanitise alike (`x/y`, `x_y`) each report their own run; the same label given another
     run is predicted again (its weights differ by content, whatever the files' times); a --out holding a
     user's files, or a run's own training dataset, is refused with nothing written; and every bad label,
@@ -189,6 +189,25 @@ def test_real_test_never_reports_one_run_under_another_name_nor_touches_what_it_
         rt(tmp_path / "again", f"a={runs[1]}")
     (tmp_path / "again" / "view" / "notes.txt").unlink()
     rt(tmp_path / "again", f"a={runs[1]}")
+    # a rerun stopped between writing a CSV and recording it leaves a folder the next run takes as its own
+    import datagen.pose.train as T
+    real_predict = T.predict
+
+    def stopped(*a, **k):
+        real_predict(*a, **k)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(T, "predict", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        rt(tmp_path / "again", f"a={runs[0]}")
+    monkeypatch.undo()
+    assert poses(rt(tmp_path / "again", f"a={runs[0]}"), "a") == alone[0]
+    # a results/ that links to a folder of the user's is theirs
+    (tmp_path / "linked").mkdir()
+    (tmp_path / "theirs").mkdir()
+    (tmp_path / "linked" / "results").symlink_to(tmp_path / "theirs", target_is_directory=True)
+    with pytest.raises(DatagenError, match="holds results "):
+        rt(tmp_path / "linked", f"a={runs[0]}")
+    assert not any((tmp_path / "theirs").iterdir())
 
     # every bad input of the real split: a message naming the user's file and the field, nothing written
     def first(sd, name):

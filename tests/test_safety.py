@@ -255,8 +255,8 @@ def test_interrupted_inpaint_rerun_with_another_backend_never_mix(ds, tmp_path, 
     inpaint_dataset(ds, progress=False)
     with monkeypatch.context() as m:
         _interrupt_after(m, driver, "run_passes", 2)  # the two images of scene 0, then Ctrl-C
-        with pytest.raises(KeyboardInterrupt):
-            inpaint_dataset(ds, backend="telea", progress=False)
+        with pytest.raises(KeyboardInterrupt):  # one image thread: scene 0's images come first on any machine
+            inpaint_dataset(ds, backend="telea", progress=False, threads=1)
     assert read_record(scenes(ds)[0] / "rgb_inpaint")["options"]["backend"] == "telea"
     rec = inpaint_dataset(ds, backend=driver.DEFAULT_BACKEND, progress=False)  # back: only telea's scene is redone
     assert rec["complete"] and rec["scenes_made"] == 1 and "note" not in rec

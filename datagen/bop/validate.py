@@ -248,7 +248,9 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
             continue
         Kc = np.array(c["cam_K"], float).reshape(3, 3)
         size = (W, H) if isinstance(W, int) and isinstance(H, int) else (None, None)
-        problem = intrinsics_problem(Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], *size)
+        problem = ("is no pinhole matrix (its last row must be 0, 0, 1 and K[1][0] 0)"
+                   if Kc[1, 0] != 0 or np.abs(Kc[2] - [0, 0, 1]).max() > 1e-9 else
+                   intrinsics_problem(Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], *size))
         if problem:
             rep.add(where_c, f"cam_K {problem}")
             continue

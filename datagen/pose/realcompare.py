@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatagenError
-from ..fileio import read_json, write_bytes_atomic, write_json_atomic
+from ..fileio import dumps_json, read_json, write_bytes_atomic, write_json_atomic
 from ..guard import LOCK, check_out, file_digest, fingerprint, output_lock, read_record
 from .evaluate import evaluate_files
 from ..rest import WITHIN_DEG, coverage, model_vertices, real_ups, rendered_ups, rest_prior_body
@@ -87,7 +87,7 @@ def _check_own_out(out: Path) -> dict:
         return {"results": {}}
     rec = _own_record(out)
     view = read_record(out / "view") or {}
-    if not (out / OWN).is_file() and view.get("stage") == "real-test view" and "files" not in view:
+    if not (out / OWN).is_file() and view.get("stage") == "real-test view" and "version" not in view:
         raise DatagenError(f"--out {out}: an output of an older `datagen real-test`, from before it recorded what it "
                            f"wrote; which files are its own cannot be told, so nothing is replaced: use a new --out "
                            f"(or delete this one)")
@@ -100,12 +100,17 @@ def _check_own_out(out: Path) -> dict:
         for n in dirs + files:
             q = d / n
             rel = q.relative_to(out).as_posix()
-            if "/" not in rel and rel in OWN_TOP and (rel in (OWN, LOCK, ".view.datagen.json") or q.is_dir()):
+            if "/" not in rel and rel in OWN_TOP and (rel in (OWN, LOCK, ".view.datagen.json")
+                                                      or (q.is_dir() and not q.is_symlink())):
                 continue
+            if view.get("pending") and rel.startswith("view/"):
+                continue  # a view a killed run was putting in place: all of it is this command's
             if rel.startswith((".view.tmp_", ".view.old_")) or (
                     rel.rpartition("/")[0] in ("", "results") and n.startswith(".") and n.endswith(".tmp")):
                 stale.append(q)  # a killed run's temporaries: ours, and no other writer holds the lock
                 continue
+            if rel in mine and mine[rel] is None and q.is_file() and not q.is_symlink():
+                continue  # a file this command was writing when it was stopped
             want = mine.get(rel)
             got = "link" if q.is_symlink() else "dir" if q.is_dir() else None
             if want is None or (got or file_digest(q)) != want:
@@ -142,9 +147,9 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
     first = all_runs[0]
     datasets = []
     for r in all_runs:
-        ds = Path(read_json(r / "run.json", "run record").get("config", {}).get("dataset", ""))
-        if str(ds) and ds not in datasets:
-            datasets.append(ds)
+        ds = read_json(r / "run.json", "run record").get("config", {}).get("dataset")
+        if isinstance(ds, str) and ds.strip() and Path(ds) not in datasets:
+            datasets.append(Path(ds))
     out = check_out(out, "--out", inputs=(root, *all_runs, *datasets))
     ours = Path(read_json(first / "run.json", "run record")["config"]["dataset"])
     if not (ours / "models").is_dir():
@@ -173,7 +178,7 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
         key = _run_key(label, run, view_inputs)
         done = rec["results"].get(name)
         if not (done and done.get("key") == key and csv.is_file() and file_digest(csv) == done.get("digest")):
-            rec["results"].pop(name, None)
+            rec["results"][name] = {"key": None, "digest": None}  # ours while it is written: a kill keeps it so
             write_json_atomic(out / OWN, rec)
             predict(run, view, csv, split=split, device=device, baseline="mean" if label == FLOOR else None)
             rec["results"][name] = {"key": key, "digest": file_digest(csv)}
@@ -221,16 +226,17 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
                "training": {label: [_training(r) for r in rs] for label, rs in runs.items()},
                "rest_coverage": _rest_coverage(runs, view / split),
                "tables": tables, "comparisons": comparisons}
-    write_json_atomic(out / "real_test.json", summary)
-    write_bytes_atomic(out / "real_test.md", markdown(summary).encode())
-    written = ["real_test.json", "real_test.md"]
+    files = {"real_test.json": (dumps_json(summary) + "\n").encode(), "real_test.md": markdown(summary).encode()}
     cov = next((c for c in summary["rest_coverage"].values() if c), None)
     if cov:  # the split's rest orientations, for a recipe's physics.rest_prior (target_rest: prior)
-        write_json_atomic(out / "rest_prior.json", rest_prior_body(cov, f"{root}:{split}"))
-        written.append("rest_prior.json")
-    else:  # an earlier run's (checked to be this command's), of a split that gave one
+        files["rest_prior.json"] = (dumps_json(rest_prior_body(cov, f"{root}:{split}")) + "\n").encode()
+    rec["files"] = {**rec.get("files", {}), **{n: None for n in files}}  # ours while they are written
+    write_json_atomic(out / OWN, rec)
+    for n, body in files.items():
+        write_bytes_atomic(out / n, body)
+    if "rest_prior.json" not in files:  # an earlier run's (checked to be this command's), of a split that gave one
         (out / "rest_prior.json").unlink(missing_ok=True)
-    rec["files"] = {n: file_digest(out / n) for n in written}
+    rec["files"] = {n: file_digest(out / n) for n in files}
     write_json_atomic(out / OWN, rec)
     return summary
 
@@ -242,7 +248,10 @@ def _rest_coverage(runs: dict[str, list[Path]], real_split: Path) -> dict:
     got = {}
     for label, rs in runs.items():
         cfg = read_json(rs[0] / "run.json", "run record").get("config", {})
-        got[label] = coverage(rendered_ups(Path(cfg["dataset"]), cfg.get("split", "train_pbr")), real)
+        try:
+            got[label] = coverage(rendered_ups(Path(cfg["dataset"]), cfg.get("split", "train_pbr")), real)
+        except (KeyError, TypeError, DatagenError):  # its training set moved or gone: predictions need it not
+            got[label] = {}
     return got
 
 

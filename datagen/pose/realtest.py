@@ -179,8 +179,10 @@ def build_view(ours: Path, real: Path, split: str, view: Path) -> dict:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary = {"matched": {str(r): o for r, o in sorted(mapping.items())}, "images": n_img, "instances": n_inst}
-    record_path(view).unlink(missing_ok=True)
+    files = _view_files(tmp)  # the same entries once moved
+    # while the view is replaced its record says so: a kill in between leaves a view this command owns
+    write_json_atomic(record_path(view), {"stage": "real-test view", "version": VIEW_VERSION, "pending": True})
     replace_dir(tmp, view)
     write_json_atomic(record_path(view), {"stage": "real-test view", "version": VIEW_VERSION, "inputs": inputs,
-                                          "summary": summary, "files": _view_files(view)})
+                                          "summary": summary, "files": files})
     return summary
