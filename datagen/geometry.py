@@ -144,6 +144,13 @@ ASPECT = (0.25, 4.0)  # fy / fx
 PP_MARGIN = 0.5  # the principal point within half the image beyond each edge
 
 
+def pinhole_problem(K: np.ndarray) -> str | None:
+    """Why a finite 3x3 K is no pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], or None."""
+    if K[1, 0] != 0 or np.abs(K[2] - [0, 0, 1]).max() > 1e-9:
+        return "is no pinhole matrix (its last row must be 0, 0, 1 and K[1][0] 0)"
+    return None
+
+
 def intrinsics_problem(fx, fy, cx, cy, width=None, height=None) -> str | None:
     """Why (fx, fy, cx, cy) is no camera for an image of width x height (None: size unknown), or None.
     The one check every reader of a K uses (camera.json, scene_camera.json's cam_K, the recipe)."""

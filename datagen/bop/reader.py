@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import DatagenError
 from ..fileio import read_json
-from ..geometry import Intrinsics, intrinsics_problem, rotation_problem
+from ..geometry import Intrinsics, intrinsics_problem, pinhole_problem, rotation_problem
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
@@ -60,9 +60,9 @@ def check_K(raw, where: str, size: tuple[int, int] | None = None) -> np.ndarray:
     if K.size != 9:
         raise DatagenError(f"{where}: cam_K has {K.size} number(s); {fix}")
     K = K.reshape(3, 3)
-    if np.isfinite(K).all() and (K[1, 0] != 0 or np.abs(K[2] - [0, 0, 1]).max() > 1e-9):
-        raise DatagenError(f"{where}: cam_K {K.ravel().tolist()} is no pinhole matrix (its last row must be 0, 0, 1 "
-                           f"and K[1][0] 0); {fix}")
+    form = pinhole_problem(K) if np.isfinite(K).all() else None  # non-finite: intrinsics_problem names it
+    if form:
+        raise DatagenError(f"{where}: cam_K {K.ravel().tolist()} {form}; {fix}")
     problem = intrinsics_problem(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *(size or (None, None)))
     if problem:
         raise DatagenError(f"{where}: cam_K {problem}; {fix}")

@@ -16,7 +16,7 @@ from PIL import Image
 from ..labels import bbox_xywh
 from ..errors import DatagenError
 from ..fileio import JSON_MAX_BYTES, check_size
-from ..geometry import intrinsics_problem, rotation_problem
+from ..geometry import intrinsics_problem, pinhole_problem, rotation_problem
 from ..guard import content_changes
 from ..ply import PLY_MAX_BYTES, mesh_problem
 from .reader import find_image, list_splits
@@ -248,9 +248,7 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
             continue
         Kc = np.array(c["cam_K"], float).reshape(3, 3)
         size = (W, H) if isinstance(W, int) and isinstance(H, int) else (None, None)
-        problem = ("is no pinhole matrix (its last row must be 0, 0, 1 and K[1][0] 0)"
-                   if Kc[1, 0] != 0 or np.abs(Kc[2] - [0, 0, 1]).max() > 1e-9 else
-                   intrinsics_problem(Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], *size))
+        problem = pinhole_problem(Kc) or intrinsics_problem(Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], *size)
         if problem:
             rep.add(where_c, f"cam_K {problem}")
             continue
