@@ -5,6 +5,8 @@ interrupted run never leaves a file that looks complete but is truncated.
 """
 from __future__ import annotations
 
+import contextlib
+import copy
 import json
 import os
 import tempfile
@@ -31,6 +33,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_path(path)
+    _RECORDS.pop(os.path.abspath(path), None)  # a record this process rewrites is read again
     try:
         with open(tmp, "wb") as f:
             f.write(data)
@@ -93,6 +96,61 @@ def read_json(path: str | os.PathLike, what: str = "", max_bytes: int = JSON_MAX
         raise DatagenError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise DatagenError(f"{path}: unreadable ({e})") from None
+
+
+# Stage records (masks.json, inpaint.json, a folder's .NAME.datagen.json) are consulted by every step of a
+# command that resumes or checks a stage (variants: the plan, the folder checks, masks, inpainting), and
+# rewritten as the stage goes. Within one command (`record_scope`) each is parsed once while it stays the
+# same file: {abspath: (stamp, body)}; outside one, every read goes to disk.
+_RECORDS: dict[str, tuple[tuple, Any]] = {}
+_SCOPES = [0]
+
+
+@contextlib.contextmanager
+def record_scope():
+    """One command's span (re-entrant): records read or written in it are kept for its later steps and
+    forgotten when the outermost scope ends, so a later command (or a test that edits a record) reads anew."""
+    _SCOPES[0] += 1
+    try:
+        yield
+    finally:
+        _SCOPES[0] -= 1
+        if not _SCOPES[0]:
+            _RECORDS.clear()
+
+
+def _stamp(path: str | os.PathLike) -> tuple:
+    st = os.stat(path)
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+def read_record_json(path: str | os.PathLike, what: str = "") -> Any:
+    """`read_json` of a stage record; inside a `record_scope`, read from disk once while the file is
+    unchanged (the same inode, size and times: an atomic replace by any writer makes a new file; this
+    process's own writes forget it), as a copy the caller may change."""
+    if not _SCOPES[0]:
+        return read_json(path, what)
+    key = os.path.abspath(path)
+    try:
+        stamp = _stamp(path)
+    except OSError:
+        _RECORDS.pop(key, None)
+        return read_json(path, what)  # its message: not found
+    hit = _RECORDS.get(key)
+    if hit is None or hit[0] != stamp:
+        hit = _RECORDS[key] = (stamp, read_json(path, what))  # stamped before the read: a race re-reads later
+    return copy.deepcopy(hit[1])
+
+
+def write_record_json(path: str | os.PathLike, obj: Any) -> None:
+    """`write_json_atomic` of a stage record, kept as written for `read_record_json` (not read back)."""
+    text = dumps_json(obj, 2)
+    write_bytes_atomic(path, (text + "\n").encode())  # as write_json_atomic writes it
+    if _SCOPES[0]:
+        try:
+            _RECORDS[os.path.abspath(path)] = (_stamp(path), json.loads(text))
+        except OSError:
+            pass
 
 
 def write_image_atomic(path: str | os.PathLike, img: np.ndarray, jpg_quality: int = 95, png_level: int = 3,

@@ -30,7 +30,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import DatagenError
-from .fileio import write_json_atomic
+from .fileio import read_record_json, write_json_atomic, write_record_json
 
 RECORD = ".datagen.json"
 LOCK = ".datagen.lock"
@@ -296,9 +296,10 @@ def record_path(folder: Path) -> Path:
 
 
 def read_record(folder: Path) -> dict | None:
+    """A folder's record, or None (none, or unreadable); read once while unchanged (`read_record_json`)."""
     try:
-        return json.loads(record_path(folder).read_text())
-    except (OSError, ValueError):
+        return read_record_json(record_path(folder))
+    except (OSError, ValueError, DatagenError):
         return None
 
 
@@ -308,7 +309,7 @@ def publish_dir(tmp: Path, final: Path, record: dict) -> None:
     holds the folder's own fingerprint, so a folder changed or removed since counts as not done too."""
     record_path(final).unlink(missing_ok=True)
     replace_dir(tmp, final)
-    write_json_atomic(record_path(final), {**record, "output": fingerprint(final)})
+    write_record_json(record_path(final), {**record, "output": fingerprint(final)})
 
 
 def current_record(folder: Path, stage: str, options: dict, inputs: str | None = None) -> dict | None:

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .bop.reader import label_pose, list_scenes
+from .bop.dataset import BopDataset, open_dataset
+from .bop.reader import label_pose
 from .bop.validate import require_valid
 from .errors import DatagenError
 from .fileio import read_json, write_json_atomic
@@ -67,15 +68,19 @@ def perturb_dataset(dataset: str | Path, out: str | Path, sigma_r: float, sigma_
                     model: str = "axis", split: str = "train_pbr") -> dict:
     """One noisy copy of a dataset. An existing OUT is reused only when made with the same options from
     unchanged inputs; otherwise the command stops and says how to rebuild it."""
-    job = _plan(Path(dataset), out, sigma_r, sigma_t, seed, model, split)
+    ds = open_dataset(dataset)
+    job = _plan(ds, out, sigma_r, sigma_t, seed, model, split)
     if job["done"] is None:
-        require_valid(dataset, why="; perturb copies it")
+        require_valid(dataset, why="; perturb copies it", dataset=ds)
     return _run(job)
 
 
-def _plan(dataset: Path, out, sigma_r: float, sigma_t: float, seed: int, model: str, split: str) -> dict:
+def _plan(ds: BopDataset, out, sigma_r: float, sigma_t: float, seed: int, model: str, split: str,
+          inputs: str | None = None) -> dict:
     """Everything one perturbation will do, checked before anything is written: arguments, the output
-    folder (new, or this perturbation done before), and every noisy label (a valid pose)."""
+    folder (new, or this perturbation done before), and every noisy label (a valid pose). `ds`: the source's
+    handle (its scenes and labels read once for every point of a grid); `inputs`: its fingerprint, if taken."""
+    dataset = ds.root
     if not (np.isfinite(sigma_r) and np.isfinite(sigma_t)) or sigma_r < 0 or sigma_t < 0:
         raise DatagenError(f"--sigma-r and --sigma-t must be finite and >= 0 (got {sigma_r}, {sigma_t})")
     if model not in MODELS:
@@ -85,8 +90,8 @@ def _plan(dataset: Path, out, sigma_r: float, sigma_t: float, seed: int, model: 
         raise DatagenError(f"{dataset}: camera.json not found; not a BOP dataset root")
     options = {"source": str(dataset.resolve()), "split": split, "model": model, "sigma_r_deg": sigma_r,
                "sigma_t_mm": sigma_t, "seed": seed}
-    job = {"dataset": dataset, "out": out, "options": options, "inputs": fingerprint(dataset),
-           "scenes": list_scenes(dataset / split)}
+    job = {"dataset": dataset, "handle": ds, "out": out, "options": options,
+           "inputs": inputs if inputs is not None else fingerprint(dataset), "scenes": ds.scenes(split)}
     job["done"] = _existing(job)
     return job
 
@@ -112,22 +117,21 @@ def _run(job: dict) -> dict:
         done = _existing(job)  # again, under the lock
         if done is not None:
             return done
-        labels = _noisy_labels(job["dataset"], job["scenes"], job["options"])
+        labels = _noisy_labels(job["handle"], job["scenes"], job["options"])
         clean_stale(out.parent, (f".{out.name}.tmp_*",), lock_file=lock)
         return _perturb_into(job["dataset"], out, labels, job["options"], job["inputs"])
 
 
-def _noisy_labels(dataset: Path, scenes: list[Path], options: dict) -> dict:
+def _noisy_labels(ds: BopDataset, scenes: list[Path], options: dict) -> dict:
     """Per scene, the noisy scene_gt and its noise record, made in memory and checked as `datagen validate`
     checks poses, so a perturbation that would write an invalid label is refused before it writes."""
-    from .bop.validate import NOISE_FILE, pose_problems
+    from .bop.validate import pose_problems
     model, sigma_r, sigma_t, seed = (options[k] for k in ("model", "sigma_r_deg", "sigma_t_mm", "seed"))
-    info = read_json(dataset / "models" / "models_info.json") if (dataset / "models" / "models_info.json").is_file() \
-        else {}
+    info = ds.models_info() if ds.has_file("models/models_info.json") else {}
     out = {}
     for sd in scenes:
-        gt = read_json(sd / "scene_gt.json")
-        before = read_json(sd / NOISE_FILE) if (sd / NOISE_FILE).is_file() else None  # a perturbed input
+        gt = ds.gt(sd)
+        before = ds.noise(sd)  # a perturbed input
         rng = np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(int(sd.name),)))
         keys = sorted(gt, key=int)
         n = sum(len(gt[k]) for k in keys)
@@ -211,10 +215,12 @@ def perturb_grid(dataset, out, sigmas_r, sigmas_t, seed=0, model="axis", split="
     if any(s < 0 for s in list(sigmas_r) + list(sigmas_t)):
         raise DatagenError(f"sigmas must be >= 0 (got sigma_R {list(sigmas_r)}, sigma_t {list(sigmas_t)})")
     points = points if points is not None else [(r, t) for r in sigmas_r for t in sigmas_t]
-    jobs = [_plan(dataset, out / noise_name(r, t), r, t, seed, model, split) for r, t in points]
+    ds = open_dataset(dataset)  # one handle and one fingerprint for every point of the grid
+    inputs = fingerprint(dataset)
+    jobs = [_plan(ds, out / noise_name(r, t), r, t, seed, model, split, inputs) for r, t in points]
     if any(j["done"] is None for j in jobs):
-        require_valid(dataset, why="; perturb copies it")
+        require_valid(dataset, why="; perturb copies it", dataset=ds)
         for j in jobs:  # every noisy label checked before anything is written
             if j["done"] is None:
-                _noisy_labels(dataset, j["scenes"], j["options"])
+                _noisy_labels(ds, j["scenes"], j["options"])
     return [_run(j) for j in jobs]

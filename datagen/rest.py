@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .bop.reader import label_pose, list_scenes
+from .bop.dataset import BopDataset, open_dataset
+from .bop.reader import label_pose
 from .errors import DatagenError
 from .fileio import read_json
 from .ply import read_ply
@@ -32,12 +33,13 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def rendered_ups(dataset: Path, split: str) -> dict[int, np.ndarray]:
+def rendered_ups(dataset: Path | BopDataset, split: str) -> dict[int, np.ndarray]:
     """{obj_id: (N, 3) unit vectors}: the world's up in the object's frame for every instance of a split
-    whose images carry cam_R_w2c (an empty dict where none does)."""
+    whose images carry cam_R_w2c (an empty dict where none does). `dataset`: a folder or a BopDataset."""
     out: dict[int, list] = {}
-    for sd in list_scenes(Path(dataset) / split):
-        gt, cams = read_json(sd / "scene_gt.json"), read_json(sd / "scene_camera.json")
+    ds = open_dataset(dataset)
+    for sd in ds.scenes(split):
+        gt, cams = ds.gt(sd), ds.camera(sd)
         for k, insts in gt.items():
             cam = cams.get(k) or {}
             if "cam_R_w2c" not in cam:
@@ -78,19 +80,24 @@ def support_up(poses: list[tuple[np.ndarray, np.ndarray]], vertices: list[np.nda
     return up
 
 
-def model_vertices(models_dir: Path) -> dict[int, np.ndarray]:
-    """{obj_id: vertices (mm)} of a BOP models folder, for `real_ups`' contact points."""
-    info = read_json(Path(models_dir) / "models_info.json")
+def model_vertices(models_dir: Path, info: dict | None = None) -> dict[int, np.ndarray]:
+    """{obj_id: vertices (mm)} of a BOP models folder, for `real_ups`' contact points (`info`: its
+    models_info.json, where a caller has it)."""
+    info = read_json(Path(models_dir) / "models_info.json") if info is None else info
     return {int(o): read_ply(Path(models_dir) / f"obj_{int(o):06d}.ply").vertices for o in info}
 
 
-def real_ups(split_dir: Path, models: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+def real_ups(split_dir: Path, models: dict[int, np.ndarray] | None = None,
+             dataset: BopDataset | None = None) -> dict[int, np.ndarray]:
     """{obj_id: (N, 3) unit vectors}: each image's table normal in the frame of each object it annotates
-    (`models`: {obj_id: model vertices, mm}, for the contact points; without, the centres' plane)."""
+    (`models`: {obj_id: model vertices, mm}, for the contact points; without, the centres' plane).
+    `dataset`: the handle a command has open on the split's dataset."""
     out: dict[int, list] = {}
     models = models or {}
-    for sd in list_scenes(Path(split_dir)):
-        gt = read_json(sd / "scene_gt.json")
+    split_dir = Path(split_dir)
+    ds = dataset if dataset is not None else open_dataset(split_dir.parent)
+    for sd in ds.scenes(split_dir.name):
+        gt = ds.gt(sd)
         for k, insts in gt.items():
             poses = [label_pose(inst, f"{sd / 'scene_gt.json'}: image {k} instance {n}") for n, inst in enumerate(insts)]
             up = support_up(poses, [models.get(int(i["obj_id"])) for i in insts]) if poses else None

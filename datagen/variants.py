@@ -30,7 +30,7 @@ from .bop.dataset import BopDataset, open_dataset
 from .bop.validate import require_valid
 from .bop.writer import targets_file, test_targets, write_models_eval
 from .errors import DatagenError
-from .fileio import read_json, write_json_atomic
+from .fileio import read_json, read_record_json, record_scope, write_json_atomic
 from .guard import check_out, clean_stale, options_diff, output_lock, write_content_record
 from .links import disk_usage, link_or_copy, link_tree
 
@@ -102,7 +102,7 @@ def _iii_mask_options(render_dir: Path, capture: bool = False) -> dict:
     from .markers.stage import mask_options
     markers = (render_dir / CAPTURE_MARKERS).resolve() if capture else None
     mpath = render_dir / "masks.json"
-    prev = (read_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
+    prev = (read_record_json(mpath).get("train_pbr/marker") if mpath.is_file() else None) or {}
     o = prev.get("options") if prev.get("complete") else None
     if o and o["markers_source"] == (str(markers) if capture else "scene_markers.json"):
         return o
@@ -142,6 +142,7 @@ def _inpaint_for_iii(src: BopDataset, backend: str, mode: str, progress: bool, m
     return inpaint_dataset(src, "train_pbr", "marker", backend, "rgb_inpaint", mode, progress=progress)
 
 
+@record_scope()
 def build_variants(render_dir: str | Path | BopDataset, out: str | Path, mix: float = 0.5,
                    inpaint_backend: str | None = None, inpaint_mode: str | None = None, seed: int = 0,
                    variants=None, progress: bool = True) -> dict:

@@ -24,7 +24,7 @@ from datagen.errors import DatagenError
 from datagen.fileio import image_header_size
 from datagen.guard import check_own_files, record_own_files
 from datagen.inpaint.learned import DEFAULT_MODEL, load_remover
-from datagen.pose.train import load_weights, pick_device
+from datagen.pose.weights import load_weights, pick_device
 
 from conftest import TINY, TINY_ARGS, datagen
 from helpers import scenes

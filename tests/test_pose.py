@@ -15,7 +15,8 @@ import torch
 from datagen.pose.evaluate import evaluate_files
 from datagen.pose.power import Components
 from datagen.pose.stats import per_instance_errors
-from datagen.pose.train import predict, train
+from datagen.pose.predict import predict
+from datagen.pose.train import train
 
 from conftest import ROOT, TINY, datagen
 

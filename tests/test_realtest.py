@@ -97,7 +97,8 @@ def test_real_test_scores_runs_on_photos_with_only_labels_and_another_camera(tin
     would put every object twice as far). Every figure is `datagen evaluate`'s on the CSVs it names."""
     from conftest import datagen
     from datagen.pose.evaluate import evaluate_files
-    from datagen.pose.train import predict, train
+    from datagen.pose.predict import predict
+    from datagen.pose.train import train
     real, n_inst = _photo_split(tiny_dataset_320, tmp_path / "photos", {1: 7, 2: 3})
     runs = []
     for seed in (0, 1):

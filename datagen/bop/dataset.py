@@ -7,7 +7,8 @@ read included) and walk the same image folders for its input fingerprints (once 
 now takes a `BopDataset`, or a path that it opens into one (`open_dataset`), and passes it on, so the
 first stage that needs a thing reads it and every later stage gets the same answer.
 
-What a handle keeps, and why that is safe: the scene folders of each split, the label files (`LABELS`)
+What a handle keeps, and why that is safe: the scene folders of each split, the label files (`LABELS`),
+the dataset's own files (`DATASET_FILES`: camera.json, models_info.json, names.json, a split's targets)
 and the fingerprints of what `datagen render` or `datagen capture` wrote (`RENDER_OUTPUTS`). No stage
 after those writes any of them into the dataset (masks write mask_<variant>_*, inpainting a folder that
 may not be named like an input, variants and perturb a new dataset), so within one command they cannot
@@ -26,11 +27,15 @@ from ..fileio import read_json
 from ..guard import fingerprint, fingerprint_part
 from .reader import list_scenes, list_splits
 
-LABELS = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_markers.json")
+# scene_gt_noise.json: `datagen perturb`'s record of the noise in a perturbed dataset's labels
+LABELS = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_markers.json", "scene_gt_noise.json")
 # folders and files only the render (or a capture) writes: their fingerprints are taken once per handle
 RENDER_OUTPUTS = frozenset({"rgb", "rgb_marker", "rgb_markeraug", "depth", "depth_marker", "depth_markeraug",
                             "mask", "mask_visib", "models", *LABELS})
 DEPTHS = ("exact", "sensor")
+# dataset-level files, relative to the root, that only the writer of a dataset writes: read once per handle
+DATASET_FILES = ("camera.json", "models/models_info.json", "models/names.json")
+TARGETS_SUFFIX = "_targets_bop19.json"
 
 
 def image_folder(scene_dir: Path, variant: str) -> str:
@@ -61,6 +66,7 @@ class BopDataset:
     _scenes: dict[str, list[Path]] = field(default_factory=dict, init=False, repr=False)
     _labels: dict[Path, Any] = field(default_factory=dict, init=False, repr=False)
     _parts: dict[Path, bytes] = field(default_factory=dict, init=False, repr=False)
+    _files: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
 
     def check_root(self) -> None:
         """The dataset folder exists (masks and inpaint refuse a missing one with this message)."""
@@ -114,16 +120,59 @@ class BopDataset:
     def markers(self, scene_dir: Path) -> dict:
         return self.labels(scene_dir, "scene_markers.json")
 
+    def noise(self, scene_dir: Path) -> dict | None:
+        """`datagen perturb`'s noise record of a scene's labels, or None where its labels are not perturbed."""
+        return self.labels(scene_dir, "scene_gt_noise.json") if (Path(scene_dir) / "scene_gt_noise.json").is_file() \
+            else None
+
     def image_ids(self, scene_dir: Path) -> list[int]:
         """The image ids of a scene, as scene_gt.json lists them, sorted."""
         return sorted(int(k) for k in self.gt(scene_dir))
 
+    def file(self, rel: str, what: str = "") -> Any:
+        """A dataset-level file (one of DATASET_FILES, or SPLIT_targets_bop19.json), read once; `read_json`'s
+        errors (`what`: for its message). Callers share the parsed object and must not change it."""
+        if rel not in DATASET_FILES and not (rel.endswith(TARGETS_SUFFIX) and "/" not in rel):
+            raise ValueError(f"{rel}: not a dataset file {DATASET_FILES}")
+        if rel not in self._files:
+            self._files[rel] = read_json(self.root / rel, what)
+        return self._files[rel]
+
+    def has_file(self, rel: str) -> bool:
+        return rel in self._files or (self.root / rel).is_file()
+
+    def models_info(self) -> dict:
+        return self.file("models/models_info.json")
+
+    def targets(self, split: str) -> list | None:
+        """The split's BOP19 targets (SPLIT_targets_bop19.json), or None where the split has none."""
+        rel = f"{split}{TARGETS_SUFFIX}"
+        return self.file(rel) if self.has_file(rel) else None
+
+    def parsed(self, path: Path) -> tuple[bool, Any]:
+        """(True, the parse) of a label or dataset file this handle has read or been given, else (False, None):
+        validation takes what an earlier step parsed rather than reading the file again."""
+        path = Path(path)
+        if path in self._labels:
+            return True, self._labels[path]
+        rel = self._rel(path)
+        return (True, self._files[rel]) if rel in self._files else (False, None)
+
+    def _rel(self, path: Path) -> str | None:
+        if path.parent not in (self.root, self.root / "models"):
+            return None
+        rel = path.relative_to(self.root).as_posix()
+        return rel if rel in DATASET_FILES or (rel.endswith(TARGETS_SUFFIX) and "/" not in rel) else None
+
     def known(self, path: Path, parsed: Any) -> None:
-        """A label file another reader has parsed already (`datagen validate`'s walk over the dataset
-        reads every label file): later stages take it from here instead of reading it again."""
+        """A label or dataset file another reader has parsed already (`datagen validate`'s walk over the
+        dataset reads every one), or a writer has just written: later steps take it from here instead of
+        reading it again."""
         path = Path(path)
         if path.name in LABELS:
             self._labels.setdefault(path, parsed)
+        elif self._rel(path) is not None:
+            self._files.setdefault(self._rel(path), parsed)
 
     def fingerprint(self, *paths: Path) -> str:
         """`guard.fingerprint` of paths (the same digest), each of RENDER_OUTPUTS walked once per handle."""

@@ -112,10 +112,11 @@ def camera_json_intrinsics(cfile: Path) -> Intrinsics:
     return intr
 
 
-def check_dataset_camera(root: Path) -> None:
+def check_dataset_camera(root: Path, cam: dict | None = None) -> None:
+    """No lens distortion in the dataset's camera.json (`cam`: the file as a caller has it parsed)."""
     cfile = Path(root) / "camera.json"
-    if cfile.is_file():
-        cam = read_json(cfile)
+    if cam is not None or cfile.is_file():
+        cam = read_json(cfile) if cam is None else cam
         dist = cam.get("dist") or cam.get("cam_dist")
         if dist is not None and np.any(np.abs(np.asarray(dist, float)) > 0):
             raise DatagenError(f"{cfile}: lens distortion {list(dist)} is not supported; undistort images and depth "

@@ -43,13 +43,22 @@ class Report:
         return not self.problems
 
 
-def _load_json(path: Path, rep: Report):
+def _load_json(path: Path, rep: Report, dataset: BopDataset | None = None):
+    """The parsed file, or None with its problem in `rep`; a parsed label or dataset file is handed to
+    `dataset` (a command's BopDataset handle), so the stage that validated its input reads none again."""
     if not path.is_file():
         rep.add(path, "missing")
         return None
+    if dataset is not None:
+        have, parsed = dataset.parsed(path)
+        if have:  # read (with the same size limit) by an earlier step of this command
+            return parsed
     try:
         check_size(path, JSON_MAX_BYTES, "BOP label file")
-        return json.loads(path.read_text())
+        parsed = json.loads(path.read_text())
+        if dataset is not None:
+            dataset.known(path, parsed)
+        return parsed
     except json.JSONDecodeError as e:
         rep.add(path, f"invalid JSON (line {e.lineno}: {e.msg})")
     except DatagenError as e:
@@ -74,9 +83,9 @@ def ply_header(path: Path) -> tuple[list[str], int]:
     return types, head.count("element vertex")
 
 
-def check_models(root: Path, rep: Report) -> dict:
+def check_models(root: Path, rep: Report, dataset: BopDataset | None = None) -> dict:
     mdir = root / "models"
-    info = _load_json(mdir / "models_info.json", rep)
+    info = _load_json(mdir / "models_info.json", rep, dataset)
     if not isinstance(info, dict):
         return {}
     models = {}
@@ -213,14 +222,10 @@ def check_scene(sd: Path, cam: dict, models: dict, rep: Report, rgb: str = "rgb"
     """`dataset`: a BopDataset handle, given what was parsed here so later stages need not read it again."""
     W, H = cam.get("width"), cam.get("height")
     check_content(sd, rep)
-    noise = _load_json(sd / NOISE_FILE, rep) if (sd / NOISE_FILE).is_file() else None
-    gt = _load_json(sd / "scene_gt.json", rep)
-    cams = _load_json(sd / "scene_camera.json", rep)
-    info = _load_json(sd / "scene_gt_info.json", rep)
-    if dataset is not None:
-        for name, parsed in (("scene_gt.json", gt), ("scene_camera.json", cams), ("scene_gt_info.json", info)):
-            if parsed is not None:
-                dataset.known(sd / name, parsed)
+    noise = _load_json(sd / NOISE_FILE, rep, dataset) if (sd / NOISE_FILE).is_file() else None
+    gt = _load_json(sd / "scene_gt.json", rep, dataset)
+    cams = _load_json(sd / "scene_camera.json", rep, dataset)
+    info = _load_json(sd / "scene_gt_info.json", rep, dataset)
     if not isinstance(gt, dict) or not isinstance(cams, dict):
         return
     for f, d in (("scene_gt.json", gt), ("scene_camera.json", cams), ("scene_gt_info.json", info or {})):
@@ -344,7 +349,7 @@ def validate(root: str | Path, splits: list[str] | None = None, dataset: BopData
     root = Path(root)
     rep = Report()
     check_content(root, rep)
-    cam = _load_json(root / "camera.json", rep) or {}
+    cam = _load_json(root / "camera.json", rep, dataset) or {}
     if not isinstance(cam, dict):
         rep.add(root / "camera.json", "must be a JSON object with fx, fy, cx, cy, width, height, depth_scale")
         cam = {}
@@ -356,7 +361,7 @@ def validate(root: str | Path, splits: list[str] | None = None, dataset: BopData
         problem = intrinsics_problem(cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["width"], cam["height"])
         if problem:
             rep.add(root / "camera.json", problem)
-    models = check_models(root, rep)
+    models = check_models(root, rep, dataset)
     if splits is None:
         splits = list_splits(root)
     if not splits:
@@ -374,7 +379,7 @@ def validate(root: str | Path, splits: list[str] | None = None, dataset: BopData
             check_scene(sd, cam, models, rep, dataset=dataset)
         if split.startswith("test"):
             tfile = targets_file(root, split)
-            targets = _load_json(tfile, rep)
+            targets = _load_json(tfile, rep, dataset)
             if isinstance(targets, list):
                 for i, t in enumerate(targets):
                     if not all(isinstance(t.get(k), int) for k in ("scene_id", "im_id", "obj_id", "inst_count")):

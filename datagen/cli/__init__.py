@@ -46,12 +46,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from .. import interrupt
+    from ..fileio import record_scope
     interrupt.install()  # before any library starts threads: SIGINT goes to one waiting thread
     try:
         args = build_parser().parse_args(argv)
         logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                             format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-        return args.func(args)
+        with record_scope():  # one command: each stage record read once while unchanged
+            return args.func(args)
     except DatagenError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ def _add_train(sub) -> None:
 
 
 def cmd_predict(a) -> int:
-    from ..pose.train import predict
+    from ..pose.predict import predict
     n = predict(a.run, a.dataset, a.out, a.split, a.device, a.baseline, solver=a.solver,
                 tta=False if a.no_tta else None)
     print(f"{n} poses -> {a.out}")

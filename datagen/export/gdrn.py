@@ -6,7 +6,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from ..fileio import read_json
+from ..bop.dataset import BopDataset, open_dataset
 
 from . import templating as T
 
@@ -62,24 +62,25 @@ VSD_DELTA_MM = 15  # BOP's VSD misalignment tolerance for every dataset but ITOD
 EVAL_ERRORS = "mspd,mssd,ad,reS,teS"  # their lmo config's ERROR_TYPES less vsd (which renders depth)
 
 
-def _depth_range(root: Path, scene_ids: dict) -> tuple[float, float]:
+def _depth_range(ds: BopDataset, scene_ids: dict) -> tuple[float, float]:
     """Object distances (m) over the dataset, widened for the renderers' clip planes."""
     zs = []
     for split, ids in scene_ids.items():
         for sid in ids:
-            gt = read_json(root / split / f"{sid:06d}" / "scene_gt.json")
+            gt = ds.gt(ds.root / split / f"{sid:06d}")
             zs += [inst["cam_t_m2c"][2] for insts in gt.values() for inst in insts]
     if not zs:
         return 0.1, 6.0
     return round(max(0.01, 0.5 * min(zs) / 1000.0), 3), round(2.0 * max(zs) / 1000.0, 3)
 
 
-def dataset_facts(root: Path, scene_ids: dict, cam: dict) -> dict:
+def dataset_facts(dataset: Path | BopDataset, scene_ids: dict, cam: dict) -> dict:
     """What every snippet needs from the export, read once: models_info, symmetric ids, clip planes,
     image size (width, height)."""
-    info = read_json(root / "models" / "models_info.json")
+    ds = open_dataset(dataset)
+    info = ds.models_info()
     sym = sorted(int(k) for k, v in info.items() if v.get("symmetries_discrete") or v.get("symmetries_continuous"))
-    return {"info": info, "sym": sym, "depth": _depth_range(root, scene_ids),
+    return {"info": info, "sym": sym, "depth": _depth_range(ds, scene_ids),
             "im_size": (int(cam["width"]), int(cam["height"]))}
 
 

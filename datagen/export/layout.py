@@ -22,12 +22,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..bop.reader import camera_K, find_image, label_pose, list_scenes, list_splits
+from ..bop.dataset import BopDataset, open_dataset
+from ..bop.reader import camera_K, find_image, label_pose
 from ..bop.validate import require_valid, validate
 from ..bop.writer import targets_file
 from ..errors import DatagenError
 from ..fileio import read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
-from ..guard import check_out, fingerprint, output_lock, write_content_record
+from ..guard import check_out, output_lock, write_content_record
 from ..links import disk_usage, link_or_copy, link_tree
 from ..ply import MeshData, read_ply, write_ply
 from ..raycast import cast_object
@@ -53,11 +54,10 @@ def dataset_name(src: Path, name: str | None) -> str:
     return name
 
 
-def _obj_names(models_dir: Path, obj_ids: list[int]) -> dict[int, str]:
+def _obj_names(src: BopDataset, obj_ids: list[int]) -> dict[int, str]:
     names = {}
-    nfile = models_dir / "names.json"
-    if nfile.is_file():
-        names = {int(v): re.sub(r"[^a-z0-9]", "", str(k).lower()) for k, v in read_json(nfile).items()}
+    if src.has_file("models/names.json"):
+        names = {int(v): re.sub(r"[^a-z0-9]", "", str(k).lower()) for k, v in src.file("models/names.json").items()}
     out = {}
     for oid in obj_ids:
         n = names.get(oid) or f"obj{oid:06d}"
@@ -65,9 +65,11 @@ def _obj_names(models_dir: Path, obj_ids: list[int]) -> dict[int, str]:
     return out
 
 
-def _write_models(src: Path, tmp: Path, id_map: dict[int, int], names: dict[int, str]) -> dict[int, MeshData]:
+def _write_models(src_ds: BopDataset, out_ds: BopDataset, id_map: dict[int, int],
+                  names: dict[int, str]) -> dict[int, MeshData]:
     """models/ (renamed to the new ids, textures kept) and models_eval/ (geometry only, as BOP ships it)."""
-    info = read_json(src / "models" / "models_info.json")
+    src, tmp = src_ds.root, out_ds.root
+    info = src_ds.models_info()
     for d in ("models", "models_eval"):  # rewritten on every (resumed) run: small, and never half-linked
         shutil.rmtree(tmp / d, ignore_errors=True)
     meshes = {}
@@ -90,6 +92,7 @@ def _write_models(src: Path, tmp: Path, id_map: dict[int, int], names: dict[int,
     for d in ("models", "models_eval"):
         write_json_atomic(tmp / d / "models_info.json", new_info)
     write_json_atomic(tmp / "models" / "names.json", new_names)
+    out_ds.known(tmp / "models" / "models_info.json", new_info)  # JSON types only: what a read gives back
     return meshes
 
 
@@ -114,18 +117,17 @@ def _remap_gt(gt: dict, id_map: dict[int, int]) -> dict:
     return {k: [dict(inst, obj_id=id_map[inst["obj_id"]]) for inst in v] for k, v in gt.items()}
 
 
-def oracle_detections(split_dir: Path, targets: list[dict]) -> dict:
+def oracle_detections(split_dir: Path, targets: list[dict], dataset: BopDataset | None = None) -> dict:
     """Detections from the ground truth, in GDR-Net's / ZebraPose's format: {"scene/im": [{"obj_id",
     "bbox_est": bbox_visib [x, y, w, h], "score": visib_fract, "time": 0}]} for the instances with
-    visib_fract >= 0.1, and an (empty) entry for every target image so no loader misses a key."""
+    visib_fract >= 0.1, and an (empty) entry for every target image so no loader misses a key.
+    `dataset`: the handle of split_dir's dataset a command has open."""
     out: dict[str, list] = {}
-    cache: dict[int, tuple] = {}
+    ds = dataset if dataset is not None else open_dataset(split_dir.parent)
     for t in targets:
         sid, im = t["scene_id"], t["im_id"]
-        if sid not in cache:
-            sd = split_dir / f"{sid:06d}"
-            cache[sid] = (read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json"))
-        gt, info = cache[sid]
+        sd = split_dir / f"{sid:06d}"
+        gt, info = ds.gt(sd), ds.gt_info(sd)
         key = f"{sid}/{im}"
         if key in out:
             continue
@@ -135,12 +137,13 @@ def oracle_detections(split_dir: Path, targets: list[dict]) -> dict:
     return out
 
 
-def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[int, int], meshes: dict,
-                  coded: dict, jpg_quality: int, shape: tuple[int, int]) -> dict:
-    """One scene folder (+ its xyz_crop or code-label folder), each renamed into place when complete."""
+def _export_scene(src: BopDataset, out: BopDataset, sd: Path, dst: Path, split: str, trainer: str,
+                  id_map: dict[int, int], meshes: dict, coded: dict, jpg_quality: int, shape: tuple[int, int]) -> dict:
+    """One scene folder (+ its xyz_crop or code-label folder), each renamed into place when complete. Its
+    labels are handed to `out`, the export's handle, for the steps after (detections, the trainers' files)."""
     train = split.startswith("train")
-    gt = read_json(sd / "scene_gt.json")
-    cams = read_json(sd / "scene_camera.json")
+    gt = src.gt(sd)
+    cams = src.camera(sd)
     part = dst.parent / f".part_{dst.name}"
     shutil.rmtree(part, ignore_errors=True)
     stats = {"images": 0, "instances": 0, "jpg_reencoded": 0}
@@ -190,18 +193,23 @@ def _export_scene(sd: Path, dst: Path, split: str, trainer: str, id_map: dict[in
             link_or_copy(sd / f, part / f)
     if all(a == b for a, b in id_map.items()):
         link_or_copy(sd / "scene_gt.json", part / "scene_gt.json")
+        new_gt = gt
     else:
-        write_json_atomic(part / "scene_gt.json", _remap_gt(gt, id_map))
+        new_gt = _remap_gt(gt, id_map)
+        write_json_atomic(part / "scene_gt.json", new_gt)
     if extra_part is not None:
         shutil.rmtree(extra_dir, ignore_errors=True)
         extra_part.rename(extra_dir)
     part.rename(dst)  # the scene folder last: its presence marks the scene done
+    out.known(dst / "scene_gt.json", new_gt)  # JSON types only: what reading the file gives back
+    if (sd / "scene_gt_info.json").is_file():
+        out.known(dst / "scene_gt_info.json", src.gt_info(sd))  # the same bytes, linked
     return stats
 
 
-def _options(src: Path, trainer: str, name: str, fps_count: int, jpg_quality: int) -> dict:
-    return {"version": EXPORT_VERSION, "source": str(src.resolve()), "trainer": trainer, "name": name,
-            "fps_count": fps_count, "jpg_quality": jpg_quality, "inputs": fingerprint(src)}
+def _options(src: BopDataset, trainer: str, name: str, fps_count: int, jpg_quality: int) -> dict:
+    return {"version": EXPORT_VERSION, "source": str(src.root.resolve()), "trainer": trainer, "name": name,
+            "fps_count": fps_count, "jpg_quality": jpg_quality, "inputs": src.fingerprint(src.root)}
 
 
 def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | None = None, fps_count: int = 64,
@@ -220,33 +228,37 @@ def export_dataset(src: str | Path, out: str | Path, trainer: str, name: str | N
         raise DatagenError(f"--jpg-quality must be in 1..100, got {jpg_quality}")
     out = check_out(out, "--out", inputs=(src,))
     name = dataset_name(src, name)
-    require_valid(src, why="; an export is built from it")
-    opts = _options(src, trainer, name, fps_count, jpg_quality)
+    ds = open_dataset(src)  # one handle: validation reads each label once, the export reuses it
+    require_valid(src, why="; an export is built from it", dataset=ds)
+    opts = _options(ds, trainer, name, fps_count, jpg_quality)
     lock = out.parent / f".{out.name}.lock"
     with output_lock(out.parent, lock_file=lock):
-        return _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progress)
+        return _export_locked(ds, out, trainer, name, fps_count, opts, jpg_quality, progress)
 
 
-def _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progress) -> dict:
+def _export_locked(src_ds, out, trainer, name, fps_count, opts, jpg_quality, progress) -> dict:
     from .snippets import write_snippets
+    src = src_ds.root
     if out.is_dir() and not any(out.iterdir()):
         out.rmdir()  # an empty folder made beforehand is fine
     if out.exists():
         manifest = out / "export.json"
-        if manifest.is_file() and {k: read_json(manifest).get(k) for k in opts} == opts:
+        done = read_json(manifest) if manifest.is_file() else None
+        if done is not None and {k: done.get(k) for k in opts} == opts:
             log.info("%s: already exported with these options", out)
-            return read_json(manifest)
+            return done
         raise DatagenError(f"{out}: exists and is not an export of {src} as it is now with these options "
                            f"(other options, or the source changed since); delete it to rebuild, or choose a new --out")
-    splits = list_splits(src)
+    splits = src_ds.splits
     if not splits:
         raise DatagenError(f"{src}: no split with scenes (e.g. train_pbr/000000/scene_gt.json)")
-    cam = read_json(src / "camera.json")
+    cam = src_ds.file("camera.json")
     shape = (int(cam["height"]), int(cam["width"]))
-    src_ids = sorted(int(k) for k in read_json(src / "models" / "models_info.json"))
+    src_ids = sorted(int(k) for k in src_ds.models_info())
     id_map = {old: new for new, old in enumerate(src_ids, start=1)}
-    names = _obj_names(src / "models", src_ids)
+    names = _obj_names(src_ds, src_ids)
     tmp = out.parent / f".tmp_{out.name}"
+    out_ds = BopDataset(tmp)  # the export as it is written: what it writes is handed to it, not read back
     tmp.mkdir(parents=True, exist_ok=True)
     old_opts = tmp / "export_options.json"
     if old_opts.is_file() and read_json(old_opts) != opts:
@@ -255,7 +267,7 @@ def _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progre
     write_json_atomic(old_opts, opts)
     (tmp / "camera.json").unlink(missing_ok=True)
     link_or_copy(src / "camera.json", tmp / "camera.json")
-    meshes = _write_models(src, tmp, id_map, names)
+    meshes = _write_models(src_ds, out_ds, id_map, names)
     coded = {}
     if trainer == "zebrapose":
         coded = _coded_models(meshes, tmp, progress)
@@ -267,22 +279,24 @@ def _export_locked(src, out, trainer, name, fps_count, opts, jpg_quality, progre
     tms = {oid: m.trimesh() for oid, m in meshes.items()}  # one ray-casting structure per object
     scene_ids: dict[str, list[int]] = {}
     for split in splits:
-        scenes = list_scenes(src / split)
+        scenes = src_ds.scenes(split)
         scene_ids[split] = [int(sd.name) for sd in scenes]
         (tmp / split).mkdir(exist_ok=True)
         for sd in tqdm(scenes, desc=f"export {split}", unit="scene", disable=not progress):
             dst = tmp / split / sd.name
             if dst.is_dir():
                 continue
-            for key, v in _export_scene(sd, dst, split, trainer, id_map, tms, coded, jpg_quality, shape).items():
+            for key, v in _export_scene(src_ds, out_ds, sd, dst, split, trainer, id_map, tms, coded, jpg_quality,
+                                        shape).items():
                 stats[key] += v
         tsrc = targets_file(src, split)
-        if tsrc.is_file():
-            targets = [dict(t, obj_id=id_map[t["obj_id"]]) for t in read_json(tsrc)]
+        if src_ds.targets(split) is not None:
+            targets = [dict(t, obj_id=id_map[t["obj_id"]]) for t in src_ds.targets(split)]
             write_json_atomic(tmp / tsrc.name, targets)
+            out_ds.known(tmp / tsrc.name, targets)
             write_json_atomic(tmp / split / "test_bboxes" / f"oracle_{name}_{split}.json",
-                              oracle_detections(tmp / split, targets))
-    write_snippets(tmp, trainer, name, names={id_map[o]: n for o, n in names.items()}, scene_ids=scene_ids,
+                              oracle_detections(tmp / split, targets, out_ds))
+    write_snippets(out_ds, trainer, name, names={id_map[o]: n for o, n in names.items()}, scene_ids=scene_ids,
                    cam=cam, fps_count=fps_count)
     rep = validate(tmp)
     if not rep.ok:

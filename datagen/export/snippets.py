@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..bop.dataset import BopDataset, open_dataset
 from ..fileio import write_bytes_atomic
 from .gdrn import config_module, dataset_facts, dataset_module, gdrn_howto, patch_files, ref_module, trainer_patch
 from .templating import PLACEHOLDER, fill, placeholders, template, template_names  # noqa: F401 (the API)
@@ -39,11 +40,14 @@ def howto(trainer: str, name: str, scene_ids: dict, names: dict[int, str] | None
     return gdrn_howto(trainer, name, names or {}, scene_ids, facts or {"sym": []}, fps_count)
 
 
-def write_snippets(root: Path, trainer: str, name: str, names: dict[int, str], scene_ids: dict, cam: dict,
-                   fps_count: int) -> None:
-    facts = dataset_facts(root, scene_ids, cam)
+def write_snippets(dataset: Path | BopDataset, trainer: str, name: str, names: dict[int, str], scene_ids: dict,
+                   cam: dict, fps_count: int) -> None:
+    """The trainer's files, into the export `dataset` (a folder, or the handle the export has open on it)."""
+    ds = open_dataset(dataset)
+    root = ds.root
+    facts = dataset_facts(ds, scene_ids, cam)
     if trainer == "zebrapose":
-        facts["zebrapose"] = zebrapose_facts(root, names, scene_ids, facts)
+        facts["zebrapose"] = zebrapose_facts(ds, names, scene_ids, facts)
     files = {"TRAINING.md": howto(trainer, name, scene_ids, names, fps_count, facts)}
     if trainer in ("gdrnet", "gdrnpp"):
         files[f"{trainer}/ref_{name}.py"] = ref_module(root, name, names, scene_ids, cam, facts)

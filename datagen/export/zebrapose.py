@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..fileio import read_json
+from ..bop.dataset import BopDataset, open_dataset
 
 from . import templating as T
 
@@ -33,23 +33,23 @@ _ZP_TEST_ICP = [
 ]
 
 
-def zebrapose_facts(root: Path, names: dict[int, str], scene_ids: dict, facts: dict) -> dict:
+def zebrapose_facts(dataset: Path | BopDataset, names: dict[int, str], scene_ids: dict, facts: dict) -> dict:
     """What the ZebraPose files depend on: splits, training instances per object (as bop_io counts them),
     whether a test image holds an object twice (test.py takes one box per object and image), twin test splits."""
+    ds = open_dataset(dataset)
     train = [s for s in scene_ids if s.startswith("train")]
     tests = [s for s in scene_ids if s.startswith("test")]
     counts = {i: 0 for i in names}
     for sid in scene_ids.get(train[0], []) if train else []:
-        sd = root / train[0] / f"{sid:06d}"
-        gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
+        sd = ds.root / train[0] / f"{sid:06d}"
+        gt, info = ds.gt(sd), ds.gt_info(sd)
         for k, insts in gt.items():
             for g, inf in zip(insts, info[k]):
                 if inf["visib_fract"] > ZP_VISIB:
                     counts[g["obj_id"]] = counts.get(g["obj_id"], 0) + 1
     targets = {}
     for s in tests:
-        f = root / ("test_targets_bop19.json" if s == "test" else f"{s}_targets_bop19.json")
-        targets[s] = read_json(f) if f.is_file() else None
+        targets[s] = ds.targets(s)
     main = "test" if targets.get("test") is not None else None
     # ZebraPose reads <root>/test_targets_bop19.json whatever test_folder is: other splits only when theirs agree
     test_splits = [s for s in tests if main and targets[s] == targets[main]]

@@ -97,7 +97,7 @@ class LamaBackend:
             raise DatagenError(f"{weights}: LaMa weights file not found")
         import torch
         self.torch = torch
-        from ..pose.train import pick_device
+        from ..pose.weights import pick_device
         self.device = device = pick_device(device)
         try:
             self.model = torch.jit.load(str(weights), map_location=device).eval()

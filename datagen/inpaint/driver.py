@@ -19,7 +19,7 @@ from pathlib import Path
 from ..bop.dataset import BopDataset, image_folder, mask_folders, open_dataset
 from ..bop.reader import camera_K, find_image
 from ..errors import DatagenError
-from ..fileio import image_size, read_image, read_json, write_image_atomic, write_json_atomic
+from ..fileio import image_size, read_image, read_record_json, record_scope, write_record_json, write_image_atomic
 from ..guard import BOP_NAMES, check_name, clean_stale, fingerprint, is_current, output_lock, publish_dir, read_record
 from ..markers.stage import load_masks_record, scene_masks_current
 from .albedo import AlbedoModels, read_albedo, uses_albedo
@@ -129,7 +129,7 @@ def check_inpaint_folders(dataset: Path | BopDataset, split: str, name: str) -> 
     """Never overwrite a folder this stage did not write: refused before anything is written."""
     ds = open_dataset(dataset)
     path = ds.root / "inpaint.json"
-    made_here = path.is_file() and f"{split}/{name}" in read_json(path)
+    made_here = path.is_file() and f"{split}/{name}" in read_record_json(path)
     for sd in ds.scenes(split):
         p = sd / name
         r = read_record(p) if p.exists() else None
@@ -150,7 +150,7 @@ def classical_backend(options: dict | None) -> tuple[str, str] | None:
 def recorded_backend(dataset: Path, split: str, name: str) -> tuple[str, str] | None:
     """`classical_backend` of what inpaint.json records for `split/name`."""
     path = Path(dataset) / "inpaint.json"
-    return classical_backend(((read_json(path) if path.is_file() else {}).get(f"{split}/{name}") or {}).get("options"))
+    return classical_backend(((read_record_json(path) if path.is_file() else {}).get(f"{split}/{name}") or {}).get("options"))
 
 
 def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str | None,
@@ -176,6 +176,7 @@ def resolve_backend(prev: tuple[str, str] | None, backend: str | None, mode: str
     return backend, mode or DEFAULT_MODE, None
 
 
+@record_scope()
 def inpaint_dataset(dataset: str | Path | BopDataset, split: str = "train_pbr", variant: str = "marker",
                     backend: str | None = None, name: str = "rgb_inpaint", mode: str | None = None,
                     lama_weights: str | None = None, device: str = "auto", progress: bool = True,
@@ -376,7 +377,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     rec, jobs = plan_inpaint(ds, split, variant, with_m0=remover is not None, masks=masks)
     options = inpaint_options(ds, split, variant, backend, mode, lama_weights, remover, mask_options=rec["options"])
     path = dataset / "inpaint.json"
-    existing = read_json(path) if path.is_file() else {}
+    existing = read_record_json(path) if path.is_file() else {}
     key = f"{split}/{name}"
     by_scene: dict[Path, list] = {}
     for j in jobs:
@@ -394,7 +395,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
     changed = sorted(k for k in set(prev) | set(options) if prev.get(k) != options.get(k)) if prev else []
     if prev != options or not existing[key].get("complete"):
         existing[key] = {"name": name, "options": options, "complete": False}
-        write_json_atomic(path, existing)
+        write_record_json(path, existing)
     from tqdm import tqdm
     t0 = time.perf_counter()
     made = 0
@@ -448,7 +449,7 @@ def _inpaint_locked(ds, split, variant, backend, name, mode, lama_weights, fn, p
               "remover": str(remover) if remover is not None else None,
               "options": options, "complete": True,
               "redone_because": changed if made else []}  # options that differ from the folder's last run
-    existing = read_json(path) if path.is_file() else {}
+    existing = read_record_json(path) if path.is_file() else {}
     existing[key] = record
-    write_json_atomic(path, existing)
+    write_record_json(path, existing)
     return record

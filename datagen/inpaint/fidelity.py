@@ -25,9 +25,10 @@ import cv2
 import numpy as np
 from skimage.metrics import structural_similarity
 
-from ..bop.reader import camera_K, find_image, list_scenes, read_depth_mm
+from ..bop.dataset import BopDataset, open_dataset
+from ..bop.reader import camera_K, find_image, read_depth_mm
 from ..errors import DatagenError
-from ..fileio import encode_image, read_image, read_json, write_bytes_atomic, write_image_atomic, write_json_atomic
+from ..fileio import encode_image, read_image, write_bytes_atomic, write_image_atomic, write_json_atomic
 from ..guard import check_out
 from ..markers.stage import depth_folder, load_masks_record
 from ..markers.masks import dilate, project_markers
@@ -83,12 +84,14 @@ def _aggregate(rows: list[dict]) -> dict:
     return out
 
 
-def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "train_pbr", variant: str = "marker",
+def fidelity_report(dataset: str | Path | BopDataset, out_dir: str | Path, split: str = "train_pbr", variant: str = "marker",
                     backends=("telea", "ns", "biharmonic", "fsr"), max_images: int | None = None,
                     lama_weights: str | None = None, device: str = "auto", sheet_images: int = 4,
                     remover: str | None = None) -> dict:
-    """Hole backends are measured in every pass mode; a remover (learned) in its one mode, 'joint'."""
-    dataset, out_dir = Path(dataset), check_out(out_dir, "--out")
+    """Hole backends are measured in every pass mode; a remover (learned) in its one mode, 'joint'.
+    `dataset`: a folder, or the BopDataset handle a command has open on it (its scenes and labels)."""
+    data = open_dataset(dataset)
+    dataset, out_dir = data.root, check_out(out_dir, "--out")
     rec = load_masks_record(dataset, split, variant)
     f4, f8 = mask_pair(rec)
     fns = {b: get_backend(b, lama_weights=lama_weights, remover=remover, device=device) for b in backends}
@@ -101,12 +104,10 @@ def fidelity_report(dataset: str | Path, out_dir: str | Path, split: str = "trai
     seconds = {b: {m: 0.0 for m in ((REMOVER_MODE,) if is_remover(fn) else METHODS[1:])} for b, fn in fns.items()}
     models = AlbedoModels(dataset / "models")
     parts = {"read": 0.0, "write": 0.0}  # shared by every method
-    for sd in list_scenes(dataset / split):
+    for sd in data.scenes(split):
         if not (sd / "rgb").is_dir() or not (sd / f"rgb_{variant}").is_dir():
             raise DatagenError(f"{sd}: fidelity needs the markerless twin rgb/ and rgb_{variant}/ (a datagen render)")
-        gt = read_json(sd / "scene_gt.json")
-        cams = read_json(sd / "scene_camera.json")
-        smark = read_json(sd / "scene_markers.json")
+        gt, cams, smark = data.gt(sd), data.camera(sd), data.markers(sd)
         for im_key in sorted(gt, key=int):
             if max_images is not None and len(per_image) >= max_images:
                 break

@@ -197,7 +197,7 @@ class LearnedRemover:
     """The `learned` backend: removes markers, their shadows and reflections from one image at once."""
 
     def __init__(self, path: str | Path | None = None, device: str = "auto"):
-        from ..pose.train import pick_device
+        from ..pose.weights import pick_device
         self.path = Path(path) if path else DEFAULT_MODEL
         self.device = pick_device(device)
         self.net, self.config, self.training = load_remover(self.path, self.device)
@@ -328,7 +328,7 @@ def load_remover(path: Path, device) -> tuple[RemoverNet, dict, dict]:
             raise DatagenError(f"{path}: the default marker remover is not built; run `make remover` (or give "
                                f"--remover MODEL from `datagen train-remover`)")
         raise DatagenError(f"{path}: remover model file not found")
-    from ..pose.train import load_weights, non_finite
+    from ..pose.weights import load_weights, non_finite
     try:  # the unpickling only, onto the CPU (the device was checked by the caller): a remover file is checked below
         blob = load_weights(path, "cpu", keys={}, finite=False)
     except DatagenError as e:  # the weights-only unpickler refused it: say why, not how to retrain a pose run

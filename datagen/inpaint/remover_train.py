@@ -316,7 +316,7 @@ def train_remover(dataset, out: str | Path, steps: int = 3000, batch: int = 16, 
     if steps < 1 or batch < 1 or crop < 16 or crop % 16:
         raise DatagenError(f"--steps and --batch must be >= 1 and --crop a multiple of 16 (>= 16); got steps {steps}, "
                            f"batch {batch}, crop {crop}")
-    from ..pose.train import pick_device
+    from ..pose.weights import pick_device
     dev = pick_device(device)  # before anything else: a GPU that is not there is a message, not a traceback
     for d in datasets:
         check_idle(d)  # a render still adding scenes is no training set yet
@@ -415,7 +415,7 @@ def _resume(ckpt: Path, settings: dict, net, opt, sched, dev) -> tuple[int, list
         raise DatagenError(f"{ckpt}: unreadable remover checkpoint ({str(e).strip()[:160]}); {fix}") from None
     if not isinstance(c, dict) or c.get("format") != "datagen-remover-checkpoint":
         raise DatagenError(f"{ckpt}: not a remover checkpoint; {fix}")
-    from ..pose.train import non_finite
+    from ..pose.weights import non_finite
     found = non_finite({"net": c.get("net"), "opt": c.get("opt")})
     if found:
         raise DatagenError(f"{ckpt}: tensor '{found[0]}' holds {found[1]} NaN or infinite value(s) of {found[2]} (a "

@@ -17,7 +17,7 @@ import numpy as np
 from ..bop.dataset import DEPTHS, BopDataset, depth_folder, image_folder, mask_folders, open_dataset
 from ..bop.reader import camera_K, check_dataset_camera, find_image, label_pose, read_depth_mm
 from ..errors import DatagenError
-from ..fileio import image_size, read_json, write_image_atomic, write_json_atomic
+from ..fileio import image_size, read_record_json, record_scope, write_record_json, write_image_atomic
 from ..guard import (check_name, clean_stale, current_record, fingerprint, is_current, output_lock, publish_dir,
                      read_record)
 from .positions import load_marker_file
@@ -45,7 +45,7 @@ def plan_masks(dataset: Path | BopDataset, split: str, variant: str, markers_fil
     """Read and check every input; raise a DatagenError naming the file before anything is written."""
     ds = open_dataset(dataset)
     dataset = ds.root
-    check_dataset_camera(dataset)
+    check_dataset_camera(dataset, ds.file("camera.json") if ds.has_file("camera.json") else None)
     mf = load_marker_file(markers_file) if markers_file else None
     scenes = ds.scenes(split)
     if not scenes:
@@ -163,7 +163,7 @@ def check_mask_folders(dataset: Path | BopDataset, split: str, variant: str, dil
     """Refuse (before anything is written) when a mask folder to be made exists and is not this stage's."""
     ds = open_dataset(dataset)
     path = ds.root / "masks.json"
-    made_here = path.is_file() and f"{split}/{variant}" in read_json(path)
+    made_here = path.is_file() and f"{split}/{variant}" in read_record_json(path)
     for sd in ds.scenes(split):
         for f in mask_folders(variant, sorted({int(d) for d in dilations})):
             if not _replaceable(sd, f, made_here):
@@ -171,6 +171,7 @@ def check_mask_folders(dataset: Path | BopDataset, split: str, variant: str, dil
                                    f"overwritten: move it away, or use another --variant")
 
 
+@record_scope()
 def make_masks(dataset: Path | BopDataset, split: str = "train_pbr", variant: str = "marker", dilations=(4, 8),
                element: str = "cross", markers_file: Path | None = None, depth_tol_rel: float = 0.5,
                progress: bool = True, depth: str = "exact") -> dict:
@@ -214,13 +215,13 @@ def _make_masks_locked(ds, split, variant, dilations, element, markers_file, dep
         by_scene.setdefault(j.scene_dir, []).append(j)
     path = dataset / "masks.json"
     key = f"{split}/{variant}"
-    existing = read_json(path) if path.is_file() else {}
+    existing = read_record_json(path) if path.is_file() else {}
     old = existing.get(key) or {}
     check_mask_folders(ds, split, variant, dilations)
     if old.get("options") != options or not old.get("complete"):
         # the dataset-level record says "incomplete" until every scene is made with these options
         existing[key] = {"options": options, "complete": False, "folders": folders}
-        write_json_atomic(path, existing)
+        write_record_json(path, existing)
     stats = {"images": 0, "markers": 0, "mask_px": {f: 0 for f in folders}}
     made = 0
     for sd, sjobs in tqdm(by_scene.items(), desc=f"masks {variant}", unit="scene", disable=not progress,
@@ -238,9 +239,9 @@ def _make_masks_locked(ds, split, variant, dilations, element, markers_file, dep
               "folders": folders, "depth_tolerance": f"{depth_tol_rel} * radius + depth_scale",
               "depth_tol_rel": depth_tol_rel, "markers_source": options["markers_source"],
               "depth": depth, "options": options, "complete": True, "scenes_made": made, **stats}
-    existing = read_json(path) if path.is_file() else {}
+    existing = read_record_json(path) if path.is_file() else {}
     existing[key] = record
-    write_json_atomic(path, existing)
+    write_record_json(path, existing)
     return record
 
 
@@ -282,7 +283,7 @@ def _write_scene_masks(sd, sjobs, folders, dilations, element, depth_tol_rel, op
 
 def load_masks_record(dataset: Path, split: str, variant: str) -> dict:
     path = Path(dataset) / "masks.json"
-    rec = read_json(path).get(f"{split}/{variant}") if path.is_file() else None
+    rec = read_record_json(path).get(f"{split}/{variant}") if path.is_file() else None
     if rec is None:
         raise DatagenError(f"{path}: no masks for {split}/{variant}; run `datagen masks {dataset} --variant "
                            f"{variant}` first")

@@ -18,7 +18,8 @@ from ..fileio import write_bytes_atomic, write_json_atomic
 from ..guard import check_out
 from .evaluate import GroundTruth, evaluate, read_results_csv
 from .metrics import add_or_adds, rotation_error_deg, translation_error_mm
-from .train import predict, train
+from .predict import predict
+from .train import train
 
 
 def breakdown(dataset: Path, split: str, csv: Path) -> dict:

@@ -17,8 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..bop.dataset import BopDataset, open_dataset
 from ..errors import DatagenError
-from ..fileio import read_json, write_bytes_atomic
+from ..fileio import write_bytes_atomic
 from ..ply import read_ply
 from ..raycast import cast_object
 from .geometry import view_rotation
@@ -97,15 +98,17 @@ class ObjectModel:
         return xyz.astype(float) * self.size + self.lo
 
 
-def load_models(dataset: Path, obj_ids: list[int]) -> dict[int, ObjectModel]:
-    info_path = Path(dataset) / "models" / "models_info.json"
-    if not info_path.is_file():
+def load_models(dataset: Path | BopDataset, obj_ids: list[int]) -> dict[int, ObjectModel]:
+    """`dataset`: a folder, or the BopDataset handle a command has open on it (models_info.json read once)."""
+    ds = open_dataset(dataset)
+    info_path = ds.root / "models" / "models_info.json"
+    if not ds.has_file("models/models_info.json"):
         raise DatagenError(f"{info_path}: not found; the GDR estimator needs the dataset's models")
-    info = {int(k): v for k, v in read_json(info_path).items()}
+    info = {int(k): v for k, v in ds.models_info().items()}
     missing = [o for o in obj_ids if o not in info]
     if missing:
         raise DatagenError(f"{info_path}: objects {missing} of the labels are not listed")
-    return {o: ObjectModel(dataset, o, info[o]) for o in obj_ids}
+    return {o: ObjectModel(ds.root, o, info[o]) for o in obj_ids}
 
 
 class Targets:

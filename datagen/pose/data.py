@@ -12,10 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..bop.reader import camera_K, find_image, label_pose, list_scenes
-from ..bop.writer import targets_file
+from ..bop.dataset import BopDataset, open_dataset
+from ..bop.reader import camera_K, find_image, label_pose
 from ..errors import DatagenError
-from ..fileio import read_json
 from .geometry import encode, matrix_to_rot6d
 
 PAD = 1.5  # crop side = PAD x the box's longer side
@@ -34,15 +33,17 @@ class Item:
     inst: int = 0             # index in scene_gt.json (mask_visib/{im}_{inst}.png)
 
 
-def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool = True,
+def load_items(dataset: Path | BopDataset, split: str, min_visib: float = 0.1, need_gt: bool = True,
                targets_only: bool = False) -> list[Item]:
-    dataset = Path(dataset)
+    """`dataset`: a folder, or the BopDataset handle a command has open on it (its scenes and labels)."""
+    ds = open_dataset(dataset)
     wanted = None
-    if targets_only and targets_file(dataset, split).is_file():
-        wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in read_json(targets_file(dataset, split))}
+    targets = ds.targets(split) if targets_only else None
+    if targets is not None:
+        wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in targets}
     items = []
-    for sd in list_scenes(dataset / split):
-        gt, info, cams = (read_json(sd / f) for f in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"))
+    for sd in ds.scenes(split):
+        gt, info, cams = ds.gt(sd), ds.gt_info(sd), ds.camera(sd)
         for k in sorted(gt, key=int):
             img = find_image(sd, "rgb", int(k))
             if img is None:
@@ -61,7 +62,7 @@ def load_items(dataset: Path, split: str, min_visib: float = 0.1, need_gt: bool 
                     t = np.array(inst["cam_t_m2c"], float)
                 items.append(Item(img, int(sd.name), int(k), inst["obj_id"], K, box, R, t, n))
     if not items and need_gt:
-        raise DatagenError(f"{dataset / split}: no instance with visib_fract >= {min_visib} to train on")
+        raise DatagenError(f"{ds.root / split}: no instance with visib_fract >= {min_visib} to train on")
     return items
 
 

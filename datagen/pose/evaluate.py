@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..bop.reader import label_pose, list_scenes
-from ..bop.writer import targets_file
+from ..bop.dataset import BopDataset, open_dataset
+from ..bop.reader import label_pose
 from ..errors import DatagenError
 from ..fileio import check_size, read_json, write_bytes_atomic, write_json_atomic
 from ..geometry import ROTATION_TOL, rotation_problem
@@ -85,26 +85,28 @@ def read_results_csv(path: str | Path, known_obj_ids: set[int] | None = None) ->
 class GroundTruth:
     """Targets of a split with everything the metrics need (model points, diameters, symmetries)."""
 
-    def __init__(self, dataset: str | Path, split: str = "test", n_points: int = 1000, symmetric_override=None):
-        self.dataset, self.split = Path(dataset), split
-        self.models_info = _models_info(self.dataset / "models" / "models_info.json")
+    def __init__(self, dataset: str | Path | BopDataset, split: str = "test", n_points: int = 1000,
+                 symmetric_override=None):
+        ds = self.handle = open_dataset(dataset)  # a command's handle: its labels read once
+        self.dataset, self.split = ds.root, split
+        self.models_info = _models_info(self.dataset / "models" / "models_info.json", ds)
         self.symmetric = {o: is_symmetric(i) for o, i in self.models_info.items()}
         for o in symmetric_override or []:
             self.symmetric[int(o)] = True
         self.points = {o: model_points(read_ply(self.dataset / "models" / f"obj_{o:06d}.ply").trimesh(), n_points,
                                        seed=o) for o in self.models_info}
-        tfile = targets_file(self.dataset, split)
+        targets = ds.targets(split)
         wanted = None
-        if tfile.is_file():
-            wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in read_json(tfile)}
+        if targets is not None:
+            wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in targets}
         self.instances = []  # (scene, im, obj, R, t)
         self.images: set[tuple[int, int]] = set()
-        for sd in list_scenes(self.dataset / split):
+        for sd in ds.scenes(split):
             self._read_scene(sd, wanted)
 
     def _read_scene(self, sd: Path, wanted: set | None) -> None:
         gfile, ifile = sd / "scene_gt.json", sd / "scene_gt_info.json"
-        gt, info = read_json(gfile), read_json(ifile)
+        gt, info = self.handle.gt(sd), self.handle.gt_info(sd)
         if not isinstance(gt, dict) or not isinstance(info, dict):
             raise DatagenError(f"{gfile if not isinstance(gt, dict) else ifile}: must map image ids to lists of "
                                f"instances (BOP format); `datagen validate {self.dataset}` lists every problem")
@@ -135,9 +137,9 @@ class GroundTruth:
                 self.instances.append((*key, R, t))
 
 
-def _models_info(path: Path) -> dict[int, dict]:
+def _models_info(path: Path, ds: BopDataset | None = None) -> dict[int, dict]:
     """models_info.json with the fields the metrics use, checked: obj_id keys and a positive diameter."""
-    info = read_json(path)
+    info = ds.models_info() if ds is not None else read_json(path)
     if not isinstance(info, dict):
         raise DatagenError(f"{path}: must map obj_ids to model entries (BOP format)")
     out = {}
@@ -241,8 +243,11 @@ def markdown(res: dict, title: str = "Evaluation") -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate_files(dataset, split, results_csv, out: Path | None = None, symmetric_override=None) -> dict:
-    gt = GroundTruth(dataset, split, symmetric_override=symmetric_override)
+def evaluate_files(dataset, split, results_csv, out: Path | None = None, symmetric_override=None,
+                   gt: GroundTruth | None = None) -> dict:
+    """`dataset`: a folder or a BopDataset handle; `gt`: its GroundTruth, built once by a caller that scores
+    several CSVs of one split."""
+    gt = gt if gt is not None else GroundTruth(dataset, split, symmetric_override=symmetric_override)
     rows = read_results_csv(results_csv, set(gt.models_info))
     check_images(gt, rows, str(results_csv))
     res = evaluate(gt, rows)

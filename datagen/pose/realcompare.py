@@ -19,10 +19,11 @@ import numpy as np
 
 from ..errors import DatagenError
 from ..fileio import dumps_json, read_json, write_bytes_atomic, write_json_atomic
-from ..guard import LOCK, check_out, file_digest, fingerprint, output_lock, read_record
-from .evaluate import evaluate_files
+from ..bop.dataset import BopDataset, open_dataset
+from ..guard import LOCK, check_out, file_digest, output_lock, read_record
+from .evaluate import GroundTruth, evaluate_files
 from ..rest import WITHIN_DEG, coverage, model_vertices, real_ups, rendered_ups, rest_prior_body
-from .realtest import build_view, parse_spec
+from .realtest import parse_spec, view_of
 from .stats import compare, instance_values, verdict
 
 FLOOR = "mean pose"
@@ -79,14 +80,15 @@ def _own_record(out: Path) -> dict:
         return {"results": {}}
 
 
-def _check_own_out(out: Path) -> dict:
+def _check_own_out(out: Path) -> tuple[dict, dict | None]:
     """--out is empty, new, or this command's own earlier output, unchanged: a folder holding anything else
     (a user's notes in view/, their own real_test.md, a dataset) is refused before anything is written.
-    Returns the folder's record."""
+    Returns the folder's record and its view's (None: no view yet)."""
     if not out.is_dir() or not any(out.iterdir()):
-        return {"results": {}}
+        return {"results": {}}, None
     rec = _own_record(out)
-    view = read_record(out / "view") or {}
+    view_rec = read_record(out / "view")
+    view = view_rec or {}
     if not (out / OWN).is_file() and view.get("stage") == "real-test view" and "version" not in view:
         raise DatagenError(f"--out {out}: an output of an older `datagen real-test`, from before it recorded what it "
                            f"wrote; which files are its own cannot be told, so nothing is replaced: use a new --out "
@@ -126,16 +128,17 @@ def _check_own_out(out: Path) -> dict:
             shutil.rmtree(q, ignore_errors=True)
         else:
             q.unlink(missing_ok=True)
-    return rec
+    return rec, view_rec
 
 
-def _run_key(label: str, run: Path, view_inputs: str) -> dict:
-    """What a CSV was predicted from: the run's weights and record by content, the view's inputs."""
-    cfg = read_json(run / "run.json", "run record").get("config", {})
+def _run_key(label: str, run: Path, view_inputs: str, cfg: dict, training: BopDataset | None) -> dict:
+    """What a CSV was predicted from: the run's weights and record by content, the view's inputs (`cfg`: the
+    run's config; `training`: the handle of its training dataset, for the floor)."""
     return {"label": label, "run": str(run.resolve()), "model": file_digest(run / "model.pt"),
             "run_json": file_digest(run / "run.json"), "view": view_inputs, "baseline": label == FLOOR,
             # the floor is the mean pose of the run's training labels
-            "train_labels": fingerprint(Path(cfg["dataset"]) / cfg.get("split", "train_pbr")) if label == FLOOR else None}
+            "train_labels": training.fingerprint(training.root / cfg.get("split", "train_pbr"))
+            if label == FLOOR else None}
 
 
 def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, device: str = "auto",
@@ -145,27 +148,34 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
     root, split = parse_spec(real)
     all_runs = [r for rs in runs.values() for r in rs]
     first = all_runs[0]
+    records = {r: read_json(r / "run.json", "run record") for r in all_runs}  # each run's record, read once
     datasets = []
     for r in all_runs:
-        ds = read_json(r / "run.json", "run record").get("config", {}).get("dataset")
+        ds = records[r].get("config", {}).get("dataset")
         if isinstance(ds, str) and ds.strip() and Path(ds) not in datasets:
             datasets.append(Path(ds))
     out = check_out(out, "--out", inputs=(root, *all_runs, *datasets))
-    ours = Path(read_json(first / "run.json", "run record")["config"]["dataset"])
+    ours = Path(records[first]["config"]["dataset"])
     if not (ours / "models").is_dir():
         raise DatagenError(f"{first / 'run.json'}: its training dataset {ours} has no models/ any more; the view of "
                            f"the real split needs the models the run was trained on")
     with output_lock(out):
-        rec = _check_own_out(out)
-        return _run_locked(runs, root, split, out, ours, first, rec, device, floor)
+        rec, view_rec = _check_own_out(out)
+        return _run_locked(runs, records, root, split, out, ours, first, rec, view_rec, device, floor)
 
 
-def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path, rec: dict, device: str,
-                floor: bool) -> dict:
-    from .train import predict
+def _run_locked(runs, records: dict, root: Path, split: str, out: Path, ours: Path, first: Path, rec: dict,
+                view_rec: dict | None, device: str, floor: bool) -> dict:
+    from .predict import predict
     view = out / "view"
-    info = build_view(ours, root, split, view)
-    view_inputs = (read_record(view) or {}).get("inputs")
+    info, view_inputs = view_of(ours, root, split, view, record=view_rec)
+    vds = open_dataset(view)  # the view, opened once: every run predicts it and is scored on it
+    gt = GroundTruth(vds, split)
+    trained = {}  # each run's training dataset, opened once (the floor's mean pose, the rest coverage)
+    for r in records.values():
+        d = (r.get("config") or {}).get("dataset")
+        if isinstance(d, str) and d.strip():
+            trained.setdefault(d, open_dataset(Path(d)))
     (out / "results").mkdir(parents=True, exist_ok=True)
     evals: dict[str, list[dict]] = {}
     csvs: dict[str, list[str]] = {}
@@ -175,15 +185,18 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
     for label, i, run in todo:
         name = result_name(label, i)
         csv = out / "results" / name
-        key = _run_key(label, run, view_inputs)
+        cfg = records[run].get("config", {})
+        training = trained.get(cfg.get("dataset"))
+        key = _run_key(label, run, view_inputs, cfg, training)
         done = rec["results"].get(name)
         if not (done and done.get("key") == key and csv.is_file() and file_digest(csv) == done.get("digest")):
             rec["results"][name] = {"key": None, "digest": None}  # ours while it is written: a kill keeps it so
             write_json_atomic(out / OWN, rec)
-            predict(run, view, csv, split=split, device=device, baseline="mean" if label == FLOOR else None)
+            predict(run, vds, csv, split=split, device=device, baseline="mean" if label == FLOOR else None,
+                    record=records[run], training=training)
             rec["results"][name] = {"key": key, "digest": file_digest(csv)}
             write_json_atomic(out / OWN, rec)
-        evals.setdefault(label, []).append(evaluate_files(view, split, csv))
+        evals.setdefault(label, []).append(evaluate_files(vds, split, csv, gt=gt))
         csvs.setdefault(label, []).append(str(csv))
     labels = list(evals)
     keys = None
@@ -198,7 +211,7 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
                 raise DatagenError(f"{label}: evaluated on other instances than {labels[0]}; rerun into a new --out")
             per.setdefault(label, []).append(inst)
     objs = sorted({k[2] for k in keys})
-    names = _names(view / "models")
+    names = _names(vds)
     tables = {label: {"overall": _mean_table([r["overall"] for r in evals[label]]),
                       "per_object": {str(o): _mean_table([r["per_object"][str(o)] for r in evals[label]])
                                      for o in objs}, "csv": csvs[label]} for label in labels}
@@ -223,8 +236,8 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
         comparisons.append(row)
     summary = {"real": str(root), "split": split, "view": str(view), **info, "names": names,
                "runs": {label: [str(r) for r in rs] for label, rs in runs.items()},
-               "training": {label: [_training(r) for r in rs] for label, rs in runs.items()},
-               "rest_coverage": _rest_coverage(runs, view / split),
+               "training": {label: [_training(records[r]) for r in rs] for label, rs in runs.items()},
+               "rest_coverage": _rest_coverage(runs, records, trained, vds, split),
                "tables": tables, "comparisons": comparisons}
     files = {"real_test.json": (dumps_json(summary) + "\n").encode(), "real_test.md": markdown(summary).encode()}
     cov = next((c for c in summary["rest_coverage"].values() if c), None)
@@ -241,27 +254,26 @@ def _run_locked(runs, root: Path, split: str, out: Path, ours: Path, first: Path
     return summary
 
 
-def _rest_coverage(runs: dict[str, list[Path]], real_split: Path) -> dict:
+def _rest_coverage(runs: dict[str, list[Path]], records: dict, trained: dict, view: BopDataset, split: str) -> dict:
     """Per training set (its first run's dataset), how its rest orientations cover the real split's
     (datagen.rest): {label: {obj_id: {...}}}, and the real split's own under "real"."""
-    real = real_ups(real_split, model_vertices(real_split.parent / "models"))
+    real = real_ups(view.root / split, model_vertices(view.root / "models", view.models_info()), dataset=view)
     got = {}
     for label, rs in runs.items():
-        cfg = read_json(rs[0] / "run.json", "run record").get("config", {})
+        cfg = records[rs[0]].get("config", {})
         try:
-            got[label] = coverage(rendered_ups(Path(cfg["dataset"]), cfg.get("split", "train_pbr")), real)
+            got[label] = coverage(rendered_ups(trained[cfg["dataset"]], cfg.get("split", "train_pbr")), real)
         except (KeyError, TypeError, DatagenError):  # its training set moved or gone: predictions need it not
             got[label] = {}
     return got
 
 
-def _names(models: Path) -> dict[str, str]:
-    f = models / "names.json"
-    return {str(v): k for k, v in read_json(f).items()} if f.is_file() else {}
+def _names(view: BopDataset) -> dict[str, str]:
+    f = "models/names.json"
+    return {str(v): k for k, v in view.file(f).items()} if view.has_file(f) else {}
 
 
-def _training(run: Path) -> dict:
-    rec = read_json(run / "run.json", "run record")
+def _training(rec: dict) -> dict:
     cfg = rec.get("config", {})
     return {"dataset": cfg.get("dataset"), "instances": rec.get("instances"), "epochs": len(rec.get("loss_history", [])),
             "seconds": rec.get("seconds"), "estimator": cfg.get("estimator")}

@@ -121,12 +121,21 @@ def build_view(ours: Path, real: Path, split: str, view: Path) -> dict:
     """The real split renumbered to our ids, at `view` (rebuilt when the real labels or our models
     change). Every label, camera and image it keeps is checked here, against the user's own files, so
     a later error never names the view's copy. Returns {"matched": {real: ours}, "images": n, "instances": n}."""
+    return view_of(ours, real, split, view)[0]
+
+
+_UNREAD = object()
+
+
+def view_of(ours: Path, real: Path, split: str, view: Path, record=_UNREAD) -> tuple[dict, str]:
+    """`build_view`, returning also the view's inputs (the digest its record keeps). `record`: the view's
+    record as a caller has just read it (None: it has none); by default it is read here."""
     mapping = match_objects(ours / "models", real / "models")
     inputs = fingerprint(real / split, real / "models", ours / "models")
-    rec = read_record(view)
+    rec = read_record(view) if record is _UNREAD else record
     if (rec and rec.get("inputs") == inputs and rec.get("version") == VIEW_VERSION and view.is_dir()
             and rec.get("files") == _view_files(view)):
-        return rec["summary"]
+        return rec["summary"], inputs
     tmp = view.parent / f".{view.name}.tmp_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:  # a refused split leaves nothing behind
@@ -185,4 +194,4 @@ def build_view(ours: Path, real: Path, split: str, view: Path) -> dict:
     replace_dir(tmp, view)
     write_json_atomic(record_path(view), {"stage": "real-test view", "version": VIEW_VERSION, "inputs": inputs,
                                           "summary": summary, "files": files})
-    return summary
+    return summary, inputs

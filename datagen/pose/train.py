@@ -1,4 +1,4 @@
-"""`datagen train` and `datagen predict`, for both estimators:
+"""`datagen train`, for both estimators (their poses: `predict`; devices and weight files: `weights`):
 - `gdr` (default): dense model coordinates + visible mask on the zoomed crop, pose by RANSAC-PnP or
   the learned Patch-PnP head (datagen.pose.gdr);
 - `regress`: a CNN that regresses the allocentric rotation and scale-invariant translation directly.
@@ -18,7 +18,6 @@ and cross-entropy on the 64 surface regions.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import sys
 import time
@@ -28,19 +27,19 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..bop.dataset import BopDataset, open_dataset
 from ..bop.validate import require_valid
 from ..errors import DatagenError
-from ..guard import check_idle, check_out, clean_stale, fingerprint, options_diff, output_lock
-from .evaluate import write_results_csv
-from ..fileio import read_json, write_bytes_atomic, write_json_atomic
-from .metrics import model_points, symmetry_rotations
+from ..fileio import read_json, write_json_atomic
+from ..guard import check_idle, check_out, clean_stale, options_diff, output_lock
 from ..ply import read_ply
-from .data import ImageCache, load_items, make_sample
 from .coords import CoordCache, load_models
-from .gdr import (DEFAULT_SOLVER, DEFAULT_TTA, SOLVERS, TTA_VIEWS, GDRNet, gdr_sample, head_pose, map_pixels,
-                  mean_pose, solve_pnp)
+from .data import ImageCache, load_items, make_sample
+from .gdr import GDRNet, gdr_sample
 from .geometry import rot6d_to_matrix
+from .metrics import model_points, symmetry_rotations
 from .model import PoseNet
+from .weights import CHECKPOINT_KEYS, MODEL_KEYS, load_state, load_weights, pick_device, save_torch_atomic
 
 CROP = 64
 ESTIMATORS = ("gdr", "regress")
@@ -49,50 +48,24 @@ MAX_BATCH = 4096  # 64x64 crops: 4096 of them fill a large GPU
 DEFAULT_EMA = 0.0  # the average's span as a fraction of the run's steps; 0: the last weights (docs/pose-and-study.md: measured)
 
 
-def dataset_fingerprint(dataset: Path) -> dict:
+def dataset_fingerprint(dataset: Path | BopDataset) -> dict:
     """The objects (ids and diameters) a run is tied to; the resolution, where a camera.json says it (a real
     test split may have none: its images carry their own K in scene_camera.json)."""
-    info = read_json(Path(dataset) / "models" / "models_info.json")
-    cfile = Path(dataset) / "camera.json"
-    cam = read_json(cfile) if cfile.is_file() else {}
+    ds = open_dataset(dataset)
+    info = ds.models_info()
+    cam = ds.file("camera.json") if ds.has_file("camera.json") else {}
     objs = {k: round(float(v["diameter"]), 3) for k, v in sorted(info.items(), key=lambda kv: int(kv[0]))}
     return {"objects": objs, "resolution": [cam["width"], cam["height"]] if cam else None,
             "hash": hashlib.sha256(json.dumps(objs, sort_keys=True).encode()).hexdigest()[:12]}
 
 
-def pick_device(name: str, option: str = "--device") -> torch.device:
-    """auto (CUDA when torch sees a GPU, else the CPU), cpu, cuda or cuda:N, checked to exist on this
-    machine before any work starts: a missing GPU is a message naming the option, not a traceback
-    (or a model file called corrupt) later."""
-    name = str(name)
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, ValueError, TypeError):
-        dev = None
-    if dev is None or dev.type not in ("cpu", "cuda", "mps"):
-        raise DatagenError(f"{option} '{name}': not a device datagen runs torch on; use auto (a GPU when torch "
-                           f"sees one), cpu, cuda or cuda:N")
-    if dev.type == "cuda":
-        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if n == 0:
-            raise DatagenError(f"{option} {name}: torch sees no CUDA GPU on this machine (torch {torch.__version__}, "
-                               f"built for CUDA {torch.version.cuda or 'none: a CPU-only build'}); use {option} cpu "
-                               f"or auto")
-        if dev.index is not None and dev.index >= n:
-            raise DatagenError(f"{option} {name}: this machine has {n} CUDA GPU(s), cuda:0..cuda:{n - 1}; choose one "
-                               f"of them")
-    if dev.type == "mps" and not torch.backends.mps.is_available():
-        raise DatagenError(f"{option} {name}: Apple's MPS is not available on this machine; use {option} cpu or auto")
-    return dev
-
-
 class ObjectTables:
     """Per-object constants on the device: model points (in diameters) and symmetry rotations."""
 
-    def __init__(self, dataset: Path, obj_ids: list[int], device, n_points: int = 256):
-        info = {int(k): v for k, v in read_json(dataset / "models" / "models_info.json").items()}
+    def __init__(self, dataset: Path | BopDataset, obj_ids: list[int], device, n_points: int = 256):
+        ds = open_dataset(dataset)
+        dataset = ds.root
+        info = {int(k): v for k, v in ds.models_info().items()}
         self.obj_ids = obj_ids
         self.index = {o: i for i, o in enumerate(obj_ids)}
         self.diameter = {o: float(info[o]["diameter"]) for o in obj_ids}
@@ -115,13 +88,6 @@ def pose_loss(pred: torch.Tensor, target: torch.Tensor, oi: torch.Tensor, tables
     lr = (pp[:, None] - pg).norm(dim=-1).mean(-1).min(dim=1).values
     lt = (pred[:, 6:8] - target[:, 6:8]).abs().sum(-1) + (pred[:, 8] - target[:, 8]).abs()
     return (lr + lt).mean()
-
-
-# What `train` writes, key by key: a file that torch loads but that lacks one of these (a list, `{}`,
-# a bare state dict) is someone else's and is refused before any of it is used.
-MODEL_KEYS = {"model": dict, "obj_ids": list, "config": dict}
-CHECKPOINT_KEYS = {"model": dict, "opt": dict, "sched": dict, "epoch": int, "history": list, "config": dict,
-                   "torch_rng": torch.Tensor}
 
 
 def ema_decay(fraction: float, steps: int) -> float:
@@ -153,88 +119,6 @@ class WeightAverage:
 
     def weights(self) -> dict:
         return self.avg.module.state_dict()
-
-
-def load_weights(path: Path, dev, keys: dict = MODEL_KEYS, fix: str = "retrain with `datagen train`",
-                 finite: bool = True) -> dict:
-    """A checkpoint or model file: tensors and plain data only, with the keys and types `train` writes,
-    and (`finite`) no NaN or infinite value in any tensor. torch's weights-only unpickler refuses any
-    other object, so opening someone else's run folder never runs their code; `fix` ends the message of
-    a file that is not ours."""
-    try:
-        obj = torch.load(path, map_location=dev, weights_only=True)
-    except Exception as e:  # UnpicklingError, RuntimeError, EOFError, ...; a text file: KeyError or IndexError
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        try:
-            with open(path, "rb") as f:
-                head = f.read(24)
-        except OSError:
-            head = b"PK"
-        if not head.startswith((b"PK\x03\x04", b"\x80")):  # neither torch's zip archive nor a legacy pickle
-            first = f"no torch file at all: it {'begins ' + repr(head) if head else 'is empty'}"
-        raise DatagenError(f"{path}: not a datagen model or checkpoint, or corrupt ({first[:200]}); it is not "
-                           f"loaded (files holding arbitrary Python objects could run code); {fix}") from None
-    if not isinstance(obj, dict):
-        raise DatagenError(f"{path}: holds a {type(obj).__name__}, not a datagen model or checkpoint (a dict with "
-                           f"{', '.join(keys)}); {fix}")
-    bad = [k for k, t in keys.items() if not isinstance(obj.get(k), t) or (t is int and isinstance(obj[k], bool))]
-    if bad:
-        raise DatagenError(f"{path}: not a datagen {'checkpoint' if 'opt' in keys else 'model'}: "
-                           f"{', '.join(repr(k) for k in bad)} missing or of another type (keys found: "
-                           f"{sorted(map(str, obj))[:8]}); {fix}")
-    if finite:
-        check_finite(obj, path, fix)
-    return obj
-
-
-def non_finite(obj, name: str = "") -> tuple[str, int, int] | None:
-    """The first floating-point tensor (by its dotted name) in nested dicts and lists holding NaN or
-    infinite values, with how many of how many; None when every value is finite."""
-    if isinstance(obj, torch.Tensor):
-        if obj.is_floating_point() or obj.is_complex():
-            bad = int((~torch.isfinite(obj)).sum())
-            if bad:
-                return name or "the tensor", bad, obj.numel()
-        return None
-    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
-    for k, v in items:
-        found = non_finite(v, f"{name}.{k}" if name else str(k))
-        if found:
-            return found
-    return None
-
-
-def check_finite(obj, path: Path, fix: str) -> None:
-    """Refuse weights (or optimiser state) holding NaN or inf: a network of them predicts NaN everywhere."""
-    found = non_finite(obj)
-    if found:
-        where, bad, total = found
-        raise DatagenError(f"{path}: tensor '{where}' holds {bad} NaN or infinite value(s) of {total}: the weights "
-                           f"of a diverged or damaged training, not used; {fix}")
-
-
-def load_state(model: nn.Module, state: dict, path: Path, fix: str) -> None:
-    """Weights into `model` only when every tensor's name and shape is the network's own: a file for
-    another network (or another object count) is named, not half-loaded."""
-    own, theirs = model.state_dict(), state["model"]
-    missing = sorted(set(own) - set(theirs))
-    extra = sorted(set(theirs) - set(own), key=str)
-    shapes = [k for k in own if k in theirs and (not isinstance(theirs[k], torch.Tensor)
-                                                 or theirs[k].shape != own[k].shape)]
-    if missing or extra or shapes:
-        what = (f"{len(missing)} tensor(s) missing (e.g. {missing[0]})" if missing else
-                f"{len(extra)} unknown tensor(s) (e.g. {extra[0]})" if extra else
-                f"{shapes[0]} has shape {list(getattr(theirs[shapes[0]], 'shape', []))}, the network "
-                f"{list(own[shapes[0]].shape)}")
-        raise DatagenError(f"{path}: weights of another network ({what}); {fix}")
-    model.load_state_dict(theirs)
-
-
-def save_torch_atomic(obj, path: Path) -> None:
-    """torch.save through the atomic writer: a full disk or a kill leaves the old file and no temporary."""
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    write_bytes_atomic(path, buf.getvalue())
 
 
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
@@ -270,10 +154,11 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
 
 def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator, coords_dir,
                   ema) -> dict:
-    fp = dataset_fingerprint(dataset)
+    ds = open_dataset(dataset)  # one handle: validation's reads serve the fingerprint and the crops
+    fp = dataset_fingerprint(ds)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
            "crop": CROP, "fingerprint": fp, "init": str(init) if init else None,
-           "data": fingerprint(dataset / split, dataset / "models")}
+           "data": ds.fingerprint(dataset / split, dataset / "models")}
     if estimator != "regress":  # runs made before gdr existed have no such key and stay valid
         cfg["estimator"] = estimator
     if ema > 0:  # likewise runs made before the weight average (they are ema 0)
@@ -281,13 +166,14 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
     done = run / "run.json"
     ckpt = run / "checkpoint.pt"
     if done.is_file():
-        old = read_json(done).get("config") or {}
+        rec = read_json(done)
+        old = rec.get("config") or {}
         if {k: v for k, v in old.items() if k != "obj_ids"} == cfg and (run / "model.pt").is_file():
-            return read_json(done)
+            return rec
         raise DatagenError(f"{run}: holds a run trained otherwise ({_why(old, cfg)}); it is never overwritten: "
                            f"choose a new --out, or delete {run} to retrain")
-    require_valid(dataset, [split], why="; training reads it")
-    items = load_items(dataset, split)
+    require_valid(dataset, [split], why="; training reads it", dataset=ds)
+    items = load_items(ds, split)
     obj_ids = sorted({it.obj_id for it in items})
     cfg["obj_ids"] = obj_ids
     dev = pick_device(device)
@@ -314,10 +200,10 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
                                f"needs a run of the same --estimator ({estimator})")
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    tables = ObjectTables(dataset, obj_ids, dev)
+    tables = ObjectTables(ds, obj_ids, dev)
     gdr = estimator == "gdr"
     if gdr:
-        models = load_models(dataset, obj_ids)
+        models = load_models(ds, obj_ids)
         coords = CoordCache(models, coords_dir)
         model = GDRNet(len(obj_ids)).to(dev)
     else:
@@ -444,104 +330,3 @@ def _why(old: dict, new: dict) -> str:
     return "; ".join(parts) or "unknown settings"
 
 
-def _check_run_matches(run: Path, dataset: Path) -> dict:
-    if not (run / "model.pt").is_file() or not (run / "run.json").is_file():
-        raise DatagenError(f"{run}: no finished training run (model.pt, run.json); train it with `datagen train`")
-    rec = read_json(run / "run.json")
-    fp = dataset_fingerprint(dataset)
-    trained = rec["config"]["fingerprint"]["objects"]
-    missing = {k: v for k, v in trained.items() if fp["objects"].get(k) != v}
-    if missing:
-        raise DatagenError(f"{run}: trained on a different dataset ({rec['config']['dataset']}): objects "
-                           f"{sorted(missing, key=int)} have other ids or diameters in {dataset / 'models'}")
-    return rec
-
-
-def predict(run: str | Path, dataset: str | Path, out_csv: str | Path, split: str = "test", device: str = "auto",
-            baseline: str | None = None, solver: str | None = None, batch: int = 64, tta: bool | None = None) -> int:
-    """Poses for every target instance of the split (boxes from gt_info), written as a BOP results CSV.
-
-    baseline='mean': no network; the training set's mean allocentric rotation, centre offset and
-    relative depth for every crop (the floor a learned estimator must clear).
-    solver (gdr runs): ransac | head | hybrid (datagen.pose.gdr); default DEFAULT_SOLVER.
-    tta (gdr runs): average the head's pose over TTA_VIEWS crops of each box; default DEFAULT_TTA.
-    """
-    tta = DEFAULT_TTA if tta is None else tta
-    run, dataset = Path(run), Path(dataset)
-    rec = _check_run_matches(run, dataset)
-    estimator = rec["config"].get("estimator", "regress")
-    solver = solver or DEFAULT_SOLVER
-    if solver not in SOLVERS:
-        raise DatagenError(f"--solver must be one of {', '.join(SOLVERS)}, got '{solver}'")
-    dev = pick_device(device)
-    obj_ids = rec["config"]["obj_ids"]
-    tables = ObjectTables(dataset, obj_ids, dev)
-    items = [it for it in load_items(dataset, split, targets_only=True, need_gt=False) if it.obj_id in tables.index]
-    cache = ImageCache()
-    mean = model = None
-    if baseline == "mean":
-        train_items = load_items(Path(rec["config"]["dataset"]), rec["config"]["split"])
-        per_obj: dict[int, list] = {}
-        for it in train_items:
-            per_obj.setdefault(it.obj_id, []).append(make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)[1])
-        mean = {o: np.mean(v, axis=0) for o, v in per_obj.items()}
-    else:
-        fix = f"retrain {run} with `datagen train`"
-        state = load_weights(run / "model.pt", dev, MODEL_KEYS, fix)
-        if state["obj_ids"] != obj_ids:
-            raise DatagenError(f"{run / 'model.pt'}: trained for objects {state['obj_ids']}, but run.json says "
-                               f"{obj_ids}: the files are of different runs; {fix}")
-        model = (GDRNet if estimator == "gdr" else PoseNet)(len(obj_ids)).to(dev)
-        load_state(model, state, run / "model.pt", fix)
-        model.eval()
-    models = load_models(dataset, obj_ids) if estimator == "gdr" and mean is None else None
-    rows = []
-    views = TTA_VIEWS if (tta and models is not None) else [None]
-    for b0 in range(0, len(items), batch):
-        chunk = items[b0:b0 + batch]
-        t0 = time.perf_counter()
-        o = torch.tensor([tables.index[it.obj_id] for it in chunk], device=dev)
-        heads = [[] for _ in chunk]  # the head's (R, t) from every view
-        first = None
-        for view in views:
-            if models is not None:
-                samples = [gdr_sample(it, cache, None, models[it.obj_id], tables.diameter[it.obj_id], None, view)
-                           for it in chunk]
-            else:
-                samples = [make_sample(it, cache, CROP, tables.diameter[it.obj_id], None) for it in chunk]
-            pose = xyz = logit = None
-            if model is not None:
-                x = torch.from_numpy(np.stack([smp[0] for smp in samples])).to(dev)
-                with torch.inference_mode():
-                    out = model(x, o)
-                if models is not None:
-                    xyz, logit, _, pose = (v.cpu().numpy() for v in out)
-                else:
-                    pose = out.cpu().numpy()
-            for j, it in enumerate(chunk):
-                c, s = samples[j][2], samples[j][3]
-                p = mean[it.obj_id] if mean is not None else pose[j]
-                heads[j].append(head_pose(p, it, c, s, tables.diameter[it.obj_id]))
-            if first is None:
-                first = (samples, xyz, logit)
-        each = (time.perf_counter() - t0) / len(chunk)
-        samples, xyz, logit = first
-        for j, it in enumerate(chunk):
-            t1 = time.perf_counter()
-            R, t = mean_pose([h[0] for h in heads[j]], [h[1] for h in heads[j]]) if len(heads[j]) > 1 else heads[j][0]
-            if models is not None and solver != "head":
-                c, s = samples[j][2], samples[j][3]
-                got = solve_pnp(xyz[j], logit[j] > 0, map_pixels(c, s), it.K, models[it.obj_id])
-                if got is not None:  # too few visible pixels: the head's pose stands
-                    R = got[0]
-                    if solver == "ransac":
-                        t = got[1]
-            rows.append({"scene_id": it.scene_id, "im_id": it.im_id, "obj_id": it.obj_id, "score": 1.0, "R": R,
-                         "t": t, "time": each + time.perf_counter() - t1})
-    per_image: dict[tuple[int, int], float] = {}
-    for r in rows:  # BOP19: `time` is the time for the whole image, the same on all its rows
-        per_image[r["scene_id"], r["im_id"]] = per_image.get((r["scene_id"], r["im_id"]), 0.0) + r["time"]
-    for r in rows:
-        r["time"] = per_image[r["scene_id"], r["im_id"]]
-    write_results_csv(Path(out_csv), rows)
-    return len(rows)

@@ -13,7 +13,8 @@ from ..fileio import read_json, write_json_atomic
 from ..guard import check_out, record_path
 from ..perturb import noise_name, perturb_grid
 from ..pose.realtest import build_view, match_objects, parse_spec
-from ..pose.train import predict, train
+from ..pose.predict import predict
+from ..pose.train import train
 from ..render.runner import render_dataset
 from ..variants import VARIANTS, build_variants, iii_backend
 from .compare import add_cheapest_scales, compare_orderings, cost_model
@@ -52,7 +53,7 @@ def _default_jobs(device: str) -> int:
     2-thread training (7.3 vs 4.6 s per epoch each, small scale); one on a GPU."""
     import os
 
-    from ..pose.train import pick_device
+    from ..pose.weights import pick_device
     return 2 if str(pick_device(device)) == "cpu" and (os.cpu_count() or 1) >= 2 else 1
 
 
@@ -111,7 +112,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     own = iii_backend(out_path / "render", out_path / "variants", None, None)[0]  # the backend of the study's III
     removers = check_removers(removers or [], own)
     if device in ("auto", "cpu", "cuda"):  # training's device, checked before the first render
-        from ..pose.train import pick_device
+        from ..pose.weights import pick_device
         pick_device(device)
     if reals:  # objects matched before any work (against the recipe's library, which the datasets' models come from)
         from ..objects import ObjectLibrary
