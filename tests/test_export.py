@@ -540,7 +540,8 @@ def test_an_interrupted_export_resumes_to_the_same_result(src, exports, tmp_path
     def dies_on_the_second_scene(*a, **kw):
         calls.append(1)
         if len(calls) == 2:
-            part = a[1].parent / f".part_{a[1].name}"  # a half-written scene left behind
+            dst = a[3]  # _export_scene(src, out, sd, dst, ...)
+            part = dst.parent / f".part_{dst.name}"  # a half-written scene left behind
             (part / "rgb").mkdir(parents=True)
             (part / "rgb" / "000000.jpg").write_bytes(b"half")
             raise KeyboardInterrupt

@@ -191,7 +191,7 @@ def test_real_test_never_reports_one_run_under_another_name_nor_touches_what_it_
     (tmp_path / "again" / "view" / "notes.txt").unlink()
     rt(tmp_path / "again", f"a={runs[1]}")
     # a rerun stopped between writing a CSV and recording it leaves a folder the next run takes as its own
-    import datagen.pose.train as T
+    import datagen.pose.predict as T
     real_predict = T.predict
 
     def stopped(*a, **k):

@@ -38,6 +38,10 @@ DATASET_FILES = ("camera.json", "models/models_info.json", "models/names.json")
 TARGETS_SUFFIX = "_targets_bop19.json"
 
 
+def _dataset_file(rel: str) -> bool:
+    return rel in DATASET_FILES or (rel.endswith(TARGETS_SUFFIX) and "/" not in rel)
+
+
 def image_folder(scene_dir: Path, variant: str) -> str:
     """The images that carry the markers: our twin folder, or plain rgb/ for a user's capture."""
     return f"rgb_{variant}" if (scene_dir / f"rgb_{variant}").is_dir() else "rgb"
@@ -132,7 +136,7 @@ class BopDataset:
     def file(self, rel: str, what: str = "") -> Any:
         """A dataset-level file (one of DATASET_FILES, or SPLIT_targets_bop19.json), read once; `read_json`'s
         errors (`what`: for its message). Callers share the parsed object and must not change it."""
-        if rel not in DATASET_FILES and not (rel.endswith(TARGETS_SUFFIX) and "/" not in rel):
+        if not _dataset_file(rel):
             raise ValueError(f"{rel}: not a dataset file {DATASET_FILES}")
         if rel not in self._files:
             self._files[rel] = read_json(self.root / rel, what)
@@ -162,7 +166,7 @@ class BopDataset:
         if path.parent not in (self.root, self.root / "models"):
             return None
         rel = path.relative_to(self.root).as_posix()
-        return rel if rel in DATASET_FILES or (rel.endswith(TARGETS_SUFFIX) and "/" not in rel) else None
+        return rel if _dataset_file(rel) else None
 
     def known(self, path: Path, parsed: Any) -> None:
         """A label or dataset file another reader has parsed already (`datagen validate`'s walk over the

@@ -11,7 +11,7 @@ from .args import EPOCHS, SEED, _command, _progress
 def cmd_train(a) -> int:
     from ..pose.train import train
     rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress,
-                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema)
+                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema, encoder=a.encoder)
     print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
           f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
     return 0
@@ -34,6 +34,9 @@ def _add_train(sub) -> None:
     tr.add_argument("--init", help="start from this run's weights (fine-tuning)")
     tr.add_argument("--estimator", default="gdr", choices=["gdr", "regress"],
                     help="gdr: dense coordinates + mask, then PnP (GDR-Net family); regress: direct pose regression")
+    tr.add_argument("--encoder", default="scratch", choices=["scratch", "lite0"],
+                    help="gdr's image encoder: scratch (trained from nothing on the 64 px crop) or lite0 "
+                         "(EfficientNet-Lite0 with its ImageNet weights, on a 128 px crop; shipped in a wheel)")
     tr.add_argument("--coords-cache", help="folder for gdr's ray-cast coordinate targets, shareable between "
                     "variants with the same labels (default RUN/coords)")
     _progress(tr)

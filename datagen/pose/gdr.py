@@ -23,6 +23,7 @@ from .data import ImageCache, Item, crop_affine, crop_box, pose_target
 from .geometry import decode
 
 CROP, MAP = 64, 32
+LITE0_CROP = 128  # the pretrained encoder's crop: its stride-4 features at MAP (ImageNet's objects span ~100+ px)
 REGIONS = 64  # GDR-Net's surface regions (a classification target beside the coordinates)
 SOLVERS = ("ransac", "head", "hybrid")
 DEFAULT_TTA = True
@@ -36,19 +37,36 @@ def _conv(cin, cout, stride=1):
 class GDRNet(nn.Module):
     """U-Net to the maps (per object: 3 coordinates + 1 mask logit) and the Patch-PnP head. The stride-2
     stem puts the first features at map resolution: half the cost of a full-resolution stage, so
-    twice the training steps in the same minutes, which is what a CPU budget needs."""
+    twice the training steps in the same minutes, which is what a CPU budget needs.
+    `encoder` "lite0": the encoder is EfficientNet-Lite0 with its ImageNet weights (datagen.pose.encoder)
+    on a LITE0_CROP crop, its features at strides 4-32 decoded to the same MAP x MAP maps; `pretrained`
+    False builds it without loading them (a trained model's weights replace them anyway)."""
 
-    def __init__(self, n_objects: int, width: int = 32):
+    def __init__(self, n_objects: int, width: int = 32, encoder: str = "scratch", pretrained: bool = True):
         super().__init__()
         w = width
         self.n = n_objects
-        self.e1 = nn.Sequential(_conv(3, w, 2), _conv(w, w))               # 32 (= MAP)
-        self.e2 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))   # 16
-        self.e3 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w))  # 8
-        self.e4 = nn.Sequential(_conv(4 * w, 8 * w, 2), _conv(8 * w, 8 * w))  # 4: the whole object in view
-        self.u3 = nn.Sequential(_conv(8 * w + 4 * w, 4 * w), _conv(4 * w, 4 * w))  # 8
-        self.u2 = nn.Sequential(_conv(4 * w + 2 * w, 2 * w), _conv(2 * w, 2 * w))  # 16
-        self.u1 = nn.Sequential(_conv(2 * w + w, w), _conv(w, w))                  # 32
+        self.encoder = encoder
+        if encoder == "scratch":
+            self.crop = CROP
+            self.e1 = nn.Sequential(_conv(3, w, 2), _conv(w, w))               # 32 (= MAP)
+            self.e2 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))   # 16
+            self.e3 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w))  # 8
+            self.e4 = nn.Sequential(_conv(4 * w, 8 * w, 2), _conv(8 * w, 8 * w))  # 4: the whole object in view
+            skips = (w, 2 * w, 4 * w)
+        elif encoder == "lite0":
+            from .encoder import TAPS, EfficientNetLite0, pretrained_lite0
+            self.crop = LITE0_CROP
+            net = pretrained_lite0() if pretrained else EfficientNetLite0()
+            net._conv_head = net._bn1 = net._fc = None  # the classifier's head: not part of the pose network
+            self.backbone = net
+            self.e4 = _conv(TAPS[3][1], 8 * w)                                 # 4
+            skips = tuple(c for _, c in TAPS[:3])                              # 32, 16, 8
+        else:
+            raise ValueError(f"encoder {encoder!r}: one of scratch, lite0")
+        self.u3 = nn.Sequential(_conv(8 * w + skips[2], 4 * w), _conv(4 * w, 4 * w))  # 8
+        self.u2 = nn.Sequential(_conv(4 * w + skips[1], 2 * w), _conv(2 * w, 2 * w))  # 16
+        self.u1 = nn.Sequential(_conv(2 * w + skips[0], w), _conv(w, w))              # 32
         self.maps = nn.Conv2d(w, (4 + REGIONS) * n_objects, 1)
         self.pnp = nn.Sequential(_conv(6 + REGIONS, 64, 2), _conv(64, 128, 2), _conv(128, 128, 2),  # 32 -> 4
                                  nn.Flatten(), nn.Linear(128 * 16, 256), nn.ReLU(inplace=True),
@@ -60,14 +78,20 @@ class GDRNet(nn.Module):
         yy, xx = torch.meshgrid(torch.linspace(-1, 1, MAP), torch.linspace(-1, 1, MAP), indexing="ij")
         self.register_buffer("grid", torch.stack([xx, yy])[None], persistent=False)
 
+    def _features(self, x: torch.Tensor) -> list[torch.Tensor]:
+        if self.encoder == "lite0":
+            f1, f2, f3, f4 = self.backbone.pyramid(x + 0.5)  # the crops are centred on 0; ImageNet's are 0..1
+            return [f1, f2, f3, self.e4(f4)]
+        f1 = self.e1(x)
+        f2 = self.e2(f1)
+        f3 = self.e3(f2)
+        return [f1, f2, f3, self.e4(f3)]
+
     def forward(self, x: torch.Tensor, obj_index: torch.Tensor):
         """-> coordinates (B, 3, MAP, MAP) in [0, 1], mask logits (B, MAP, MAP), region logits
         (B, REGIONS, MAP, MAP), pose vector (B, 9)."""
         up = nn.functional.interpolate
-        f1 = self.e1(x)
-        f2 = self.e2(f1)
-        f3 = self.e3(f2)
-        f4 = self.e4(f3)
+        f1, f2, f3, f4 = self._features(x)
         d3 = self.u3(torch.cat([up(f4, scale_factor=2.0, mode="nearest"), f3], 1))
         d2 = self.u2(torch.cat([up(d3, scale_factor=2.0, mode="nearest"), f2], 1))
         d1 = self.u1(torch.cat([up(d2, scale_factor=2.0, mode="nearest"), f1], 1))
@@ -81,9 +105,9 @@ class GDRNet(nn.Module):
 
 
 def gdr_sample(item: Item, images: ImageCache, coords: CoordCache | None, model: ObjectModel, diameter: float,
-               rng: np.random.Generator | None, view: tuple[float, float, float] | None = None):
+               rng: np.random.Generator | None, view: tuple[float, float, float] | None = None, crop: int = CROP):
     """One crop and its targets. Training (rng given): dynamic zoom-in (box shifted and scaled),
-    an in-plane turn and appearance augmentation. Returns (x (3, CROP, CROP), targets or None,
+    an in-plane turn and appearance augmentation. Returns (x (3, crop, crop), targets or None,
     centre, size, theta); targets = (coordinates (3, MAP, MAP), visible mask (MAP, MAP), pose (9,),
     region of each visible pixel (MAP, MAP), -1 elsewhere). `view` (test time): the crop's centre
     shifted by (dx, dy) box sizes and its size scaled by k."""
@@ -94,8 +118,8 @@ def gdr_sample(item: Item, images: ImageCache, coords: CoordCache | None, model:
         c = c + np.array([view[0] * (w + 1), view[1] * (h + 1)])
         s = s * view[2]
     theta = float(rng.uniform(-np.pi / 4, np.pi / 4)) if rng is not None else 0.0
-    A = crop_affine(c, s, CROP, theta)
-    x = cv2.warpAffine(img, A, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    A = crop_affine(c, s, crop, theta)
+    x = cv2.warpAffine(img, A, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     x = x.astype(np.float32) / 255.0
     if rng is not None:
         x = augment(x, rng)

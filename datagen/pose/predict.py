@@ -75,7 +75,8 @@ def predict(run: str | Path, dataset: str | Path | BopDataset, out_csv: str | Pa
         if state["obj_ids"] != obj_ids:
             raise DatagenError(f"{run / 'model.pt'}: trained for objects {state['obj_ids']}, but run.json says "
                                f"{obj_ids}: the files are of different runs; {fix}")
-        model = (GDRNet if estimator == "gdr" else PoseNet)(len(obj_ids)).to(dev)
+        model = (GDRNet(len(obj_ids), encoder=rec["config"].get("encoder", "scratch"), pretrained=False)
+                 if estimator == "gdr" else PoseNet(len(obj_ids))).to(dev)
         load_state(model, state, run / "model.pt", fix)
         model.eval()
     models = load_models(dataset, obj_ids) if estimator == "gdr" and mean is None else None
@@ -89,7 +90,8 @@ def predict(run: str | Path, dataset: str | Path | BopDataset, out_csv: str | Pa
         first = None
         for view in views:
             if models is not None:
-                samples = [gdr_sample(it, cache, None, models[it.obj_id], tables.diameter[it.obj_id], None, view)
+                samples = [gdr_sample(it, cache, None, models[it.obj_id], tables.diameter[it.obj_id], None, view,
+                                      crop=model.crop)
                            for it in chunk]
             else:
                 samples = [make_sample(it, cache, CROP, tables.diameter[it.obj_id], None) for it in chunk]

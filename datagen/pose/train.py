@@ -38,6 +38,7 @@ from .data import ImageCache, load_items, make_sample
 from .gdr import GDRNet, gdr_sample
 from .geometry import rot6d_to_matrix
 from .metrics import model_points, symmetry_rotations
+from .encoder import ENCODERS, weights_path
 from .model import PoseNet
 from .weights import CHECKPOINT_KEYS, MODEL_KEYS, load_state, load_weights, pick_device, save_torch_atomic
 
@@ -124,7 +125,7 @@ class WeightAverage:
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
           batch: int = 32, lr: float = 1e-3, init: str | Path | None = None, progress: bool = True,
           split: str = "train_pbr", estimator: str = "gdr", coords_cache: str | Path | None = None,
-          ema: float = DEFAULT_EMA) -> dict:
+          ema: float = DEFAULT_EMA, encoder: str = "scratch") -> dict:
     """Train (or resume, or find finished) a run. A run folder holding a run or checkpoint made with other
     settings or from a dataset that changed since is never overwritten: the command stops and says so.
     `coords_cache`: where gdr's ray-cast coordinate targets are kept (default RUN/coords); variants that
@@ -135,6 +136,13 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
                            f"needs the models)")
     if estimator not in ESTIMATORS:
         raise DatagenError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got '{estimator}'")
+    if encoder not in ENCODERS:
+        raise DatagenError(f"--encoder must be one of {', '.join(ENCODERS)}, got '{encoder}'")
+    if encoder != "scratch" and estimator != "gdr":
+        raise DatagenError(f"--encoder {encoder} is the gdr estimator's; the regress network has its own (use "
+                           f"--estimator gdr, or --encoder scratch)")
+    if encoder != "scratch":
+        weights_path()  # the pretrained weights are installed: refused before anything is written
     if not (1 <= epochs <= MAX_EPOCHS and 2 <= batch <= MAX_BATCH and np.isfinite(lr) and lr > 0):
         # batch 1 would skip every step (batch norm needs two crops) and write an untrained model
         raise DatagenError(f"--epochs must be in 1..{MAX_EPOCHS}, --batch in 2..{MAX_BATCH} and --lr > 0 "
@@ -148,12 +156,13 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
     if coords_cache is not None:
         coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))
     with output_lock(run):
-        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator,
+        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, (estimator, encoder),
                              Path(coords_cache) if coords_cache else run / "coords", float(ema))
 
 
 def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator, coords_dir,
                   ema) -> dict:
+    estimator, encoder = estimator
     ds = open_dataset(dataset)  # one handle: validation's reads serve the fingerprint and the crops
     fp = dataset_fingerprint(ds)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
@@ -161,6 +170,8 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
            "data": ds.fingerprint(dataset / split, dataset / "models")}
     if estimator != "regress":  # runs made before gdr existed have no such key and stay valid
         cfg["estimator"] = estimator
+    if encoder != "scratch":  # likewise runs made before the pretrained encoder
+        cfg["encoder"] = encoder
     if ema > 0:  # likewise runs made before the weight average (they are ema 0)
         cfg["ema"] = ema
     done = run / "run.json"
@@ -198,6 +209,9 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         if (state.get("config") or {}).get("estimator", "regress") != estimator:
             raise DatagenError(f"{src}: a '{(state.get('config') or {}).get('estimator', 'regress')}' model; --init "
                                f"needs a run of the same --estimator ({estimator})")
+        if (state.get("config") or {}).get("encoder", "scratch") != encoder:
+            raise DatagenError(f"{src}: a model with the '{(state.get('config') or {}).get('encoder', 'scratch')}' "
+                               f"encoder; --init needs a run of the same --encoder ({encoder})")
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     tables = ObjectTables(ds, obj_ids, dev)
@@ -205,7 +219,7 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
     if gdr:
         models = load_models(ds, obj_ids)
         coords = CoordCache(models, coords_dir)
-        model = GDRNet(len(obj_ids)).to(dev)
+        model = GDRNet(len(obj_ids), encoder=encoder, pretrained=state is None and c is None).to(dev)
     else:
         model = PoseNet(len(obj_ids)).to(dev)
     if state is not None:
@@ -235,7 +249,8 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
                 xs, tgs = [], []
                 for i in idx:
                     it = items[i]
-                    x, tg, *_ = gdr_sample(it, cache, coords, models[it.obj_id], tables.diameter[it.obj_id], rng)
+                    x, tg, *_ = gdr_sample(it, cache, coords, models[it.obj_id], tables.diameter[it.obj_id], rng,
+                                           crop=model.crop)
                     xs.append(x)
                     tgs.append(tg)
                 x = torch.from_numpy(np.stack(xs)).to(dev)
