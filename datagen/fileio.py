@@ -142,6 +142,11 @@ def read_record_json(path: str | os.PathLike, what: str = "") -> Any:
     return copy.deepcopy(hit[1])
 
 
+def forget_record(path: str | os.PathLike) -> None:
+    """A record this process removes (`guard.publish_dir` before it moves a folder into place) is read anew."""
+    _RECORDS.pop(os.path.abspath(path), None)
+
+
 def write_record_json(path: str | os.PathLike, obj: Any) -> None:
     """`write_json_atomic` of a stage record, kept as written for `read_record_json` (not read back)."""
     text = dumps_json(obj, 2)

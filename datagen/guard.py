@@ -30,7 +30,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import DatagenError
-from .fileio import read_record_json, write_json_atomic, write_record_json
+from .fileio import forget_record, read_record_json, write_json_atomic, write_record_json
 
 RECORD = ".datagen.json"
 LOCK = ".datagen.lock"
@@ -308,6 +308,7 @@ def publish_dir(tmp: Path, final: Path, record: dict) -> None:
     comes last, so a folder without a record (an interrupted move) counts as not done; the record
     holds the folder's own fingerprint, so a folder changed or removed since counts as not done too."""
     record_path(final).unlink(missing_ok=True)
+    forget_record(record_path(final))
     replace_dir(tmp, final)
     write_record_json(record_path(final), {**record, "output": fingerprint(final)})
 

@@ -13,8 +13,9 @@ and the fingerprints of what `datagen render` or `datagen capture` wrote (`RENDE
 after those writes any of them into the dataset (masks write mask_<variant>_*, inpainting a folder that
 may not be named like an input, variants and perturb a new dataset), so within one command they cannot
 change under the handle. Stage records (masks.json, inpaint.json, .NAME.datagen.json) are written while
-a command runs and are always read from disk. A handle is for one command; nothing is read when it is
-opened, so every error comes, with its message, from the step that needs the file, as before.
+a command runs: they are not kept here but by `fileio.record_scope` (read once while unchanged). A
+handle is for one command; nothing is read when it is opened, so every error comes, with its message,
+from the step that needs the file, as before.
 """
 from __future__ import annotations
 

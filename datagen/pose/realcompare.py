@@ -155,7 +155,11 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
         if isinstance(ds, str) and ds.strip() and Path(ds) not in datasets:
             datasets.append(Path(ds))
     out = check_out(out, "--out", inputs=(root, *all_runs, *datasets))
-    ours = Path(records[first]["config"]["dataset"])
+    ours = (records[first].get("config") or {}).get("dataset")
+    if not (isinstance(ours, str) and ours.strip()):
+        raise DatagenError(f"{first / 'run.json'}: names no training dataset (config.dataset); the view of the real "
+                           f"split and the floor need it: retrain with `datagen train`")
+    ours = Path(ours)
     if not (ours / "models").is_dir():
         raise DatagenError(f"{first / 'run.json'}: its training dataset {ours} has no models/ any more; the view of "
                            f"the real split needs the models the run was trained on")

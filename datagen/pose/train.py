@@ -35,7 +35,7 @@ from ..guard import check_idle, check_out, clean_stale, options_diff, output_loc
 from ..ply import read_ply
 from .coords import CoordCache, load_models
 from .data import ImageCache, load_items, make_sample
-from .gdr import GDRNet, gdr_sample
+from .gdr import LITE0_CROP, GDRNet, gdr_sample
 from .geometry import rot6d_to_matrix
 from .metrics import model_points, symmetry_rotations
 from .encoder import ENCODERS, weights_path
@@ -166,7 +166,7 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
     ds = open_dataset(dataset)  # one handle: validation's reads serve the fingerprint and the crops
     fp = dataset_fingerprint(ds)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
-           "crop": CROP, "fingerprint": fp, "init": str(init) if init else None,
+           "crop": LITE0_CROP if encoder == "lite0" else CROP, "fingerprint": fp, "init": str(init) if init else None,
            "data": ds.fingerprint(dataset / split, dataset / "models")}
     if estimator != "regress":  # runs made before gdr existed have no such key and stay valid
         cfg["estimator"] = estimator
