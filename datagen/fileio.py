@@ -33,7 +33,8 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_path(path)
-    _RECORDS.pop(os.path.abspath(path), None)  # a record this process rewrites is read again
+    if _RECORDS:  # a record this process rewrites is read again (nothing to do for images, or outside a scope)
+        _RECORDS.pop(os.path.abspath(path), None)
     try:
         with open(tmp, "wb") as f:
             f.write(data)

@@ -90,7 +90,7 @@ def _plan(ds: BopDataset, out, sigma_r: float, sigma_t: float, seed: int, model:
         raise DatagenError(f"{dataset}: camera.json not found; not a BOP dataset root")
     options = {"source": str(dataset.resolve()), "split": split, "model": model, "sigma_r_deg": sigma_r,
                "sigma_t_mm": sigma_t, "seed": seed}
-    job = {"dataset": dataset, "handle": ds, "out": out, "options": options,
+    job = {"handle": ds, "out": out, "options": options,
            "inputs": inputs if inputs is not None else fingerprint(dataset), "scenes": ds.scenes(split)}
     job["done"] = _existing(job)
     return job
@@ -106,7 +106,7 @@ def _existing(job: dict) -> dict | None:
         return rec  # complete: resumable no-op
     why = ("it holds no finished perturbation" if rec is None else
            f"it was made with other options ({options_diff(rec.get('options') or {}, options)})"
-           if rec.get("options") != options else f"its source {job['dataset']} changed since")
+           if rec.get("options") != options else f"its source {job['handle'].root} changed since")
     raise DatagenError(f"{out}: exists, but {why}; delete it to rebuild, or choose another --out")
 
 
@@ -119,7 +119,7 @@ def _run(job: dict) -> dict:
             return done
         labels = _noisy_labels(job["handle"], job["scenes"], job["options"])
         clean_stale(out.parent, (f".{out.name}.tmp_*",), lock_file=lock)
-        return _perturb_into(job["dataset"], out, labels, job["options"], job["inputs"])
+        return _perturb_into(job["handle"].root, out, labels, job["options"], job["inputs"])
 
 
 def _noisy_labels(ds: BopDataset, scenes: list[Path], options: dict) -> dict:

@@ -290,8 +290,9 @@ def _export_locked(src_ds, out, trainer, name, fps_count, opts, jpg_quality, pro
                                         shape).items():
                 stats[key] += v
         tsrc = targets_file(src, split)
-        if src_ds.targets(split) is not None:
-            targets = [dict(t, obj_id=id_map[t["obj_id"]]) for t in src_ds.targets(split)]
+        src_targets = src_ds.targets(split)
+        if src_targets is not None:
+            targets = [dict(t, obj_id=id_map[t["obj_id"]]) for t in src_targets]
             write_json_atomic(tmp / tsrc.name, targets)
             out_ds.known(tmp / tsrc.name, targets)
             write_json_atomic(tmp / split / "test_bboxes" / f"oracle_{name}_{split}.json",

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatagenError
-from ..fileio import dumps_json, read_json, write_bytes_atomic, write_json_atomic
+from ..fileio import dumps_json, read_json, record_scope, write_bytes_atomic, write_json_atomic
 from ..bop.dataset import BopDataset, open_dataset
 from ..guard import LOCK, check_out, file_digest, output_lock, read_record
 from .evaluate import GroundTruth, evaluate_files
@@ -80,15 +80,14 @@ def _own_record(out: Path) -> dict:
         return {"results": {}}
 
 
-def _check_own_out(out: Path) -> tuple[dict, dict | None]:
+def _check_own_out(out: Path) -> dict:
     """--out is empty, new, or this command's own earlier output, unchanged: a folder holding anything else
     (a user's notes in view/, their own real_test.md, a dataset) is refused before anything is written.
-    Returns the folder's record and its view's (None: no view yet)."""
+    Returns the folder's record."""
     if not out.is_dir() or not any(out.iterdir()):
-        return {"results": {}}, None
+        return {"results": {}}
     rec = _own_record(out)
-    view_rec = read_record(out / "view")
-    view = view_rec or {}
+    view = read_record(out / "view") or {}
     if not (out / OWN).is_file() and view.get("stage") == "real-test view" and "version" not in view:
         raise DatagenError(f"--out {out}: an output of an older `datagen real-test`, from before it recorded what it "
                            f"wrote; which files are its own cannot be told, so nothing is replaced: use a new --out "
@@ -128,7 +127,7 @@ def _check_own_out(out: Path) -> tuple[dict, dict | None]:
             shutil.rmtree(q, ignore_errors=True)
         else:
             q.unlink(missing_ok=True)
-    return rec, view_rec
+    return rec
 
 
 def _run_key(label: str, run: Path, view_inputs: str, cfg: dict, training: BopDataset | None) -> dict:
@@ -141,6 +140,7 @@ def _run_key(label: str, run: Path, view_inputs: str, cfg: dict, training: BopDa
             if label == FLOOR else None}
 
 
+@record_scope()
 def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, device: str = "auto",
                   floor: bool = True) -> dict:
     """Predict, evaluate and compare; writes OUT/real_test.json and .md. Reruns redo only what changed
@@ -164,15 +164,15 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
         raise DatagenError(f"{first / 'run.json'}: its training dataset {ours} has no models/ any more; the view of "
                            f"the real split needs the models the run was trained on")
     with output_lock(out):
-        rec, view_rec = _check_own_out(out)
-        return _run_locked(runs, records, root, split, out, ours, first, rec, view_rec, device, floor)
+        rec = _check_own_out(out)
+        return _run_locked(runs, records, root, split, out, ours, first, rec, device, floor)
 
 
 def _run_locked(runs, records: dict, root: Path, split: str, out: Path, ours: Path, first: Path, rec: dict,
-                view_rec: dict | None, device: str, floor: bool) -> dict:
+                device: str, floor: bool) -> dict:
     from .predict import predict
     view = out / "view"
-    info, view_inputs = view_of(ours, root, split, view, record=view_rec)
+    info, view_inputs = view_of(ours, root, split, view)  # the view's record: read once (record_scope)
     vds = open_dataset(view)  # the view, opened once: every run predicts it and is scored on it
     gt = GroundTruth(vds, split)
     trained = {}  # each run's training dataset, opened once (the floor's mean pose, the rest coverage)

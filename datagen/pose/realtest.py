@@ -20,7 +20,7 @@ import numpy as np
 from ..bop.reader import camera_K, find_image, label_pose, list_scenes
 from ..bop.writer import targets_file
 from ..errors import DatagenError
-from ..fileio import read_json, write_json_atomic
+from ..fileio import read_json, write_json_atomic, write_record_json
 from ..guard import file_digest, fingerprint, read_record, record_path, replace_dir
 from .data import box_of
 
@@ -124,15 +124,11 @@ def build_view(ours: Path, real: Path, split: str, view: Path) -> dict:
     return view_of(ours, real, split, view)[0]
 
 
-_UNREAD = object()
-
-
-def view_of(ours: Path, real: Path, split: str, view: Path, record=_UNREAD) -> tuple[dict, str]:
-    """`build_view`, returning also the view's inputs (the digest its record keeps). `record`: the view's
-    record as a caller has just read it (None: it has none); by default it is read here."""
+def view_of(ours: Path, real: Path, split: str, view: Path) -> tuple[dict, str]:
+    """`build_view`, returning also the view's inputs (the digest its record keeps)."""
     mapping = match_objects(ours / "models", real / "models")
     inputs = fingerprint(real / split, real / "models", ours / "models")
-    rec = read_record(view) if record is _UNREAD else record
+    rec = read_record(view)
     if (rec and rec.get("inputs") == inputs and rec.get("version") == VIEW_VERSION and view.is_dir()
             and rec.get("files") == _view_files(view)):
         return rec["summary"], inputs
@@ -192,6 +188,6 @@ def view_of(ours: Path, real: Path, split: str, view: Path, record=_UNREAD) -> t
     # while the view is replaced its record says so: a kill in between leaves a view this command owns
     write_json_atomic(record_path(view), {"stage": "real-test view", "version": VIEW_VERSION, "pending": True})
     replace_dir(tmp, view)
-    write_json_atomic(record_path(view), {"stage": "real-test view", "version": VIEW_VERSION, "inputs": inputs,
+    write_record_json(record_path(view), {"stage": "real-test view", "version": VIEW_VERSION, "inputs": inputs,
                                           "summary": summary, "files": files})
     return summary, inputs
