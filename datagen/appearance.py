@@ -226,10 +226,12 @@ def bundled_hdri_dir() -> Path:
     if spec is None or not spec.origin:
         raise DatagenError("bpy is not installed: the bundled HDRIs come with it; set lights.hdri_dir")
     root = Path(spec.origin).parent
-    found = sorted(root.glob("*/datafiles/studiolights/world"))
-    if not found:
-        raise DatagenError(f"{root}: no datafiles/studiolights/world in the bpy package; set lights.hdri_dir")
-    return found[-1]
+    # once bpy runs, its own scripts/modules/bpy comes first on sys.path: the version folder is then above it
+    for base in (root, *root.parents[:4]):
+        found = sorted(base.glob("*/datafiles/studiolights/world")) or sorted(base.glob("datafiles/studiolights/world"))
+        if found:
+            return found[-1]
+    raise DatagenError(f"{root}: no datafiles/studiolights/world in the bpy package; set lights.hdri_dir")
 
 
 def hdri_files(hdri_dir: Path | None) -> list[str]:

@@ -145,7 +145,8 @@ def test_export_lists_each_split_once_and_reads_each_file_once(render, tmp_path,
 def test_train_and_real_test_list_each_split_once_and_read_each_file_once(render, tmp_path, monkeypatch):
     """`train`: validation's reads serve the fingerprint, the crops and the object tables. `real-test`:
     each run.json once, the view built, listed and read once for every run's prediction and scoring, the
-    training set once for the floor's mean pose and the rest coverage; a rerun reads its records once."""
+    training set once for the floor's mean pose and the rest coverage, its test split (the held-out renders
+    of the errors by stage) once; a rerun reads its records once."""
     from datagen.pose.realcompare import parse_runs, run_real_test
     from datagen.pose.train import train
     real = tmp_path / "real"
@@ -159,13 +160,14 @@ def test_train_and_real_test_list_each_split_once_and_read_each_file_once(render
         c.clear()
     run_real_test(parse_runs([f"a={tmp_path / 'run'}"]), f"{real}:test", tmp_path / "rt", "cpu")
     view = tmp_path / "rt" / "view"
-    _once(n, real / "test", view / "test", render / "train_pbr")
+    _once(n, real / "test", view / "test", render / "train_pbr", render / "test")
     assert n["disk"][tmp_path / "run" / "run.json"] == 1
     for c in n.values():
         c.clear()
     run_real_test(parse_runs([f"a={tmp_path / 'run'}"]), f"{real}:test", tmp_path / "rt", "cpu")  # all reused
     assert n["disk"][tmp_path / "rt" / ".view.datagen.json"] == 1 and n["disk"][tmp_path / "rt" / OWN] == 1
-    _once(n, view / "test", render / "train_pbr")  # the view is current: the real split is not walked again
+    _once(n, view / "test", render / "train_pbr", render / "test")  # the view is current: the real split is not
+    # walked again
 
 
 @pytest.mark.slow

@@ -88,7 +88,10 @@ def test_gdr_learns_its_coordinate_maps_and_masks(tiny_dataset_320, tmp_path):
     0.234 (the untrained net: 1.34 times) and a mask IoU of 0.87, 0.83, 0.83, 0.87 (untrained 0.24, 0.11,
     0.0): bounds 0.85 times and 0.65, in about 70 s."""
     run = tmp_path / "run"
-    train(tiny_dataset_320, run, epochs=150, seed=0, device="cpu", progress=False, estimator="gdr", batch=4, lr=3e-3)
+    # the chain itself, under the mild policy the figures were measured with (sim2real's strong colour list and
+    # new backgrounds are measured on real photos: docs/pose-and-study.md)
+    train(tiny_dataset_320, run, epochs=150, seed=0, device="cpu", progress=False, estimator="gdr", batch=4, lr=3e-3,
+          augment="basic")
     state = torch.load(run / "model.pt", weights_only=True)["model"]
     err, const, iou = _gdr_maps_on_training_crops(tiny_dataset_320, state, run / "coords")
     torch.manual_seed(0)

@@ -9,7 +9,7 @@ from ..errors import DatagenError
 from .args import _command
 from .bench import _add_bench, _add_bench_pose
 from .data import _add_bop_toolkit, _add_export, _add_perturb, _add_validate, _add_variants
-from .pose import _add_evaluate, _add_predict, _add_real_test, _add_study, _add_train
+from .pose import _add_evaluate, _add_predict, _add_real_split, _add_real_test, _add_study, _add_train
 from .removal import _add_fidelity, _add_inpaint, _add_masks, _add_train_remover
 from .render import _add_image_stats, _add_objects, _add_render, _add_sheet_materials
 
@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate(sub)
     _add_study(sub)
     _add_real_test(sub)
+    _add_real_split(sub)
     _add_bop_toolkit(sub)
     from ..capture import add_parser as add_capture
     add_capture(sub, _command)

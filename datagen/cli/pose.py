@@ -11,7 +11,8 @@ from .args import EPOCHS, SEED, _command, _progress
 def cmd_train(a) -> int:
     from ..pose.train import train
     rec = train(a.dataset, a.out, a.epochs, a.seed, a.device, a.batch, a.lr, a.init, progress=not a.no_progress,
-                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema, encoder=a.encoder)
+                estimator=a.estimator, coords_cache=a.coords_cache, ema=a.ema, encoder=a.encoder,
+                augment=a.augment, min_visib=a.min_visib, split=a.split)
     print(f"trained on {rec['instances']} instances, {len(rec['loss_history'])} epochs, final loss "
           f"{rec['loss_history'][-1]:.4f} ({rec['seconds']:.1f} s on {rec['device']}) -> {a.out}/model.pt")
     return 0
@@ -22,6 +23,8 @@ def _add_train(sub) -> None:
                   "datagen train output/variants/I --out runs/I --epochs 150", cmd_train)
     tr.add_argument("dataset", help="a BOP dataset with train_pbr/")
     tr.add_argument("--out", required=True, help="run folder (checkpoints, model.pt, run.json)")
+    tr.add_argument("--split", default="train_pbr", help="the split to train on (e.g. tune: the part of a real split "
+                    "`datagen real-split` cuts for fine-tuning)")
     tr.add_argument("--epochs", type=EPOCHS, default=30, help="training epochs")
     tr.add_argument("--seed", type=SEED, default=0, help="training seed")
     tr.add_argument("--device", default="auto", help="auto (GPU when present), cpu, cuda")
@@ -37,6 +40,13 @@ def _add_train(sub) -> None:
     tr.add_argument("--encoder", default="scratch", choices=["scratch", "lite0"],
                     help="gdr's image encoder: scratch (trained from nothing on the 64 px crop) or lite0 "
                          "(EfficientNet-Lite0 with its ImageNet weights, on a 128 px crop; shipped in a wheel)")
+    tr.add_argument("--augment", default=None, choices=["basic", "sim2real"],
+                    help="appearance augmentation of the training crops: basic (mild colour, blur, noise, dropout) "
+                         "or sim2real (GDRNPP's strong colour list and backgrounds replaced by real photographs; gdr "
+                         "only); default sim2real for gdr, basic for regress (docs/pose-and-study.md has "
+                         "what each measured on real photos)")
+    tr.add_argument("--min-visib", type=float_in(0, 1, " (a visible fraction)"), default=0.1,
+                    help="instances less visible than this fraction are not trained on")
     tr.add_argument("--coords-cache", help="folder for gdr's ray-cast coordinate targets, shareable between "
                     "variants with the same labels (default RUN/coords)")
     _progress(tr)
@@ -86,7 +96,7 @@ def _add_evaluate(sub) -> None:
 
 def cmd_real_test(a) -> int:
     from ..pose.realcompare import parse_runs, run_real_test
-    s = run_real_test(parse_runs(a.run), a.real, a.out, a.device, floor=not a.no_floor)
+    s = run_real_test(parse_runs(a.run), a.real, a.out, a.device, floor=not a.no_floor, renders=a.renders)
     print((Path(a.out) / "real_test.md").read_text())
     print(f"{s['instances']} instances of {s['images']} real images -> {Path(a.out) / 'real_test.json'}")
     return 0
@@ -105,6 +115,32 @@ def _add_real_test(sub) -> None:
     rt.add_argument("--out", required=True, help="folder for view/, results/, real_test.json and real_test.md")
     rt.add_argument("--device", default="auto", help="auto, cpu, cuda")
     rt.add_argument("--no-floor", action="store_true", help="leave out the first run's training mean pose")
+    rt.add_argument("--renders", metavar="DIR[:SPLIT]",
+                    help="held-out renders of the same objects (a BOP dataset with labels and mask_visib) whose errors "
+                         "by stage stand beside the real split's; default: the first run's training dataset's test "
+                         "split, where it has one")
+
+
+def cmd_real_split(a) -> int:
+    from ..pose.realsplit import real_split
+    s = real_split(a.real, a.out, a.block, a.gap)
+    for part, n in s.items():
+        print(f"{part}: {n['images']} images, {n['instances']} instances -> {Path(a.out) / part}")
+    return 0
+
+
+def _add_real_split(sub) -> None:
+    rs = _command(sub, "real-split", "cut a real BOP split into a part to fine-tune on and a part to test on (blocks of "
+                  "frames in turn, never neighbours), with masks ray-cast from the annotated objects",
+                  "datagen real-split --real /data/lmo:test --out output/lmo_split", cmd_real_split)
+    rs.add_argument("--real", required=True, metavar="DIR[:SPLIT]", help="a real BOP dataset (models/, the split with "
+                    "rgb/, scene_gt.json, scene_camera.json, scene_gt_info.json); SPLIT defaults to test")
+    rs.add_argument("--out", required=True, help="the new dataset: models/, tune/ and eval/")
+    rs.add_argument("--block", type=int_in(1, 100000, " frames"), default=10,
+                    help="consecutive frames per block; blocks go to tune and eval in turn")
+    rs.add_argument("--gap", type=int_in(0, 100000, " frames"), default=2,
+                    help="frames left out at the start of every block after the first, so no eval frame neighbours "
+                         "a training one")
 
 
 def cmd_study(a) -> int:
@@ -118,7 +154,7 @@ def cmd_study(a) -> int:
         external.append((label, variant, csv))
     res = run_study(a.recipe, a.out, a.scale, a.seeds, a.device, progress=not a.no_progress, external=external,
                     estimator=a.estimator, prepare_only=a.prepare_only, twins=a.twins, jobs=a.jobs,
-                    real_tests=a.real_test, removers=a.compare_remover)
+                    real_tests=a.real_test, removers=a.compare_remover, augment=a.augment)
     if a.prepare_only:  # no report: the datasets are the result
         for name, path in res["datasets"].items():
             print(f"{name}: {path}")
@@ -138,6 +174,9 @@ def _add_study(sub) -> None:
                                                     "paper (GPU)")
     st.add_argument("--seeds", type=int, help="training seeds per dataset (default: tiny 1, small 3, medium 5, paper 3)")
     st.add_argument("--estimator", default="gdr", choices=["gdr", "regress"], help="the built-in estimator to train")
+    st.add_argument("--augment", default="basic", choices=["basic", "sim2real"],
+                    help="the training crops' augmentation (see `datagen train --augment`); basic, with which the "
+                         "study's figures were measured; sim2real measured better on real photos (gdr only)")
     st.add_argument("--prepare-only", action="store_true",
                     help="render, build the variants and the noise grid, then stop (no training)")
     st.add_argument("--device", default="auto", help="auto, cpu, cuda (rendering and training), or a Cycles GPU "

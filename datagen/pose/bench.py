@@ -61,7 +61,9 @@ def run_pose_bench(dataset: str | Path, out: str | Path, epochs: int, regress_ep
     for est, ep in (("gdr", epochs), ("regress", regress_epochs or epochs)):
         run = out / f"run_{est}"
         t0 = time.perf_counter()
-        rec = train(dataset, run, epochs=ep, seed=seed, device=device, progress=progress, estimator=est)
+        # basic: the figures docs/pose-and-study.md gives were measured with it, and earlier benches resume
+        rec = train(dataset, run, epochs=ep, seed=seed, device=device, progress=progress, estimator=est,
+                    augment="basic")
         timings[f"train {est} ({ep} epochs)"] = rec["seconds"]
         solvers = [("head", True), ("head", False), ("hybrid", True), ("ransac", False)] if est == "gdr" \
             else [(None, False)]

@@ -186,6 +186,15 @@ def region_labels(xyz: np.ndarray, mask: np.ndarray, centres: np.ndarray) -> np.
     return lab
 
 
+def warp_silhouette(tg: Targets, A: np.ndarray, out: int) -> np.ndarray:
+    """The silhouette alone under the image->crop affine A, linearly interpolated (a soft edge): where
+    a crop's background is replaced."""
+    Ap = A.copy()
+    Ap[:, 2] = A[:, 2] + A[:, :2] @ np.array([tg.x0, tg.y0], float)
+    return cv2.warpAffine(tg.mask.astype(np.float32), Ap, (out, out), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 def warp_targets(tg: Targets, A: np.ndarray, out: int) -> tuple[np.ndarray, np.ndarray]:
     """The targets under the image->map affine A (2x3): (3, out, out) coordinates and (out, out)
     silhouette. Inside the silhouette coordinates are interpolated linearly; at its edge, where the

@@ -18,7 +18,7 @@ from ..errors import DatagenError
 from ..fileio import check_size, read_json, write_bytes_atomic, write_json_atomic
 from ..geometry import ROTATION_TOL, rotation_problem
 from .metrics import (add, add_or_adds, adds, auc, is_symmetric, model_points, recall, rotation_error_deg,
-                      translation_error_mm)
+                      symmetric_rotation_error_deg, symmetry_rotations, translation_error_mm)
 from ..ply import read_ply
 
 CSV_FIELDS = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
@@ -99,10 +99,18 @@ class GroundTruth:
         wanted = None
         if targets is not None:
             wanted = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in targets}
+        self._rotations: dict[int, np.ndarray] = {}
         self.instances = []  # (scene, im, obj, R, t)
+        self.inst_index: list[int] = []  # each instance's index in its scene_gt.json list (mask files are named by it)
         self.images: set[tuple[int, int]] = set()
         for sd in ds.scenes(split):
             self._read_scene(sd, wanted)
+
+    def rotations(self, obj: int) -> np.ndarray:
+        """The object's symmetry rotations (continuous ones every degree), made once."""
+        if obj not in self._rotations:
+            self._rotations[obj] = symmetry_rotations(self.models_info[obj], n_continuous=360)
+        return self._rotations[obj]
 
     def _read_scene(self, sd: Path, wanted: set | None) -> None:
         gfile, ifile = sd / "scene_gt.json", sd / "scene_gt_info.json"
@@ -135,6 +143,7 @@ class GroundTruth:
                 if (wanted is not None and key not in wanted) or visib < 0.1:
                     continue
                 self.instances.append((*key, R, t))
+                self.inst_index.append(n)
 
 
 def _models_info(path: Path, ds: BopDataset | None = None) -> dict[int, dict]:
@@ -176,8 +185,10 @@ def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
     for r in results:
         by_key.setdefault((r["scene_id"], r["im_id"], r["obj_id"]), []).append(r)
     groups: dict[tuple, list] = {}
-    for inst in gt.instances:
+    inst_of: dict[tuple, list] = {}
+    for inst, n in zip(gt.instances, gt.inst_index):
         groups.setdefault(inst[:3], []).append(inst)
+        inst_of.setdefault(inst[:3], []).append(n)
     per = []  # one record per target instance
     for key, insts in groups.items():
         ests = sorted(by_key.get(key, []), key=lambda r: -r["score"])
@@ -193,15 +204,20 @@ def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
             matched[j] = e
         for i, g in enumerate(insts):
             e = matched.get(i)
-            key_i = {"scene_id": key[0], "im_id": key[1], "k": i}
+            key_i = {"scene_id": key[0], "im_id": key[1], "k": i, "inst": inst_of[key][i]}
             if e is None:
-                per.append({"obj_id": obj, "add": np.inf, "adds": np.inf, "add_s": np.inf, "re": np.inf, "te": np.inf}
-                           | key_i)
+                per.append({"obj_id": obj, "add": np.inf, "adds": np.inf, "add_s": np.inf, "re": np.inf, "te": np.inf,
+                            "re_sym": np.inf, "txy": np.inf, "tz": np.inf} | key_i)
                 continue
             a = add(e["R"], e["t"], g[3], g[4], pts)
             s = adds(e["R"], e["t"], g[3], g[4], pts)
+            d = np.asarray(e["t"], float).reshape(3) - np.asarray(g[4], float).reshape(3)
             per.append({"obj_id": obj, "add": a, "adds": s, "add_s": s if sym else a,
-                        "re": rotation_error_deg(e["R"], g[3]), "te": translation_error_mm(e["t"], g[4])} | key_i)
+                        "re": rotation_error_deg(e["R"], g[3]), "te": translation_error_mm(e["t"], g[4]),
+                        # by stage (datagen.pose.stages): rotation up to the symmetries, translation across the
+                        # image and along the viewing axis (signed: > 0 estimated too far)
+                        "re_sym": symmetric_rotation_error_deg(e["R"], g[3], gt.rotations(obj)),
+                        "txy": float(np.hypot(d[0], d[1])), "tz": float(d[2])} | key_i)
 
     def table(rows):
         if not rows:
@@ -219,9 +235,10 @@ def evaluate(gt: GroundTruth, results: list[dict]) -> dict:
 
     def fin(x):
         return float(x) if np.isfinite(x) else None
-    instances = [{"scene_id": r["scene_id"], "im_id": r["im_id"], "obj_id": r["obj_id"], "k": r["k"],
+    instances = [{"scene_id": r["scene_id"], "im_id": r["im_id"], "obj_id": r["obj_id"], "k": r["k"], "inst": r["inst"],
                   "diameter": float(gt.models_info[r["obj_id"]]["diameter"]), "add_s": fin(r["add_s"]),
-                  "adds": fin(r["adds"]), "re": fin(r["re"]), "te": fin(r["te"])} for r in per]
+                  "adds": fin(r["adds"]), "re": fin(r["re"]), "te": fin(r["te"]), "re_sym": fin(r["re_sym"]),
+                  "txy": fin(r["txy"]), "tz": fin(r["tz"])} for r in per]
     return {"dataset": str(gt.dataset), "split": gt.split, "overall": table(per),
             "per_object": {str(o): table([r for r in per if r["obj_id"] == o]) for o in objs},
             "instances": instances}

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .augment import augment
-from .coords import CoordCache, ObjectModel, region_labels, warp_targets
+from .augment import LEGACY_POLICY, augment, sim2real
+from .coords import CoordCache, ObjectModel, region_labels, warp_silhouette, warp_targets
 from .data import ImageCache, Item, crop_affine, crop_box, pose_target
 from .geometry import decode
 
@@ -105,12 +105,14 @@ class GDRNet(nn.Module):
 
 
 def gdr_sample(item: Item, images: ImageCache, coords: CoordCache | None, model: ObjectModel, diameter: float,
-               rng: np.random.Generator | None, view: tuple[float, float, float] | None = None, crop: int = CROP):
+               rng: np.random.Generator | None, view: tuple[float, float, float] | None = None, crop: int = CROP,
+               policy: str = LEGACY_POLICY):
     """One crop and its targets. Training (rng given): dynamic zoom-in (box shifted and scaled),
     an in-plane turn and appearance augmentation. Returns (x (3, crop, crop), targets or None,
     centre, size, theta); targets = (coordinates (3, MAP, MAP), visible mask (MAP, MAP), pose (9,),
     region of each visible pixel (MAP, MAP), -1 elsewhere). `view` (test time): the crop's centre
-    shifted by (dx, dy) box sizes and its size scaled by k."""
+    shifted by (dx, dy) box sizes and its size scaled by k. `policy`: the augmentation's
+    (datagen.pose.augment; sim2real also replaces the background outside the object's silhouette)."""
     img = images.get(item.image)
     c, s = crop_box(item.box, rng, shift=0.15 if rng is not None else 0.1, scale=0.25 if rng is not None else 0.15)
     if view is not None:
@@ -121,13 +123,14 @@ def gdr_sample(item: Item, images: ImageCache, coords: CoordCache | None, model:
     A = crop_affine(c, s, crop, theta)
     x = cv2.warpAffine(img, A, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     x = x.astype(np.float32) / 255.0
+    tg = None if item.R is None or coords is None else coords.get(item.obj_id, item.K, item.R, item.t, img.shape[:2])
     if rng is not None:
-        x = augment(x, rng)
+        x = sim2real(x, warp_silhouette(tg, A, crop), rng) if policy == "sim2real" and tg is not None \
+            else augment(x, rng)
     x = (x - 0.5).transpose(2, 0, 1).astype(np.float32)
-    if item.R is None or coords is None:
+    if tg is None:
         return x, None, c, s, theta
     Am = crop_affine(c, s, MAP, theta)
-    tg = coords.get(item.obj_id, item.K, item.R, item.t, img.shape[:2])
     xyz, full = warp_targets(tg, Am, MAP)
     visib = images.mask(item)
     vis = cv2.warpAffine(visib, Am, (MAP, MAP), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) * full

@@ -51,6 +51,13 @@ def rotation_error_deg(R_e, R_g) -> float:
     return float(np.degrees(Rotation.from_matrix(Rr).magnitude()))
 
 
+def symmetric_rotation_error_deg(R_e, R_g, syms: np.ndarray) -> float:
+    """The smallest angle between R_e and R_g S over the object's symmetry rotations S (identity first)."""
+    M = np.asarray(R_e, float).reshape(3, 3).T @ np.asarray(R_g, float).reshape(3, 3)
+    tr = np.einsum("ij,sji->s", M, syms)  # trace(M S)
+    return float(np.degrees(np.arccos(np.clip((tr.max() - 1) / 2, -1.0, 1.0))))
+
+
 def translation_error_mm(t_e, t_g) -> float:
     return float(np.linalg.norm(np.asarray(t_e, float) - np.asarray(t_g, float)))
 
@@ -75,13 +82,14 @@ def is_symmetric(info: dict) -> bool:
 
 
 def symmetry_rotations(info: dict, n_continuous: int = 36) -> np.ndarray:
-    """Rotations of the object's symmetry group (identity first), sampling continuous ones."""
-    rots = [np.eye(3)]
-    for s in info.get("symmetries_discrete", []):
-        rots.append(np.array(s, float).reshape(4, 4)[:3, :3])
+    """Rotations of the object's symmetry group (identity first), sampling continuous ones: every product of
+    a continuous and a discrete one, as the BOP toolkit's get_symmetry_transformations (an object with both,
+    a cylinder that also flips, has the flipped turns too)."""
+    disc = [np.eye(3)] + [np.array(s, float).reshape(4, 4)[:3, :3] for s in info.get("symmetries_discrete", [])]
+    cont = [np.eye(3)]
     for c in info.get("symmetries_continuous", []):
         ax = np.array(c["axis"], float)
         ax /= np.linalg.norm(ax)
         for k in range(1, n_continuous):
-            rots.append(Rotation.from_rotvec(ax * 2 * np.pi * k / n_continuous).as_matrix())
-    return np.array(rots)
+            cont.append(Rotation.from_rotvec(ax * 2 * np.pi * k / n_continuous).as_matrix())
+    return np.array([C @ D for C in cont for D in disc])

@@ -37,6 +37,20 @@ def _check_run_matches(run: Path, dataset: BopDataset, rec: dict | None = None) 
     return rec
 
 
+def load_run_model(run: Path, rec: dict, dev) -> torch.nn.Module:
+    """The run's trained network (gdr or regress, as its record says), in eval mode on `dev`."""
+    fix = f"retrain {run} with `datagen train`"
+    obj_ids = rec["config"]["obj_ids"]
+    state = load_weights(run / "model.pt", dev, MODEL_KEYS, fix)
+    if state["obj_ids"] != obj_ids:
+        raise DatagenError(f"{run / 'model.pt'}: trained for objects {state['obj_ids']}, but run.json says "
+                           f"{obj_ids}: the files are of different runs; {fix}")
+    model = (GDRNet(len(obj_ids), encoder=rec["config"].get("encoder", "scratch"), pretrained=False)
+             if rec["config"].get("estimator", "regress") == "gdr" else PoseNet(len(obj_ids))).to(dev)
+    load_state(model, state, run / "model.pt", fix)
+    return model.eval()
+
+
 def predict(run: str | Path, dataset: str | Path | BopDataset, out_csv: str | Path, split: str = "test",
             device: str = "auto", baseline: str | None = None, solver: str | None = None, batch: int = 64,
             tta: bool | None = None, record: dict | None = None, training: BopDataset | None = None) -> int:
@@ -70,15 +84,7 @@ def predict(run: str | Path, dataset: str | Path | BopDataset, out_csv: str | Pa
             per_obj.setdefault(it.obj_id, []).append(make_sample(it, cache, CROP, tables.diameter[it.obj_id], None)[1])
         mean = {o: np.mean(v, axis=0) for o, v in per_obj.items()}
     else:
-        fix = f"retrain {run} with `datagen train`"
-        state = load_weights(run / "model.pt", dev, MODEL_KEYS, fix)
-        if state["obj_ids"] != obj_ids:
-            raise DatagenError(f"{run / 'model.pt'}: trained for objects {state['obj_ids']}, but run.json says "
-                               f"{obj_ids}: the files are of different runs; {fix}")
-        model = (GDRNet(len(obj_ids), encoder=rec["config"].get("encoder", "scratch"), pretrained=False)
-                 if estimator == "gdr" else PoseNet(len(obj_ids))).to(dev)
-        load_state(model, state, run / "model.pt", fix)
-        model.eval()
+        model = load_run_model(run, rec, dev)
     models = load_models(dataset, obj_ids) if estimator == "gdr" and mean is None else None
     rows = []
     views = TTA_VIEWS if (tta and models is not None) else [None]

@@ -15,6 +15,8 @@ import os
 import shutil
 from pathlib import Path
 
+import logging
+
 import numpy as np
 
 from ..errors import DatagenError
@@ -25,8 +27,11 @@ from .evaluate import GroundTruth, evaluate_files
 from ..rest import WITHIN_DEG, coverage, model_vertices, real_ups, rendered_ups, rest_prior_body
 from .realtest import parse_spec, view_of
 from .stats import compare, instance_values, verdict
+from .weights import pick_device
 
 FLOOR = "mean pose"
+STAGES_VERSION = 1  # what the errors by stage are computed with: a change remakes them from the kept CSVs
+log = logging.getLogger("datagen.real_test")
 METRICS = {"add_s": "ADD-(S)", "auc_add_s": "AUC ADD-(S)", "auc_adds": "AUC ADD-S"}
 
 
@@ -142,10 +147,12 @@ def _run_key(label: str, run: Path, view_inputs: str, cfg: dict, training: BopDa
 
 @record_scope()
 def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, device: str = "auto",
-                  floor: bool = True) -> dict:
+                  floor: bool = True, renders: str | None = None) -> dict:
     """Predict, evaluate and compare; writes OUT/real_test.json and .md. Reruns redo only what changed
-    (a CSV is reused only for the same run by content and the same view)."""
-    root, split = parse_spec(real)
+    (a CSV is reused only for the same run by content and the same view). `renders` (DIR[:SPLIT]): held-out
+    renders whose errors by stage (datagen.pose.stages) stand beside the real split's; default the first
+    run's training dataset's test split, where there is one."""
+    root, split = parse_spec(real, "--real")
     all_runs = [r for rs in runs.values() for r in rs]
     first = all_runs[0]
     records = {r: read_json(r / "run.json", "run record") for r in all_runs}  # each run's record, read once
@@ -154,7 +161,8 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
         ds = records[r].get("config", {}).get("dataset")
         if isinstance(ds, str) and ds.strip() and Path(ds) not in datasets:
             datasets.append(Path(ds))
-    out = check_out(out, "--out", inputs=(root, *all_runs, *datasets))
+    held = parse_spec(renders, "--renders") if renders else None
+    out = check_out(out, "--out", inputs=(root, *all_runs, *datasets, *([held[0]] if held else [])))
     ours = (records[first].get("config") or {}).get("dataset")
     if not (isinstance(ours, str) and ours.strip()):
         raise DatagenError(f"{first / 'run.json'}: names no training dataset (config.dataset); the view of the real "
@@ -163,26 +171,33 @@ def run_real_test(runs: dict[str, list[Path]], real: str, out: str | Path, devic
     if not (ours / "models").is_dir():
         raise DatagenError(f"{first / 'run.json'}: its training dataset {ours} has no models/ any more; the view of "
                            f"the real split needs the models the run was trained on")
+    if held is None and (ours / "test").is_dir():
+        held = (ours, "test")
     with output_lock(out):
         rec = _check_own_out(out)
-        return _run_locked(runs, records, root, split, out, ours, first, rec, device, floor)
+        return _run_locked(runs, records, root, split, out, ours, first, rec, device, floor, held)
 
 
 def _run_locked(runs, records: dict, root: Path, split: str, out: Path, ours: Path, first: Path, rec: dict,
-                device: str, floor: bool) -> dict:
+                device: str, floor: bool, held: tuple[Path, str] | None) -> dict:
     from .predict import predict
     view = out / "view"
-    info, view_inputs = view_of(ours, root, split, view)  # the view's record: read once (record_scope)
-    vds = open_dataset(view)  # the view, opened once: every run predicts it and is scored on it
-    gt = GroundTruth(vds, split)
-    trained = {}  # each run's training dataset, opened once (the floor's mean pose, the rest coverage)
+    trained = {}  # each run's training dataset, opened once (the view's match, the floor's mean pose, the rest
+    # coverage, the held-out renders where they are its test split)
     for r in records.values():
         d = (r.get("config") or {}).get("dataset")
         if isinstance(d, str) and d.strip():
             trained.setdefault(d, open_dataset(Path(d)))
+    # the view's record: read once (record_scope)
+    info, view_inputs = view_of(ours, root, split, view, ours_ds=trained.get(str(ours)))
+    vds = open_dataset(view)  # the view, opened once: every run predicts it and is scored on it
+    gt = GroundTruth(vds, split)
     (out / "results").mkdir(parents=True, exist_ok=True)
     evals: dict[str, list[dict]] = {}
     csvs: dict[str, list[str]] = {}
+    stages: dict[str, list[dict]] = {}  # errors by stage (datagen.pose.stages), per run
+    truths: dict = {}  # each split's truth for them, made once
+    held_stages: dict[str, list[dict]] = {}
     todo = [(label, i, run) for label, rs in runs.items() for i, run in enumerate(rs)]
     if floor:
         todo.append((FLOOR, 0, first))
@@ -200,8 +215,14 @@ def _run_locked(runs, records: dict, root: Path, split: str, out: Path, ours: Pa
                     record=records[run], training=training)
             rec["results"][name] = {"key": key, "digest": file_digest(csv)}
             write_json_atomic(out / OWN, rec)
-        evals.setdefault(label, []).append(evaluate_files(vds, split, csv, gt=gt))
+        res = evaluate_files(vds, split, csv, gt=gt)
+        evals.setdefault(label, []).append(res)
         csvs.setdefault(label, []).append(str(csv))
+        stages.setdefault(label, []).append(_stages(out, rec, name, run, label, records[run], res, vds, split, device,
+                                                    truths))
+        if held is not None and label != FLOOR:  # the same figures on held-out renders
+            held_stages.setdefault(label, []).append(_held_stages(out, rec, name, run, label, records[run], held,
+                                                                  device, truths, trained))
     labels = list(evals)
     keys = None
     per: dict[str, list[list[dict]]] = {}
@@ -242,7 +263,10 @@ def _run_locked(runs, records: dict, root: Path, split: str, out: Path, ours: Pa
                "runs": {label: [str(r) for r in rs] for label, rs in runs.items()},
                "training": {label: [_training(records[r]) for r in rs] for label, rs in runs.items()},
                "rest_coverage": _rest_coverage(runs, records, trained, vds, split),
-               "tables": tables, "comparisons": comparisons}
+               "tables": tables, "comparisons": comparisons,
+               "stages": {label: {"real": stages[label],
+                                  "renders": held_stages.get(label)} for label in labels},
+               "renders": None if held is None else f"{held[0]}:{held[1]}"}
     files = {"real_test.json": (dumps_json(summary) + "\n").encode(), "real_test.md": markdown(summary).encode()}
     cov = next((c for c in summary["rest_coverage"].values() if c), None)
     if cov:  # the split's rest orientations, for a recipe's physics.rest_prior (target_rest: prior)
@@ -256,6 +280,62 @@ def _run_locked(runs, records: dict, root: Path, split: str, out: Path, ours: Pa
     rec["files"] = {n: file_digest(out / n) for n in files}
     write_json_atomic(out / OWN, rec)
     return summary
+
+
+def _stages(out: Path, rec: dict, name: str, run: Path, label: str, run_rec: dict, res: dict, ds: BopDataset,
+            split: str, device: str, truths: dict) -> dict:
+    """The run's errors by stage on `ds`'s split (`res`: its evaluation there): kept in the record beside the
+    CSV they come from, remade when the CSV was. `truths`: each split's SplitTruth, made once per command."""
+    from .predict import load_run_model
+    from .stages import SplitTruth, map_errors, stage_errors
+    entry = rec["results"][name]
+    made_of = f"{entry.get('digest')}:{STAGES_VERSION}"
+    if entry.get("stages") is not None and entry.get("stages_of") == made_of:
+        return entry["stages"]
+    maps = None
+    if label != FLOOR and run_rec["config"].get("estimator", "regress") == "gdr":
+        dev = pick_device(device)
+        obj_ids = run_rec["config"]["obj_ids"]
+        if (ds.root, split) not in truths:
+            truths[ds.root, split] = SplitTruth(ds, split)
+        maps = map_errors(load_run_model(run, run_rec, dev), truths[ds.root, split],
+                          {o: i for i, o in enumerate(obj_ids)},
+                          {int(k): float(v["diameter"]) for k, v in ds.models_info().items()}, dev)
+    got = stage_errors(res["instances"], maps)
+    entry |= {"stages": got, "stages_of": made_of}
+    write_json_atomic(out / OWN, rec)
+    return got
+
+
+def _held_stages(out: Path, rec: dict, name: str, run: Path, label: str, run_rec: dict, held: tuple[Path, str],
+                 device: str, truths: dict, handles: dict) -> dict:
+    """The run's errors by stage on held-out renders: predicted into results/NAME.renders.csv (kept while the
+    run and the renders are unchanged), evaluated, then as _stages. `handles`: datasets the command has open,
+    by path (the renders are often a run's training dataset)."""
+    from .predict import predict
+    root, split = held
+    ds = handles.get(str(root)) or handles.setdefault(str(root), open_dataset(root))
+    hname = name[:-len(".csv")] + ".renders.csv"
+    csv = out / "results" / hname
+    key = {"run": str(run.resolve()), "model": file_digest(run / "model.pt"), "run_json": file_digest(run / "run.json"),
+           "renders": f"{root.resolve()}:{split}", "labels": ds.fingerprint(root / split, root / "models")}
+    done = rec["results"].get(hname)
+    if not (done and done.get("key") == key and csv.is_file() and file_digest(csv) == done.get("digest")):
+        rec["results"][hname] = {"key": None, "digest": None}
+        write_json_atomic(out / OWN, rec)
+        try:
+            predict(run, ds, csv, split=split, device=device, record=run_rec)
+        except DatagenError as e:  # renders of other objects than this run's: its row stands without them
+            del rec["results"][hname]
+            write_json_atomic(out / OWN, rec)
+            log.warning("%s: no errors by stage on the held-out renders %s:%s (%s)", label, root, split, e)
+            return None
+        rec["results"][hname] = {"key": key, "digest": file_digest(csv)}
+        write_json_atomic(out / OWN, rec)
+    if (root, split, "gt") not in truths:
+        truths[root, split, "gt"] = GroundTruth(ds, split)
+    res = evaluate_files(ds, split, csv, gt=truths[root, split, "gt"])
+    return {"table": res["overall"], **_stages(out, rec, hname, run, label, run_rec, res, ds, split, device, truths)}
 
 
 def _rest_coverage(runs: dict[str, list[Path]], records: dict, trained: dict, view: BopDataset, split: str) -> dict:
@@ -280,7 +360,8 @@ def _names(view: BopDataset) -> dict[str, str]:
 def _training(rec: dict) -> dict:
     cfg = rec.get("config", {})
     return {"dataset": cfg.get("dataset"), "instances": rec.get("instances"), "epochs": len(rec.get("loss_history", [])),
-            "seconds": rec.get("seconds"), "estimator": cfg.get("estimator")}
+            "seconds": rec.get("seconds"), "estimator": cfg.get("estimator"),
+            "encoder": cfg.get("encoder", "scratch"), "augment": cfg.get("augment", "basic")}
 
 
 def _mean_table(rows: list[dict]) -> dict:
@@ -313,6 +394,55 @@ def _coverage_lines(s: dict) -> list[str]:
     return lines
 
 
+STAGE_HEAD = {"rot_deg": "rotation (deg)", "txy_mm": "across the image (mm)", "tz_mm": "depth (mm)",
+              "tz_bias_mm": "depth bias (mm)", "mask_iou": "mask IoU", "coord_mm": "coordinates (mm)"}
+
+
+def _seed_mean(tables: list[dict]) -> dict:
+    """Each stage figure's mean over a label's seeds (None where undefined)."""
+    got = {}
+    for f in STAGE_HEAD:
+        v = [t[f] for t in tables if t and t.get(f) is not None]
+        got[f] = float(np.mean(v)) if v else None
+    return got
+
+
+def _stage_lines(s: dict) -> list[str]:
+    """Where the error is: per object, the medians of the rotation error, of the translation error across the
+    image and in depth, the mean depth bias (> 0: too far), the mean IoU of the predicted visible mask and the
+    median coordinate error, on the real split and (after the slash) on held-out renders."""
+    st = s.get("stages") or {}
+    if not st:
+        return []
+    lines = ["", "Errors by stage: medians over the instances (means for the depth bias, > 0 too far, and the mask IoU); "
+                 "real photos, then held-out renders after the slash" + (f" ({s['renders']})" if s.get("renders") else
+                                                                         " (none: pass --renders)") +
+             ". Masks and coordinates are the network's maps on the box's crop; the photos' visible masks are "
+             "ray-cast from the annotated objects (unannotated occluders are missed), the renders' read from "
+             "mask_visib.", "",
+             "| run | object | " + " | ".join(STAGE_HEAD.values()) + " |", "|---|---|" + "---|" * len(STAGE_HEAD)]
+
+    def cell(a, b, f):
+        fmt = (lambda x: "-" if x is None else (f"{x:.2f}" if f == "mask_iou" else f"{x:.1f}"))
+        return fmt(a.get(f)) + ("" if b is None else f" / {fmt(b.get(f))}")
+    for label, got in st.items():
+        real, held = got["real"], [t for t in got.get("renders") or [] if t] or None
+        objs = list(real[0]["per_object"])
+        for o in objs + ["all"]:
+            pick = (lambda t: t["overall"]) if o == "all" else (lambda t: t["per_object"].get(o, {}))
+            a = _seed_mean([pick(t) for t in real])
+            b = _seed_mean([pick(t) for t in held]) if held else None
+            name = "all" if o == "all" else f"{o} {s['names'].get(str(o), '')}".strip()
+            lines.append(f"| {label} | {name} | " + " | ".join(cell(a, b, f) for f in STAGE_HEAD) + " |")
+    held = [(label, [t["table"] for t in got["renders"] if t]) for label, got in st.items()
+            if any(got.get("renders") or [])]
+    if held:
+        lines += ["", "On the held-out renders themselves (mean over seeds): " + "; ".join(
+            f"{label} " + ", ".join(f"{name} {np.mean([t[m] for t in ts]):.1f}" for m, name in METRICS.items())
+            for label, ts in held) + "."]
+    return lines
+
+
 def _ci(c: dict) -> str:
     return f"{c['diff']:+.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]"
 
@@ -327,8 +457,10 @@ def markdown(s: dict) -> str:
             tr = s["training"][label]
             lines.append(f"- **{label}**: " + "; ".join(
                 f"{t['instances']} training instances from {t['dataset']}, {t['epochs']} epochs "
-                f"({(t['seconds'] or 0) / 60:.1f} min)" for t in tr))
+                f"({(t['seconds'] or 0) / 60:.1f} min), encoder {t.get('encoder', 'scratch')}, augment "
+                f"{t.get('augment', 'basic')}" for t in tr))
     lines += _coverage_lines(s)
+    lines += _stage_lines(s)
     lines += ["", "| object | instances | " + " | ".join(f"{lab}: {m}" for lab in labels for m in METRICS.values()) + " |",
               "|---|---|" + "---|" * (len(labels) * len(METRICS))]
     objs = list(s["tables"][labels[0]]["per_object"])

@@ -27,12 +27,12 @@ from .data import box_of
 GEOMETRY_TOL = 0.01
 
 
-def parse_spec(spec: str) -> tuple[Path, str]:
-    """DIR[:SPLIT] -> (root, split); the split defaults to test."""
+def parse_spec(spec: str, flag: str = "--real-test") -> tuple[Path, str]:
+    """DIR[:SPLIT] -> (root, split); the split defaults to test. `flag`: the option it came from."""
     head, sep, tail = spec.rpartition(":")
     root, split = (Path(head), tail) if sep and head and tail and "/" not in tail else (Path(spec), "test")
     if not (root / split).is_dir():
-        raise DatagenError(f"--real-test {spec}: no split folder {root / split} (write DIR[:SPLIT], e.g. "
+        raise DatagenError(f"{flag} {spec}: no split folder {root / split} (write DIR[:SPLIT], e.g. "
                            f"/data/ycbv:test, with DIR a BOP dataset root holding models/ and the split)")
     return root, split
 
@@ -49,9 +49,11 @@ def _geometry(v: dict) -> np.ndarray:
     return np.array([v["diameter"], *sorted((v["size_x"], v["size_y"], v["size_z"]))], float)
 
 
-def match_objects(ours: Path, real: Path, wanted: set[int] | None = None) -> dict[int, int]:
-    """{real obj_id: our obj_id} for the objects both models folders hold (ours limited to `wanted`)."""
-    mine, theirs = _info(ours), _info(real)
+def match_objects(ours: Path, real: Path, wanted: set[int] | None = None, mine: dict | None = None) -> dict[int, int]:
+    """{real obj_id: our obj_id} for the objects both models folders hold (ours limited to `wanted`; `mine`: our
+    models_info.json as a caller's dataset handle already parsed it)."""
+    mine = _info(ours) if mine is None else {int(k): v for k, v in mine.items()}
+    theirs = _info(real)
     if wanted is not None:
         mine = {o: v for o, v in mine.items() if o in wanted}
     n_mine, n_theirs = ours / "names.json", real / "names.json"
@@ -124,9 +126,10 @@ def build_view(ours: Path, real: Path, split: str, view: Path) -> dict:
     return view_of(ours, real, split, view)[0]
 
 
-def view_of(ours: Path, real: Path, split: str, view: Path) -> tuple[dict, str]:
-    """`build_view`, returning also the view's inputs (the digest its record keeps)."""
-    mapping = match_objects(ours / "models", real / "models")
+def view_of(ours: Path, real: Path, split: str, view: Path, ours_ds=None) -> tuple[dict, str]:
+    """`build_view`, returning also the view's inputs (the digest its record keeps); `ours_ds`: a handle open
+    on `ours` (its models_info.json read once)."""
+    mapping = match_objects(ours / "models", real / "models", mine=None if ours_ds is None else ours_ds.models_info())
     inputs = fingerprint(real / split, real / "models", ours / "models")
     rec = read_record(view)
     if (rec and rec.get("inputs") == inputs and rec.get("version") == VIEW_VERSION and view.is_dir()

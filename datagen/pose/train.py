@@ -38,6 +38,7 @@ from .data import ImageCache, load_items, make_sample
 from .gdr import LITE0_CROP, GDRNet, gdr_sample
 from .geometry import rot6d_to_matrix
 from .metrics import model_points, symmetry_rotations
+from .augment import DEFAULT_POLICY, LEGACY_POLICY, POLICIES, backgrounds
 from .encoder import ENCODERS, weights_path
 from .model import PoseNet
 from .weights import CHECKPOINT_KEYS, MODEL_KEYS, load_state, load_weights, pick_device, save_torch_atomic
@@ -46,6 +47,7 @@ CROP = 64
 ESTIMATORS = ("gdr", "regress")
 MAX_EPOCHS = 10_000  # the paper trains for hundreds; 10k epochs of even 100 images is days of CPU
 MAX_BATCH = 4096  # 64x64 crops: 4096 of them fill a large GPU
+DEFAULT_MIN_VISIB = 0.1  # instances less visible than this are not trained on
 DEFAULT_EMA = 0.0  # the average's span as a fraction of the run's steps; 0: the last weights (docs/pose-and-study.md: measured)
 
 
@@ -125,11 +127,13 @@ class WeightAverage:
 def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0, device: str = "auto",
           batch: int = 32, lr: float = 1e-3, init: str | Path | None = None, progress: bool = True,
           split: str = "train_pbr", estimator: str = "gdr", coords_cache: str | Path | None = None,
-          ema: float = DEFAULT_EMA, encoder: str = "scratch") -> dict:
+          ema: float = DEFAULT_EMA, encoder: str = "scratch", augment: str | None = None,
+          min_visib: float = DEFAULT_MIN_VISIB) -> dict:
     """Train (or resume, or find finished) a run. A run folder holding a run or checkpoint made with other
     settings or from a dataset that changed since is never overwritten: the command stops and says so.
     `coords_cache`: where gdr's ray-cast coordinate targets are kept (default RUN/coords); variants that
-    share labels can share one folder."""
+    share labels can share one folder. `augment`: the appearance policy (datagen.pose.augment; default
+    DEFAULT_POLICY for gdr, basic for regress); `min_visib`: instances less visible than this fraction are not trained on."""
     dataset = Path(dataset)
     if not (dataset / "models" / "models_info.json").is_file():
         raise DatagenError(f"{dataset}: models/models_info.json not found; not a BOP dataset root (the estimator "
@@ -141,6 +145,17 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
     if encoder != "scratch" and estimator != "gdr":
         raise DatagenError(f"--encoder {encoder} is the gdr estimator's; the regress network has its own (use "
                            f"--estimator gdr, or --encoder scratch)")
+    if augment is None:
+        augment = DEFAULT_POLICY if estimator == "gdr" else LEGACY_POLICY
+    if augment not in POLICIES:
+        raise DatagenError(f"--augment must be one of {', '.join(POLICIES)}, got '{augment}'")
+    if not (np.isfinite(min_visib) and 0 <= min_visib <= 1):
+        raise DatagenError(f"--min-visib must be in 0..1 (a visible fraction, e.g. 0.3), got {min_visib}")
+    if augment == "sim2real" and estimator != "gdr":
+        raise DatagenError("--augment sim2real is the gdr estimator's (its backgrounds need the silhouettes gdr "
+                           "casts); use --estimator gdr, or --augment basic")
+    if augment == "sim2real":
+        backgrounds()  # the environment maps are there: refused before anything is written
     if encoder != "scratch":
         weights_path()  # the pretrained weights are installed: refused before anything is written
     if not (1 <= epochs <= MAX_EPOCHS and 2 <= batch <= MAX_BATCH and np.isfinite(lr) and lr > 0):
@@ -156,13 +171,14 @@ def train(dataset: str | Path, run: str | Path, epochs: int = 30, seed: int = 0,
     if coords_cache is not None:
         coords_cache = check_out(coords_cache, "--coords-cache", inputs=(dataset,))
     with output_lock(run):
-        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, (estimator, encoder),
+        return _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split,
+                             (estimator, encoder, augment, float(min_visib)),
                              Path(coords_cache) if coords_cache else run / "coords", float(ema))
 
 
 def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress, split, estimator, coords_dir,
                   ema) -> dict:
-    estimator, encoder = estimator
+    estimator, encoder, policy, min_visib = estimator
     ds = open_dataset(dataset)  # one handle: validation's reads serve the fingerprint and the crops
     fp = dataset_fingerprint(ds)
     cfg = {"dataset": str(dataset.resolve()), "split": split, "epochs": epochs, "seed": seed, "batch": batch, "lr": lr,
@@ -174,6 +190,10 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         cfg["encoder"] = encoder
     if ema > 0:  # likewise runs made before the weight average (they are ema 0)
         cfg["ema"] = ema
+    if policy != LEGACY_POLICY:  # likewise runs made before the augmentation policies
+        cfg["augment"] = policy
+    if min_visib != DEFAULT_MIN_VISIB:
+        cfg["min_visib"] = min_visib
     done = run / "run.json"
     ckpt = run / "checkpoint.pt"
     if done.is_file():
@@ -184,7 +204,7 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
         raise DatagenError(f"{run}: holds a run trained otherwise ({_why(old, cfg)}); it is never overwritten: "
                            f"choose a new --out, or delete {run} to retrain")
     require_valid(dataset, [split], why="; training reads it", dataset=ds)
-    items = load_items(ds, split)
+    items = load_items(ds, split, min_visib=min_visib)
     obj_ids = sorted({it.obj_id for it in items})
     cfg["obj_ids"] = obj_ids
     dev = pick_device(device)
@@ -250,7 +270,7 @@ def _train_locked(dataset, run, epochs, seed, device, batch, lr, init, progress,
                 for i in idx:
                     it = items[i]
                     x, tg, *_ = gdr_sample(it, cache, coords, models[it.obj_id], tables.diameter[it.obj_id], rng,
-                                           crop=model.crop)
+                                           crop=model.crop, policy=policy)
                     xs.append(x)
                     tgs.append(tg)
                 x = torch.from_numpy(np.stack(xs)).to(dev)
@@ -342,6 +362,8 @@ def _why(old: dict, new: dict) -> str:
     parts = [p for p in parts if p != "none"]
     if old.get("data") != new.get("data"):
         parts.append("the dataset's files changed since")
+    if "augment" not in old and new.get("augment") and old.get("estimator") == "gdr":
+        parts.append("a run made without the key trained with --augment basic: pass it to go on with this run")
     return "; ".join(parts) or "unknown settings"
 
 

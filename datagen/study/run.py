@@ -89,7 +89,8 @@ def _train_parallel(runs: list, jobs: int, kw: dict) -> None:
 def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: int | None = None, device: str = "auto",
               progress: bool = True, noise: bool = True, external: list[tuple[str, str, str]] | None = None,
               estimator: str = "gdr", prepare_only: bool = False, twins: str | None = None,
-              jobs: int | None = None, real_tests: list[str] | None = None, removers: list[str] | None = None) -> dict:
+              jobs: int | None = None, real_tests: list[str] | None = None, removers: list[str] | None = None,
+              augment: str = "basic") -> dict:
     """`external`: (trainer label, variant, results CSV) of an external trainer (GDR-Net, ZebraPose, ...)
     trained on that variant (or its `datagen export`, ids unchanged) and tested on the markerless
     test split; its numbers go in the report beside the built-in estimator's. `jobs`: models trained
@@ -97,7 +98,9 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     `real_tests`: DIR[:SPLIT] of real BOP test splits every model of I-V is also tested on
     (datagen.pose.realtest), with the same tables and paired comparisons. `removers`: inpainting backends
     (e.g. learned) that also build a variant III of their own, `III-<backend>`, trained and compared
-    with III (the default backend's) and with I: whether better removal changes what the estimator learns."""
+    with III (the default backend's) and with I: whether better removal changes what the estimator learns.
+    `augment`: the training crops' policy (datagen.pose.augment); basic, with which the study's figures were
+    measured and earlier studies resume, unless asked."""
     if scale not in SCALES:
         raise DatagenError(f"--scale must be one of {list(SCALES)}, got '{scale}'")
     sc = SCALES[scale]
@@ -168,7 +171,7 @@ def run_study(recipe: str | Path, out: str | Path, scale: str = "tiny", seeds: i
     # seed-major: every dataset's first model before any second seed, so an interrupted study
     # (it resumes) already holds one complete comparison
     order = [(s, n) for s in range(max(n_seeds.values())) for n in datasets if s < n_seeds[n]]
-    kw = dict(epochs=sc["epochs"], device=device, estimator=estimator, coords_cache=cache)
+    kw = dict(epochs=sc["epochs"], device=device, estimator=estimator, coords_cache=cache, augment=augment)
     jobs = _default_jobs(device) if jobs is None else jobs
     todo = [(datasets[n], rdir / n / f"seed{s}", s) for s, n in order if not (rdir / n / f"seed{s}" / "model.pt").is_file()]
     if jobs > 1 and len(todo) > 1:
