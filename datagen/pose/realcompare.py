@@ -26,6 +26,7 @@ from ..guard import LOCK, check_out, file_digest, output_lock, read_record
 from .evaluate import GroundTruth, evaluate_files
 from ..rest import WITHIN_DEG, coverage, model_vertices, real_ups, rendered_ups, rest_prior_body
 from .realtest import parse_spec, view_of
+from .stages import stage_lines
 from .stats import compare, instance_values, verdict
 from .weights import pick_device
 
@@ -394,55 +395,6 @@ def _coverage_lines(s: dict) -> list[str]:
     return lines
 
 
-STAGE_HEAD = {"rot_deg": "rotation (deg)", "txy_mm": "across the image (mm)", "tz_mm": "depth (mm)",
-              "tz_bias_mm": "depth bias (mm)", "mask_iou": "mask IoU", "coord_mm": "coordinates (mm)"}
-
-
-def _seed_mean(tables: list[dict]) -> dict:
-    """Each stage figure's mean over a label's seeds (None where undefined)."""
-    got = {}
-    for f in STAGE_HEAD:
-        v = [t[f] for t in tables if t and t.get(f) is not None]
-        got[f] = float(np.mean(v)) if v else None
-    return got
-
-
-def _stage_lines(s: dict) -> list[str]:
-    """Where the error is: per object, the medians of the rotation error, of the translation error across the
-    image and in depth, the mean depth bias (> 0: too far), the mean IoU of the predicted visible mask and the
-    median coordinate error, on the real split and (after the slash) on held-out renders."""
-    st = s.get("stages") or {}
-    if not st:
-        return []
-    lines = ["", "Errors by stage: medians over the instances (means for the depth bias, > 0 too far, and the mask IoU); "
-                 "real photos, then held-out renders after the slash" + (f" ({s['renders']})" if s.get("renders") else
-                                                                         " (none: pass --renders)") +
-             ". Masks and coordinates are the network's maps on the box's crop; the photos' visible masks are "
-             "ray-cast from the annotated objects (unannotated occluders are missed), the renders' read from "
-             "mask_visib.", "",
-             "| run | object | " + " | ".join(STAGE_HEAD.values()) + " |", "|---|---|" + "---|" * len(STAGE_HEAD)]
-
-    def cell(a, b, f):
-        fmt = (lambda x: "-" if x is None else (f"{x:.2f}" if f == "mask_iou" else f"{x:.1f}"))
-        return fmt(a.get(f)) + ("" if b is None else f" / {fmt(b.get(f))}")
-    for label, got in st.items():
-        real, held = got["real"], [t for t in got.get("renders") or [] if t] or None
-        objs = list(real[0]["per_object"])
-        for o in objs + ["all"]:
-            pick = (lambda t: t["overall"]) if o == "all" else (lambda t: t["per_object"].get(o, {}))
-            a = _seed_mean([pick(t) for t in real])
-            b = _seed_mean([pick(t) for t in held]) if held else None
-            name = "all" if o == "all" else f"{o} {s['names'].get(str(o), '')}".strip()
-            lines.append(f"| {label} | {name} | " + " | ".join(cell(a, b, f) for f in STAGE_HEAD) + " |")
-    held = [(label, [t["table"] for t in got["renders"] if t]) for label, got in st.items()
-            if any(got.get("renders") or [])]
-    if held:
-        lines += ["", "On the held-out renders themselves (mean over seeds): " + "; ".join(
-            f"{label} " + ", ".join(f"{name} {np.mean([t[m] for t in ts]):.1f}" for m, name in METRICS.items())
-            for label, ts in held) + "."]
-    return lines
-
-
 def _ci(c: dict) -> str:
     return f"{c['diff']:+.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]"
 
@@ -460,7 +412,7 @@ def markdown(s: dict) -> str:
                 f"({(t['seconds'] or 0) / 60:.1f} min), encoder {t.get('encoder', 'scratch')}, augment "
                 f"{t.get('augment', 'basic')}" for t in tr))
     lines += _coverage_lines(s)
-    lines += _stage_lines(s)
+    lines += stage_lines(s, METRICS)
     lines += ["", "| object | instances | " + " | ".join(f"{lab}: {m}" for lab in labels for m in METRICS.values()) + " |",
               "|---|---|" + "---|" * (len(labels) * len(METRICS))]
     objs = list(s["tables"][labels[0]]["per_object"])
