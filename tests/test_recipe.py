@@ -199,12 +199,19 @@ def test_render_a_billion_scenes_is_refused_at_once_in_flat_memory(tmp_path):
     assert not out.exists(), "nothing was written"
 
 
-# runs the CLI in-process and prints its exit code and peak resident memory (MiB)
+# runs the CLI in-process and prints its exit code and peak resident memory (MiB). The peak is the process's
+# own (VmHWM of its address space): ru_maxrss keeps across exec the high-water mark of the address space the
+# process was spawned from (with vfork, the test runner's, ~1 GB late in a suite), so it measures the parent.
 _RSS_CHILD = """
 import resource, sys
 from datagen.cli import main
 rc = main(sys.argv[1:])
-print(rc, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+try:
+    with open("/proc/self/status") as f:
+        peak = next(int(ln.split()[1]) for ln in f if ln.startswith("VmHWM:")) / 1024
+except (OSError, StopIteration):
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(rc, peak)
 """
 
 
