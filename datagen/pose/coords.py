@@ -186,12 +186,17 @@ def region_labels(xyz: np.ndarray, mask: np.ndarray, centres: np.ndarray) -> np.
     return lab
 
 
+def patch_affine(tg: Targets, A: np.ndarray) -> np.ndarray:
+    """The image->crop affine A (2x3) for pixels of the patch aligned to `tg` (its top-left at x0, y0)."""
+    Ap = A.copy()
+    Ap[:, 2] = A[:, 2] + A[:, :2] @ np.array([tg.x0, tg.y0], float)
+    return Ap
+
+
 def warp_silhouette(tg: Targets, A: np.ndarray, out: int) -> np.ndarray:
     """The silhouette alone under the image->crop affine A, linearly interpolated (a soft edge): where
     a crop's background is replaced."""
-    Ap = A.copy()
-    Ap[:, 2] = A[:, 2] + A[:, :2] @ np.array([tg.x0, tg.y0], float)
-    return cv2.warpAffine(tg.mask.astype(np.float32), Ap, (out, out), flags=cv2.INTER_LINEAR,
+    return cv2.warpAffine(tg.mask.astype(np.float32), patch_affine(tg, A), (out, out), flags=cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
@@ -199,8 +204,7 @@ def warp_targets(tg: Targets, A: np.ndarray, out: int) -> tuple[np.ndarray, np.n
     """The targets under the image->map affine A (2x3): (3, out, out) coordinates and (out, out)
     silhouette. Inside the silhouette coordinates are interpolated linearly; at its edge, where the
     linear value would mix in the background, the nearest pixel's value is taken."""
-    Ap = A.copy()
-    Ap[:, 2] = A[:, 2] + A[:, :2] @ np.array([tg.x0, tg.y0], float)  # patch pixel -> map
+    Ap = patch_affine(tg, A)
     kw = dict(dsize=(out, out), borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     lin = cv2.warpAffine(tg.xyz, Ap, flags=cv2.INTER_LINEAR, **kw)
     near = cv2.warpAffine(tg.xyz, Ap, flags=cv2.INTER_NEAREST, **kw)

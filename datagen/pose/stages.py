@@ -17,7 +17,7 @@ import torch
 
 from ..bop.dataset import BopDataset
 from ..bop.reader import camera_K
-from .coords import CoordCache, closest_symmetric, load_models, warp_targets
+from .coords import CoordCache, closest_symmetric, load_models, patch_affine, warp_targets
 from .data import ImageCache, Item, crop_affine, crop_box, load_items
 from .gdr import MAP, gdr_sample
 
@@ -126,9 +126,7 @@ def map_errors(model, truth: SplitTruth, obj_index: dict[int, int], diameters: d
                 vis = cv2.warpAffine(images.mask(it), A, (MAP, MAP), flags=cv2.INTER_NEAREST,
                                      borderMode=cv2.BORDER_CONSTANT) * full
             else:
-                Ap = A.copy()
-                Ap[:, 2] = A[:, 2] + A[:, :2] @ np.array([tg.x0, tg.y0], float)
-                vis = cv2.warpAffine(ray_cast[it.scene_id, it.im_id, it.inst], Ap, (MAP, MAP),
+                vis = cv2.warpAffine(ray_cast[it.scene_id, it.im_id, it.inst], patch_affine(tg, A), (MAP, MAP),
                                      flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) * full
             true_m, pred_m = vis > 0, logit[j] > 0
             union = (true_m | pred_m).sum()
